@@ -1,0 +1,1 @@
+"""File formats (numpy only: importable without torch, e.g. from Blender)."""

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# One-command set-up: creates .venv/ at the repository root with the pinned
+# dependencies, installs the backend package (editable) and runs the demo.
+#   bash tools/setup.sh            # set up and run the demo (outputs under out/)
+#   bash tools/setup.sh --no-demo  # set up only (used by tools/test.sh)
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+
+PYTHON="${PYTHON:-python3.11}"
+if ! command -v "$PYTHON" >/dev/null 2>&1; then
+    echo "error: $PYTHON not found. YoNoSplat needs Python 3.11 (Blender 5.0's Python);" >&2
+    echo "       install it or set PYTHON=/path/to/python3.11." >&2
+    exit 1
+fi
+
+if [ ! -x .venv/bin/python ]; then
+    echo "==> creating .venv with $("$PYTHON" --version)"
+    "$PYTHON" -m venv .venv
+fi
+
+STAMP=.venv/.yonosplat-requirements
+WANT="$(cat tools/requirements.txt backend/pyproject.toml | sha256sum | cut -d' ' -f1)"
+if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
+    echo "==> installing pinned dependencies (tools/requirements.txt)"
+    .venv/bin/python -m pip install --quiet --upgrade pip
+    .venv/bin/python -m pip install --quiet -r tools/requirements.txt
+    # lpips only for its linear-head weights file; its own dependency on
+    # torchvision would replace the CPU torch wheel, so no dependencies.
+    .venv/bin/python -m pip install --quiet --no-deps lpips==0.1.4
+    .venv/bin/python -m pip install --quiet --no-deps -e backend
+    .venv/bin/python - <<'PY'
+import bpy, cv2, numpy, torch, safetensors, skimage, yonosplat
+assert numpy.__version__.startswith("1.26"), numpy.__version__
+assert torch.__version__.startswith("2.13.0"), torch.__version__
+print("    torch", torch.__version__, "| bpy", bpy.app.version_string, "| numpy", numpy.__version__, "| cv2", cv2.__version__)
+PY
+    echo "$WANT" > "$STAMP"
+fi
+
+if [ "${1:-}" != "--no-demo" ]; then
+    echo "==> running the demo"
+    .venv/bin/yonosplat demo --out out/demo
+fi
