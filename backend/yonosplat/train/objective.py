@@ -1,0 +1,99 @@
+"""One training example end to end: network -> Gaussians (mix-forcing) -> renders of the
+target views -> the weighted sum of the recipe's losses.
+
+A batch is a dict with "context" and "target", each holding
+    image       (B, V, 3, H, W) float in [0, 1]
+    extrinsics  (B, V, 4, 4) camera-to-world, OpenCV axes, normalised poses
+    intrinsics  (B, V, 3, 3) normalised K (first row / W, second row / H)
+and optionally "near"/"far" (B, V) in the same normalised units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..geometry import denormalize_intrinsics, invert_rigid
+from .losses import LossWeights, intrinsics_loss, mse_loss, opacity_loss, pose_loss, psnr
+from .mix_forcing import targets_in_predicted_frame
+
+
+@dataclass
+class StepResult:
+    loss: Tensor  # weighted total, differentiable
+    parts: dict[str, float]  # weighted parts (loss_mse, ...) and diagnostics (psnr, ...)
+    renders: Tensor = field(repr=False)  # (B, T, 3, H, W) detached
+
+
+def render_views(gaussians, b: int, c2w: Tensor, intrinsics: Tensor, height: int, width: int,
+                 sh_degree: int, near: float) -> Tensor:
+    """Render the Gaussians of batch element ``b`` at cameras c2w (T, 4, 4) -> (T, 3, H, W)."""
+    from ..render import rasterize
+
+    Ks = denormalize_intrinsics(intrinsics.float(), width, height)
+    colors, _alphas, _depths = rasterize(
+        gaussians.means[b].float(),
+        None,
+        None,
+        gaussians.opacities[b].float(),
+        gaussians.sh[b].float(),
+        invert_rigid(c2w.float()),
+        Ks,
+        width,
+        height,
+        sh_degree=sh_degree,
+        covars=gaussians.covariances[b].float(),
+        near_plane=near,
+    )
+    return colors.permute(0, 3, 1, 2)
+
+
+def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = LossWeights(),
+                 lpips=None, autocast_dtype: torch.dtype | None = None, sh_degree: int = 0,
+                 give_intrinsics: bool = True) -> StepResult:
+    """Forward, render and score one batch. ``lpips`` is a callable (pred, gt) -> per-image
+    distance on (N, 3, H, W) images in [0, 1], or None to leave LPIPS out."""
+    from ..model.gaussians import to_world
+
+    ctx, tgt = batch["context"], batch["target"]
+    images = ctx["image"]
+    b, _, _, height, width = tgt["image"].shape
+    out = model(images, intrinsics=ctx["intrinsics"] if give_intrinsics else None, autocast_dtype=autocast_dtype)
+
+    gt_context = ctx["extrinsics"].float()
+    if use_gt_poses:
+        gaussians = to_world(out, gt_context)
+        target_c2w = tgt["extrinsics"].float()
+        scale = torch.ones(b, device=images.device)
+    else:
+        # Gaussians in the predicted frame; targets follow them there (see mix_forcing.py).
+        gaussians = to_world(out, out.c2w.float())
+        target_c2w, scale = targets_in_predicted_frame(gt_context, tgt["extrinsics"], out.c2w)
+
+    renders = []
+    for i in range(b):
+        base_near = float(tgt["near"][i].min()) if "near" in tgt else 0.01
+        renders.append(render_views(gaussians, i, target_c2w[i], tgt["intrinsics"][i], height, width,
+                                    sh_degree, base_near * float(scale[i])))
+    rendered = torch.stack(renders)  # (B, T, 3, H, W)
+    gt_images = tgt["image"].float()
+
+    parts: dict[str, Tensor] = {}
+    parts["loss_mse"] = weights.mse * mse_loss(rendered, gt_images)
+    if lpips is not None and weights.lpips > 0:
+        flat_pred = rendered.flatten(0, 1)
+        flat_gt = gt_images.flatten(0, 1)
+        parts["loss_lpips"] = weights.lpips * lpips(flat_pred, flat_gt).mean()
+    parts["loss_opacity"] = weights.opacity * opacity_loss(out.opacities)
+    parts["loss_intrinsics"] = weights.intrinsics * intrinsics_loss(out.focal, ctx["intrinsics"])
+    pose_total, rot_err, trans_err = pose_loss(out.c2w, gt_context, weights)
+    parts["loss_pose"] = weights.pose * pose_total
+    total = sum(parts.values())
+
+    logged = {k: float(v.detach()) for k, v in parts.items()}
+    logged["psnr"] = float(psnr(rendered.detach(), gt_images))
+    logged["pose_rot_rad"] = float(rot_err.detach())
+    logged["pose_trans_huber"] = float(trans_err.detach())
+    return StepResult(loss=total, parts=logged, renders=rendered.detach())
