@@ -1,0 +1,381 @@
+"""Image and video input: real files written with PIL and OpenCV, read back by yonosplat.io.images."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from yonosplat.errors import InputError
+from yonosplat.io import images as io_images
+from yonosplat.io.images import collect_inputs, load_image, load_images, prepare_views
+
+RED, BLUE = (255, 0, 0), (0, 0, 255)
+
+
+def write_png(path: Path, array: np.ndarray, mode: str | None = None) -> Path:
+    Image.fromarray(array, mode=mode).save(path)
+    return path
+
+
+# --------------------------------------------------------------------------- load_image
+
+
+def test_exif_orientation_is_applied(tmp_path):
+    # Stored 40 wide x 20 high: left half red, right half blue. Orientation 6 means
+    # "rotate 90 degrees clockwise to display", so upright it is 20 wide x 40 high with
+    # the stored left edge (red) at the top.
+    stored = np.zeros((20, 40, 3), np.uint8)
+    stored[:, :20] = RED
+    stored[:, 20:] = BLUE
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    path = tmp_path / "rotated.jpg"
+    Image.fromarray(stored).save(path, exif=exif, quality=95)
+
+    upright = load_image(path)
+    assert upright.shape == (40, 20, 3) and upright.dtype == np.uint8
+    assert np.abs(upright[5, 10].astype(int) - RED).max() < 40
+    assert np.abs(upright[35, 10].astype(int) - BLUE).max() < 40
+
+
+def test_grayscale_becomes_three_equal_channels(tmp_path):
+    gray = np.arange(12 * 16, dtype=np.uint8).reshape(12, 16)
+    rgb = load_image(write_png(tmp_path / "gray.png", gray))
+    assert rgb.shape == (12, 16, 3)
+    for channel in range(3):
+        np.testing.assert_array_equal(rgb[..., channel], gray)
+
+
+def test_rgba_is_composited_onto_white(tmp_path):
+    rgba = np.zeros((4, 4, 4), np.uint8)
+    rgba[0, 0] = (10, 20, 30, 255)  # opaque: its own colour
+    rgba[0, 1] = (10, 20, 30, 0)  # transparent: white
+    rgba[0, 2] = (0, 0, 0, 128)  # half: mid grey
+    rgb = load_image(write_png(tmp_path / "rgba.png", rgba))
+    assert rgb.shape == (4, 4, 3)
+    np.testing.assert_array_equal(rgb[0, 0], (10, 20, 30))
+    np.testing.assert_array_equal(rgb[0, 1], (255, 255, 255))
+    assert np.all(np.abs(rgb[0, 2].astype(int) - 127) <= 1)
+
+
+def test_gray_alpha_and_palette_transparency(tmp_path):
+    la = np.zeros((3, 3, 2), np.uint8)
+    la[..., 0] = 50
+    la[0, 0, 1] = 255
+    rgb = load_image(write_png(tmp_path / "la.png", la, mode="LA"))
+    np.testing.assert_array_equal(rgb[0, 0], (50, 50, 50))
+    np.testing.assert_array_equal(rgb[1, 1], (255, 255, 255))
+
+    palette = Image.new("P", (3, 2))
+    palette.putpalette([200, 0, 0, 0, 200, 0] + [0] * (256 * 3 - 6))
+    palette.putpixel((0, 0), 0)
+    palette.putpixel((1, 0), 1)
+    palette.putpixel((2, 0), 1)
+    palette.info["transparency"] = 1  # colour 1 (green) is transparent
+    path = tmp_path / "palette.png"
+    palette.save(path, transparency=1)
+    rgb = load_image(path)
+    np.testing.assert_array_equal(rgb[0, 0], (200, 0, 0))
+    np.testing.assert_array_equal(rgb[0, 1], (255, 255, 255))
+
+
+@pytest.mark.parametrize("suffix", [".png", ".tif"])
+def test_16_bit_images_are_scaled_to_8_bit(tmp_path, suffix):
+    rng = np.random.default_rng(0)
+    bgr16 = rng.integers(0, 65536, size=(10, 14, 3), dtype=np.uint16)
+    bgr16[0, 0] = (65535, 0, 30000)
+    colour_path = tmp_path / f"colour16{suffix}"
+    gray_path = tmp_path / f"gray16{suffix}"
+    assert cv2.imwrite(str(colour_path), bgr16) and cv2.imwrite(str(gray_path), bgr16[..., 0])
+
+    expected = bgr16[..., ::-1].astype(np.float64) / 257.0  # OpenCV writes BGR
+    colour = load_image(colour_path)
+    assert colour.dtype == np.uint8 and colour.shape == (10, 14, 3)
+    assert np.abs(colour - expected).max() <= 1.0
+    np.testing.assert_array_equal(colour[0, 0], (117, 0, 255))  # 30000/257 = 116.7
+
+    gray = load_image(gray_path)
+    assert gray.dtype == np.uint8
+    assert np.abs(gray[..., 1] - bgr16[..., 0] / 257.0).max() <= 1.0
+
+
+def test_corrupt_and_truncated_files_raise_naming_them(tmp_path):
+    garbage = tmp_path / "garbage.jpg"
+    garbage.write_bytes(b"this is not a jpeg" * 20)
+    with pytest.raises(InputError, match="garbage.jpg"):
+        load_image(garbage)
+
+    good = tmp_path / "good.jpg"
+    Image.fromarray(np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(good)
+    truncated = tmp_path / "truncated.jpg"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(InputError, match="truncated.jpg"):
+        load_image(truncated)
+
+
+def test_load_images_lists_every_unreadable_file_once(tmp_path):
+    good = [write_png(tmp_path / f"ok{i}.png", np.full((5, 5, 3), i * 40, np.uint8)) for i in range(2)]
+    bad = [tmp_path / "broken_a.png", tmp_path / "broken_b.jpg"]
+    for path in bad:
+        path.write_bytes(b"\x00\x01 broken")
+    with pytest.raises(InputError) as caught:
+        load_images(collect_inputs([good[0], bad[0], good[1], bad[1]]))
+    message = str(caught.value)
+    assert "broken_a.png" in message and "broken_b.jpg" in message
+    assert "ok0.png" not in message and "ok1.png" not in message
+    assert "2 of 4" in message
+
+    arrays, names = load_images(collect_inputs(good))
+    assert names == ["ok0.png", "ok1.png"]
+    assert [int(a[0, 0, 0]) for a in arrays] == [0, 40]
+
+
+# --------------------------------------------------------------------------- collect_inputs
+
+
+def test_folder_is_natural_sorted_and_skips_hidden_and_non_images(tmp_path):
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    for name in ["img10.png", "img2.png", "IMG1.png", ".hidden.png", "img3.jpg"]:
+        write_png(folder / name, np.zeros((2, 2, 3), np.uint8))
+    (folder / "notes.txt").write_text("not an image")
+    (folder / "sub").mkdir()
+    write_png(folder / "sub" / "img0.png", np.zeros((2, 2, 3), np.uint8))
+
+    names = [s.name for s in collect_inputs([folder])]
+    assert names == ["IMG1.png", "img2.png", "img3.jpg", "img10.png"]
+
+
+def test_views_picks_evenly_spaced_images_in_order(tmp_path):
+    paths = [write_png(tmp_path / f"v{i}.png", np.zeros((2, 2, 3), np.uint8)) for i in range(10)]
+    names = [s.name for s in collect_inputs(paths, views=4)]
+    assert names == ["v0.png", "v3.png", "v6.png", "v9.png"]
+    assert len(collect_inputs(paths, views=20)) == 10
+    with pytest.raises(InputError, match="views"):
+        collect_inputs(paths, views=0)
+
+
+def test_unknown_type_missing_path_and_empty_folder(tmp_path):
+    notes = tmp_path / "notes.xyz"
+    notes.write_text("x")
+    with pytest.raises(InputError) as caught:
+        collect_inputs([notes])
+    assert "notes.xyz" in str(caught.value) and ".png" in str(caught.value) and ".mp4" in str(caught.value)
+
+    with pytest.raises(InputError, match="missing.png"):
+        collect_inputs([tmp_path / "missing.png"])
+
+    empty = tmp_path / "empty_folder"
+    empty.mkdir()
+    with pytest.raises(InputError, match="empty_folder"):
+        collect_inputs([empty])
+
+
+def write_numbered_video(path: Path, frames: int, size=(64, 48)) -> None:
+    """Frame i is a flat grey of level 10*i, so a decoded frame tells its own index."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, size)
+    assert writer.isOpened()
+    for i in range(frames):
+        writer.write(np.full((size[1], size[0], 3), 10 * i, np.uint8))
+    writer.release()
+
+
+def test_video_frames_are_sampled_uniformly_and_decoded(tmp_path):
+    clip = tmp_path / "clip.avi"
+    write_numbered_video(clip, frames=20)
+
+    sources = collect_inputs([clip], views=5)
+    indices = [s.frame_index for s in sources]
+    assert indices[0] == 0 and indices[-1] == 19 and len(indices) == 5
+    assert all(3 <= b - a <= 6 for a, b in zip(indices, indices[1:]))
+    assert sources[1].name == f"clip.avi#frame{indices[1]:04d}"
+
+    arrays, names = load_images(sources)
+    for index, frame in zip(indices, arrays):
+        assert frame.shape == (48, 64, 3)
+        assert abs(float(frame.mean()) - 10 * index) < 3
+    # One frame loaded on its own gives the same picture.
+    np.testing.assert_array_equal(sources[2].load(), arrays[2])
+
+    assert len(collect_inputs([clip])) == io_images.DEFAULT_VIDEO_FRAMES
+
+
+def test_folder_plus_video_keeps_input_order(tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    write_png(folder / "a.png", np.zeros((4, 4, 3), np.uint8))
+    clip = tmp_path / "walk.avi"
+    write_numbered_video(clip, frames=6)
+    names = [s.name for s in collect_inputs([folder, clip], views=None)]
+    assert names[0] == "a.png" and len(names) == 1 + 6
+    assert names[1:] == [f"walk.avi#frame{i:04d}" for i in range(6)]
+
+
+def test_undecodable_video_names_the_file(tmp_path):
+    fake = tmp_path / "broken.mp4"
+    fake.write_bytes(b"\x00" * 4096)
+    with pytest.raises(InputError, match="broken.mp4"):
+        collect_inputs([fake])
+
+
+# --------------------------------------------------------------------------- prepare_views
+
+
+def project(k: np.ndarray, points: np.ndarray) -> np.ndarray:
+    uvw = points @ k.T
+    return uvw[:, :2] / uvw[:, 2:]
+
+
+def marker_image(width: int, height: int, centres: np.ndarray, radius: float) -> np.ndarray:
+    """Black image with an anti-aliased white disc at each centre (continuous pixel coordinates).
+
+    Each pixel's value is the disc's coverage, from 8x8 sub-samples, so even a disc of a
+    pixel or two keeps its centroid exactly at its centre."""
+    sub = (np.arange(8) + 0.5) / 8
+    image = np.zeros((height, width), np.float64)
+    for cx, cy in centres:
+        x0, x1 = max(int(cx - radius) - 1, 0), min(int(cx + radius) + 2, width)
+        y0, y1 = max(int(cy - radius) - 1, 0), min(int(cy + radius) + 2, height)
+        ys = (np.arange(y0, y1)[:, None] + sub[None, :]).reshape(-1)
+        xs = (np.arange(x0, x1)[:, None] + sub[None, :]).reshape(-1)
+        inside = ((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2) <= radius**2
+        coverage = inside.reshape(y1 - y0, 8, x1 - x0, 8).mean(axis=(1, 3))
+        image[y0:y1, x0:x1] = np.maximum(image[y0:y1, x0:x1], coverage)
+    return np.repeat(np.round(image * 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def blob_centroid(gray: np.ndarray, near_xy: np.ndarray, window: int) -> np.ndarray:
+    x0, y0 = int(near_xy[0]) - window, int(near_xy[1]) - window
+    patch = gray[max(y0, 0) : y0 + 2 * window, max(x0, 0) : x0 + 2 * window].astype(np.float64)
+    ys, xs = np.mgrid[0 : patch.shape[0], 0 : patch.shape[1]] + 0.5
+    return np.array([(xs * patch).sum() / patch.sum() + max(x0, 0), (ys * patch).sum() / patch.sum() + max(y0, 0)])
+
+
+@pytest.mark.parametrize(
+    "width,height,target",
+    [(640, 480, (224, 224)), (300, 500, (224, 224)), (120, 90, (224, 224)), (800, 300, (518, 280))],
+)
+def test_k_mapping_keeps_projected_points_on_the_same_content(width, height, target):
+    """3D points projected through the original K hit markers drawn there; projected through
+    the model K they must hit the same markers in the resized, cropped network input."""
+    k = np.array([[0.9 * width, 0.0, 0.52 * width], [0.0, 0.95 * width, 0.47 * height], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(width)
+    # Points in front of the camera that land inside the central region that survives the crop.
+    model_w, model_h = target
+    visible, chosen_xy = [], []
+    crop, _ = io_images.crop_transform(width, height, model_w, model_h)
+    while len(visible) < 6:
+        point = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(1.5, 3.0)])
+        model_xy = crop.to_model(project(k, point[None]))[0]
+        inside = 12 < model_xy[0] < model_w - 12 and 12 < model_xy[1] < model_h - 12
+        apart = all(np.linalg.norm(model_xy - xy) > 24 for xy in chosen_xy)  # one marker per window
+        if inside and apart:
+            visible.append(point)
+            chosen_xy.append(model_xy)
+    points = np.array(visible)
+    original_xy = project(k, points)
+    radius = 4.0 / min(crop.scale_x, crop.scale_y)  # about 4 px in the network input
+    image = marker_image(width, height, original_xy, radius)
+
+    views = prepare_views([image], size=target, intrinsics=[k])
+    assert views.pixels.shape == (1, 3, model_h, model_w) and views.pixels.dtype == np.float32
+    assert 0.0 <= views.pixels.min() and views.pixels.max() <= 1.0
+    np.testing.assert_array_equal(views.image_sizes, [[width, height]])
+
+    model_xy = project(views.model_intrinsics[0], points)
+    gray = views.pixels[0, 0]
+    for xy in model_xy:
+        assert gray[int(xy[1]), int(xy[0])] > 0.5, "projected point misses its marker"
+        np.testing.assert_allclose(blob_centroid(gray, xy, window=8), xy, atol=0.35)
+    # Mapping back: the model K returns to the original K, the model points to the originals.
+    np.testing.assert_allclose(views.k_to_original(views.model_intrinsics[0], 0), k, atol=1e-9)
+    np.testing.assert_allclose(views.crops[0].to_original(model_xy), original_xy, atol=1e-9)
+
+
+def test_crop_numbers_for_a_landscape_image():
+    crop, resized = io_images.crop_transform(640, 480, 224, 224)
+    # Cover 224x224: scale 224/480, width 640*224/480 = 298.67 -> 299, crop 37 px from the left.
+    assert resized == (299, 224)
+    assert crop.scale_x == pytest.approx(299 / 640) and crop.scale_y == pytest.approx(224 / 480)
+    assert (crop.offset_x, crop.offset_y) == (-37.0, 0.0)
+    # A principal point at the image centre stays (almost) at the crop centre.
+    k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    k_model = crop.k_to_model(k)
+    assert k_model[0, 2] == pytest.approx(112.0, abs=0.5) and k_model[1, 2] == pytest.approx(112.0)
+    assert k_model[1, 1] == pytest.approx(500 * 224 / 480)
+
+
+def test_views_of_different_sizes_map_intrinsics_independently():
+    small = np.zeros((240, 320, 3), np.uint8)
+    tall = np.zeros((600, 400, 3), np.uint8)
+    k_small = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    k_tall = np.array([[350.0, 0, 200], [0, 350, 300], [0, 0, 1]])
+    views = prepare_views([small, tall], size=(224, 224), intrinsics=[k_small, k_tall])
+    # 320x240 covers 224x224 when resized to 299x224 (whole pixels), so x scales by 299/320.
+    np.testing.assert_allclose(views.model_intrinsics[0][[0, 1], [0, 1]], [300 * 299 / 320, 300 * 224 / 240])
+    np.testing.assert_allclose(views.model_intrinsics[1][[0, 1], [0, 1]], [350 * 224 / 400, 350 * 224 / 400])
+    np.testing.assert_allclose(views.model_intrinsics[:, :2, 2], [[112, 112], [112, 112]], atol=0.5)
+    normalised = views.normalized_model_intrinsics()
+    np.testing.assert_allclose(normalised[1][0, 0], 350 * 224 / 400 / 224)
+    assert views.model_intrinsics is not None and prepare_views([small]).model_intrinsics is None
+
+
+def test_resize_preserves_content_when_shrinking_and_enlarging():
+    rng = np.random.default_rng(3)
+    base = cv2.resize(rng.integers(0, 255, (8, 8, 3), dtype=np.uint8), (448, 448), interpolation=cv2.INTER_NEAREST)
+    shrunk = prepare_views([base], size=(224, 224)).crops_uint8[0]
+    expected = cv2.resize(base, (224, 224), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(shrunk, expected)
+    small = cv2.resize(base, (112, 112), interpolation=cv2.INTER_AREA)
+    enlarged = prepare_views([small], size=(224, 224)).crops_uint8[0]
+    # Blocks of 28x28 px in the enlarged image keep the block colours away from their edges.
+    np.testing.assert_allclose(enlarged[14::28, 14::28].astype(int), small[7::14, 7::14].astype(int), atol=3)
+
+
+@pytest.mark.parametrize(
+    "bad_k,message",
+    [
+        (np.full((3, 3), np.nan), "NaN"),
+        (np.array([[-100.0, 0, 10], [0, 100, 10], [0, 0, 1]]), "focal"),
+        (np.eye(2), "shape"),
+        (np.array([[100.0, 0, 10], [0, 100, 10], [0, 1, 1]]), "last row"),
+    ],
+)
+def test_bad_intrinsics_name_the_view(bad_k, message):
+    image = np.zeros((30, 40, 3), np.uint8)
+    good_k = np.array([[50.0, 0, 20], [0, 50, 15], [0, 0, 1]])
+    with pytest.raises(InputError, match=message) as caught:
+        prepare_views([image, image], size=(16, 16), intrinsics=[good_k, bad_k], names=["a.png", "b.png"])
+    assert "b.png" in str(caught.value)
+    with pytest.raises(InputError, match="2 images"):
+        prepare_views([image, image], size=(16, 16), intrinsics=[good_k])
+
+
+def test_in_memory_arrays_are_validated():
+    gray16 = np.full((10, 10), 65535, np.uint16)
+    views = prepare_views([gray16], size=(10, 10))
+    np.testing.assert_allclose(views.pixels, 1.0)
+    with pytest.raises(InputError, match="view 0"):
+        prepare_views([np.zeros((10, 10, 5), np.uint8)], size=(8, 8))
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        prepare_views([np.full((10, 10, 3), 2.0)], size=(8, 8))
+
+
+def test_bundled_samples_are_loadable_with_matching_cameras():
+    samples = Path(io_images.__file__).resolve().parent.parent / "assets" / "samples" / "scene"
+    if not samples.is_dir():
+        pytest.skip("sample images not generated yet (tools/make_sample_images.py)")
+    sources = collect_inputs([samples])
+    arrays, names = load_images(sources)
+    transforms = json.loads((samples / "transforms.json").read_text())
+    frame_names = [Path(frame["file_path"]).name for frame in transforms["frames"]]
+    assert names == frame_names and len(names) == 6
+    for array in arrays:
+        assert array.shape == (transforms["h"], transforms["w"], 3)
+    total = sum(p.stat().st_size for p in samples.iterdir())
+    assert total < 300_000
