@@ -1,0 +1,104 @@
+"""Image metrics with the definitions used by pixelSplat, NoPoSplat and YoNoSplat.
+
+Images are torch tensors (B, 3, H, W) with values in [0, 1]; both metrics are batched so
+that they run wherever the tensors live (CPU or GPU).
+
+* PSNR: both images clipped to [0, 1], MSE over all pixels and channels of each image.
+* SSIM: the value scikit-image's ``structural_similarity(a, b, win_size=11,
+  gaussian_weights=True, sigma=1.5, data_range=1.0, channel_axis=0)`` returns -- the
+  call those papers make. That keeps skimage's defaults, in particular the sample
+  covariance correction N/(N-1) with N = 11*11, and skimage ignores a 5-pixel border
+  (the filter radius), so a 'valid' convolution gives exactly the pixels it averages.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+SSIM_K1 = 0.01
+SSIM_K2 = 0.03
+# psnr() caps at this value for identical images instead of returning infinity (JSON has no inf).
+PSNR_MAX_DB = 100.0
+
+
+def _check_pair(a: Tensor, b: Tensor, what: str) -> None:
+    if a.shape != b.shape:
+        raise ValueError(f"{what}: rendered and ground-truth images differ in shape, {tuple(a.shape)} vs {tuple(b.shape)}")
+    if a.ndim != 4 or a.shape[1] != 3:
+        raise ValueError(f"{what}: expected images shaped (B, 3, H, W), got {tuple(a.shape)}")
+
+
+def psnr(prediction: Tensor, target: Tensor) -> Tensor:
+    """Peak signal-to-noise ratio in dB, one value per image: (B,)."""
+    _check_pair(prediction, target, "psnr")
+    pred = prediction.clamp(0, 1).double()
+    ref = target.clamp(0, 1).double()
+    mse = (pred - ref).pow(2).flatten(1).mean(dim=1)
+    return (-10 * torch.log10(mse.clamp_min(10 ** (-PSNR_MAX_DB / 10)))).to(prediction.dtype)
+
+
+def _gaussian_taps(device: torch.device, dtype: torch.dtype) -> Tensor:
+    """The 11 normalised taps scipy.ndimage uses for sigma 1.5 (radius int(3.5 * 1.5 + 0.5) = 5)."""
+    radius = SSIM_WINDOW // 2
+    x = torch.arange(-radius, radius + 1, device=device, dtype=dtype)
+    taps = torch.exp(-0.5 * (x / SSIM_SIGMA) ** 2)
+    return taps / taps.sum()
+
+
+def _blur_valid(images: Tensor, taps: Tensor) -> Tensor:
+    """Separable Gaussian filter, keeping only the pixels whose whole window lies inside."""
+    channels = images.shape[1]
+    horizontal = taps.view(1, 1, 1, -1).expand(channels, 1, 1, -1)
+    vertical = taps.view(1, 1, -1, 1).expand(channels, 1, -1, 1)
+    out = F.conv2d(images, horizontal, groups=channels)
+    return F.conv2d(out, vertical, groups=channels)
+
+
+def ssim(prediction: Tensor, target: Tensor) -> Tensor:
+    """Structural similarity, one value per image (B,), averaged over the three channels."""
+    _check_pair(prediction, target, "ssim")
+    height, width = prediction.shape[-2:]
+    if min(height, width) < SSIM_WINDOW:
+        raise ValueError(f"ssim: images of {width}x{height} pixels are smaller than the {SSIM_WINDOW}-pixel window")
+    # float64 on CPU for exact agreement; float32 is plenty on an accelerator.
+    work = torch.float64 if prediction.device.type == "cpu" else torch.float32
+    x = prediction.to(work)
+    y = target.to(work)
+    taps = _gaussian_taps(x.device, work)
+    n = SSIM_WINDOW * SSIM_WINDOW
+    cov_norm = n / (n - 1)
+
+    mu_x, mu_y = _blur_valid(x, taps), _blur_valid(y, taps)
+    var_x = cov_norm * (_blur_valid(x * x, taps) - mu_x * mu_x)
+    var_y = cov_norm * (_blur_valid(y * y, taps) - mu_y * mu_y)
+    cov_xy = cov_norm * (_blur_valid(x * y, taps) - mu_x * mu_y)
+
+    c1 = SSIM_K1**2  # data range 1
+    c2 = SSIM_K2**2
+    numerator = (2 * mu_x * mu_y + c1) * (2 * cov_xy + c2)
+    denominator = (mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2)
+    return (numerator / denominator).flatten(1).mean(dim=1).to(prediction.dtype)
+
+
+def to_batch(images) -> Tensor:
+    """(B, H, W, 3) or (H, W, 3) uint8/float arrays or tensors -> float (B, 3, H, W) in [0, 1]."""
+    tensor = torch.as_tensor(images)
+    if tensor.ndim == 3:
+        tensor = tensor[None]
+    if tensor.ndim != 4 or tensor.shape[-1] != 3:
+        raise ValueError(f"expected images shaped (B, H, W, 3) or (H, W, 3), got {tuple(tensor.shape)}")
+    if tensor.dtype == torch.uint8:
+        tensor = tensor.float() / 255.0
+    return tensor.float().permute(0, 3, 1, 2).contiguous()
+
+
+def finite_or_none(value: float) -> float | None:
+    """JSON-friendly number: None for NaN/inf."""
+    value = float(value)
+    return value if math.isfinite(value) else None
