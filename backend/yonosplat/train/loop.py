@@ -1,0 +1,411 @@
+"""The training loop behind `yonosplat train`: one process, or one per device under torchrun.
+
+    settings -> model (preset, --init or --resume) -> AdamW -> for each step:
+        batch of this rank -> mix-forcing decision -> forward/render/losses (objective.py)
+        -> backward (DDP averages gradients) -> clip -> step -> log / validate / save
+
+Files (rank 0 only): RUN/model.safetensors + RUN/model.json, RUN/training_state.pt,
+RUN/metrics.jsonl, RUN/loss.png, RUN/val/step_XXXXXX.png, RUN/settings.json, RUN/ddp.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import torch
+
+from ..errors import Cancelled, CheckpointError
+from ..io.atomic import atomic_write
+from . import ddp
+from .losses import LossWeights
+from .mix_forcing import use_ground_truth_poses
+from .objective import compute_step
+from .optim import build_optimizer, set_learning_rate, split_parameters
+from .run_files import MetricsLog, plot_losses, save_image_grid
+from .schedule import gt_pose_probability, lr_factor
+from .state import MODEL_NAME, load_training_state, restore_rng, save_training_state
+
+
+@dataclass
+class TrainSettings:
+    """Every option of `yonosplat train` (defaults follow the paper's recipe)."""
+
+    out: str
+    data: list[str] = field(default_factory=list)
+    steps: int = 1000
+    preset: str | None = None
+    init: str | None = None
+    resume: bool = False
+    batch_size: int = 1
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 0.05
+    warmup: int = 1000
+    clip: float = 0.5
+    min_views: int = 2
+    max_views: int = 32
+    targets: int = 4
+    image_size: tuple[int, int] | None = None  # (H, W); None = the preset's
+    t_start: int | None = None  # None = 80% of --steps
+    t_end: int | None = None  # None = --steps
+    gt_final: float = 0.9
+    intrinsics_dropout: float = 0.0  # share of steps where K is withheld (predicted focal conditions ICE)
+    dtype: str = "bf16"
+    checkpointing: bool = False
+    val_every: int = 0  # 0 = only at the end
+    save_every: int = 500
+    log_every: int = 10
+    device: str = "auto"
+    seed: int = 0
+    workers: int = 0
+    lpips: bool = True  # use LPIPS when its weights are present
+
+    def resolved_mix_forcing(self) -> tuple[int, int]:
+        t_start = self.t_start if self.t_start is not None else int(0.8 * self.steps)
+        t_end = self.t_end if self.t_end is not None else self.steps
+        return t_start, t_end
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    start_step: int
+    final_step: int
+    last_row: dict
+    seconds: float
+
+
+# A factory of this rank's batches: (settings, model image size (H, W), rank, world size,
+# first step) -> iterator of batch dicts. The default reads --data through yonosplat.data.
+BatchFactory = Callable[[TrainSettings, tuple[int, int], int, int, int], Iterator[dict]]
+
+
+def autocast_dtype(name: str) -> torch.dtype | None:
+    if name == "bf16":
+        return torch.bfloat16
+    if name == "fp32":
+        return None
+    raise ValueError(f"--dtype must be bf16 or fp32, got {name!r}")
+
+
+def validate_settings(s: TrainSettings) -> None:
+    """Reject impossible option combinations before anything is loaded."""
+    problems = []
+    if s.steps < 1:
+        problems.append(f"--steps must be at least 1 (got {s.steps})")
+    if s.batch_size < 1:
+        problems.append(f"--batch-size must be at least 1 (got {s.batch_size})")
+    if not 1 <= s.min_views <= s.max_views:
+        problems.append(f"need 1 <= --min-views <= --max-views (got {s.min_views}, {s.max_views})")
+    if s.targets < 1:
+        problems.append(f"--targets must be at least 1 (got {s.targets})")
+    if s.lr <= 0 or s.backbone_lr_mult < 0 or s.weight_decay < 0 or s.clip < 0:
+        problems.append("--lr must be positive; --backbone-lr-mult, --weight-decay and --clip non-negative")
+    if not 0 <= s.intrinsics_dropout <= 1:
+        problems.append(f"--intrinsics-dropout must lie in [0, 1] (got {s.intrinsics_dropout})")
+    if min(s.log_every, s.save_every, s.val_every) < 0:
+        problems.append("--log-every, --save-every and --val-every must not be negative")
+    if not s.resume and s.preset is None and s.init is None:
+        problems.append("give --preset (a fresh network), --init CKPT (start from weights) or --resume")
+    t_start, t_end = s.resolved_mix_forcing()
+    if t_end < t_start:
+        problems.append(f"--t-end ({t_end}) must not come before --t-start ({t_start})")
+    if not 0 <= s.gt_final <= 1:
+        problems.append(f"--gt-final must lie in [0, 1] (got {s.gt_final})")
+    autocast_dtype(s.dtype)
+    if problems:
+        raise ValueError("; ".join(problems))
+
+
+# -- model set-up ------------------------------------------------------------------------
+
+def _build_model(s: TrainSettings, run_dir: Path, log: Callable[[str], None]):
+    """The network to train: resumed from RUN/, initialised from --init, or a fresh preset."""
+    from ..model.config import get_preset
+    from ..model.network import YoNoSplat
+
+    if s.resume:
+        model, _meta = _load_own_checkpoint(run_dir / MODEL_NAME, strict=True)
+        return model
+    if s.init:
+        model = _load_init(s, log)
+        return model
+    return YoNoSplat(get_preset(s.preset))
+
+
+def _load_own_checkpoint(path: Path, strict: bool):
+    from .. import checkpoint
+
+    return checkpoint.load_checkpoint(path, strict=strict)
+
+
+def _load_init(s: TrainSettings, log: Callable[[str], None]):
+    """Weights from an official .ckpt or from our format. Missing/unexpected keys are allowed
+    here only (e.g. a preset that differs from the checkpoint's heads) and are reported."""
+    from .. import checkpoint
+    from ..model.config import get_preset
+    from ..model.network import YoNoSplat
+
+    path = Path(s.init)
+    if not (path.exists() or path.with_suffix(".safetensors").exists()):
+        raise FileNotFoundError(f"--init {path}: no such checkpoint; pass an official .ckpt or our NAME.safetensors")
+    if path.suffix == ".ckpt":
+        cfg = get_preset(s.preset or "official")
+        model = YoNoSplat(cfg)
+        report = checkpoint.load_official_weights(model, path, strict=False)
+    else:
+        model, report = checkpoint.load_checkpoint(path, strict=False)
+    missing = list(getattr(report, "missing_keys", None) or (report or {}).get("missing", []) if isinstance(report, dict) else getattr(report, "missing_keys", []) or [])
+    unexpected = list(getattr(report, "unexpected_keys", None) or (report.get("unexpected", []) if isinstance(report, dict) else []) or [])
+    log(f"--init {path}: {len(missing)} missing and {len(unexpected)} unexpected tensors"
+        + (f" (missing e.g. {missing[:3]})" if missing else ""))
+    return model
+
+
+def _save_model(model, run_dir: Path, step: int, s: TrainSettings, extra: dict) -> None:
+    from .. import checkpoint
+
+    meta = {"step": step, "trained_with": "yonosplat train", "data": s.data, **extra}
+    checkpoint.save_checkpoint(model, run_dir / MODEL_NAME, meta)
+
+
+def _lpips_for(s: TrainSettings, device: torch.device, log: Callable[[str], None]):
+    """The LPIPS loss module, or None with the reason recorded (never random weights)."""
+    if not s.lpips:
+        return None, "disabled by --no-lpips"
+    from ..evaluation.lpips import load_lpips
+
+    status = load_lpips(device)
+    if status.model is None:
+        log(f"LPIPS loss skipped: {status.reason}")
+        return None, status.reason
+    return status.model, None
+
+
+# -- the loop ----------------------------------------------------------------------------
+
+def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool = True,
+          cancel=None, log: Callable[[str], None] | None = None) -> TrainResult:
+    """Run (or continue) a training run; returns where it stopped.
+
+    ``cancel`` is an object with ``is_set()`` (threading.Event): when it is set, the run saves
+    its state at the last completed step and raises Cancelled. Ctrl-C does the same.
+    """
+    validate_settings(s)
+    ctx = ddp.context_from_env()
+    device = ddp.resolve_device(s.device, ctx)
+    ddp.init_process_group(ctx, device)
+    log = log or (lambda message: print(message, flush=True))
+    main_log = log if ctx.is_main else (lambda message: None)
+    try:
+        return _train(s, ctx, device, batches or default_batches, progress and ctx.is_main, cancel, main_log)
+    finally:
+        ddp.destroy_process_group()
+
+
+def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
+    run_dir = Path(s.out)
+    if s.resume and not run_dir.is_dir():
+        raise FileNotFoundError(f"--resume: run folder {run_dir} does not exist; start without --resume")
+    if ctx.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    ddp.barrier(ctx)
+
+    torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
+    model = _build_model(s, run_dir, log).to(device)
+    model.train()
+    if s.checkpointing:
+        if device.type != "cuda":
+            log("note: --checkpointing on the CPU only saves memory; it makes steps slower")
+        model.set_gradient_checkpointing(True)
+    optimizer = build_optimizer(model, s.lr, s.backbone_lr_mult, s.weight_decay)
+    generator = torch.Generator().manual_seed(s.seed)  # mix-forcing draws; identical on all ranks
+
+    start_step = 0
+    if s.resume:
+        state = load_training_state(run_dir)
+        start_step = int(state["step"])
+        optimizer.load_state_dict(state["optimizer"])
+        restore_rng(state["rng"], generator)
+        if start_step >= s.steps:
+            log(f"--resume: the run already reached step {start_step} of --steps {s.steps}; nothing to do")
+    torch.manual_seed(s.seed * 1000 + ctx.rank + 7919 * start_step)  # per-rank randomness (flips, dropout)
+
+    lpips_model, lpips_skip_reason = _lpips_for(s, device, log)
+    model_cfg = model.cfg
+    image_size = tuple(s.image_size or model_cfg.image_size)
+    settings_record = {**asdict(s), "image_size": list(image_size), "world_size": ctx.world_size,
+                       "lpips_used": lpips_model is not None, "lpips_skip_reason": lpips_skip_reason,
+                       "mix_forcing": dict(zip(("t_start", "t_end"), s.resolved_mix_forcing()))}
+    metrics = MetricsLog.resume(run_dir / "metrics.jsonl", start_step) if s.resume else MetricsLog(run_dir / "metrics.jsonl")
+    if ctx.is_main:
+        with atomic_write(run_dir / "settings.json", "w") as handle:
+            json.dump(settings_record, handle, indent=2)
+
+    net = model
+    if ctx.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    stream = batches(s, image_size, ctx.rank, ctx.world_size, start_step)
+    val_batch = None
+    weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0)
+    dtype = autocast_dtype(s.dtype)
+    t_start, t_end = s.resolved_mix_forcing()
+    params = [p for group in split_parameters(model) for p in group]
+
+    bar = None
+    if show_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=s.steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+    window: dict[str, list[float]] = {}
+    steps_done_here = 0
+    examples_here = 0
+    skipped = 0
+    run_start = time.perf_counter()
+    window_start = run_start
+    step = start_step
+    last_row: dict = {}
+    try:
+        while step < s.steps:
+            if cancel is not None and cancel.is_set():
+                raise Cancelled(f"training cancelled at step {step}")
+            batch = _to_device(next(stream), device)
+            if val_batch is None:
+                val_batch = batch  # a fixed batch to watch renders improve on
+            p_gt = gt_pose_probability(step, t_start, t_end, s.gt_final)
+            use_gt = use_ground_truth_poses(p_gt, generator)
+            give_k = not use_ground_truth_poses(s.intrinsics_dropout, generator)
+            set_learning_rate(optimizer, lr_factor(step, s.steps, s.warmup))
+
+            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, model_cfg.sh_degree, give_k)
+            finite = torch.tensor([1.0 if math.isfinite(float(result.loss.detach())) else 0.0], device=device)
+            if ctx.enabled:
+                torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+            optimizer.zero_grad(set_to_none=True)
+            if finite.item() > 0:
+                result.loss.backward()
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, s.clip if s.clip > 0 else float("inf")))
+                optimizer.step()
+            else:  # a NaN/inf on any rank: every rank skips, so the weights stay identical
+                skipped += 1
+                grad_norm = float("nan")
+                log(f"step {step + 1}: non-finite loss, step skipped")
+            step += 1
+            steps_done_here += 1
+            examples_here += int(batch["context"]["image"].shape[0])
+
+            for key, value in {"loss": float(result.loss.detach()), **result.parts, "grad_norm": grad_norm,
+                               "used_gt_poses": float(use_gt)}.items():
+                window.setdefault(key, []).append(value)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}")
+
+            is_last = step == s.steps
+            if (s.log_every and step % s.log_every == 0) or is_last:
+                means = {k: _nanmean(v) for k, v in window.items()}
+                means = ddp.average_scalars(means, ctx, device)
+                now = time.perf_counter()
+                row = {"step": step, **means, "lr": optimizer.param_groups[0]["lr"], "p_gt": p_gt,
+                       "seconds": now - window_start, "steps_in_row": len(window["loss"]),
+                       "elapsed": now - run_start, "skipped": skipped}
+                window, window_start = {}, now
+                last_row = row
+                if ctx.is_main:
+                    metrics.append(row)
+            if (s.val_every and step % s.val_every == 0) or is_last:
+                val_row = _validate(model, val_batch, step, run_dir, ctx, dtype, model_cfg.sh_degree)
+                if ctx.is_main:
+                    metrics.append(val_row)
+            if (s.save_every and step % s.save_every == 0) or is_last:
+                _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
+    except (KeyboardInterrupt, Cancelled):
+        if step > start_step:  # keep what was learned so --resume continues from here
+            _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
+            log(f"stopped at step {step}; state saved in {run_dir} (continue with --resume)")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+
+    _write_ddp_record(model, run_dir, ctx, device, steps_done_here, examples_here, start_step, step)
+    return TrainResult(run_dir, start_step, step, last_row, time.perf_counter() - run_start)
+
+
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else float("nan")
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    def move(x):
+        if isinstance(x, torch.Tensor):
+            return x.to(device, non_blocking=True)
+        if isinstance(x, dict):
+            return {k: move(v) for k, v in x.items()}
+        return x
+
+    return move(batch)
+
+
+@torch.no_grad()
+def _validate(model, batch, step, run_dir, ctx, dtype, sh_degree) -> dict:
+    """Render the fixed batch with ground-truth poses and with predicted poses; rank 0 saves
+    the grid (context | target GT | render with GT poses) of its first scene."""
+    from .losses import psnr
+
+    model.eval()
+    try:
+        posed = compute_step(model, batch, True, LossWeights(), None, dtype, sh_degree)
+        pose_free = compute_step(model, batch, False, LossWeights(), None, dtype, sh_degree)
+    finally:
+        model.train()
+    row = {"step": step, "val_psnr": float(psnr(posed.renders, batch["target"]["image"])),
+           "val_psnr_pred_poses": float(psnr(pose_free.renders, batch["target"]["image"])),
+           "val_pose_rot_rad": pose_free.parts["pose_rot_rad"]}
+    if ctx.is_main:
+        save_image_grid(batch["context"]["image"][0], batch["target"]["image"][0], posed.renders[0],
+                        run_dir / "val" / f"step_{step:06d}.png")
+    return row
+
+
+def _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx) -> None:
+    """Model first, then the state naming its step: a crash in between leaves a model that is
+    newer than the state, which --resume detects through the step in the model's metadata."""
+    if ctx.is_main:
+        _save_model(model, run_dir, step, s, {"preset": model.cfg.name})
+        save_training_state(run_dir, step, optimizer, generator, settings_record)
+        plot_losses([r for r in metrics.rows if "loss" in r], run_dir / "loss.png")
+    ddp.barrier(ctx)
+
+
+def _write_ddp_record(model, run_dir, ctx, device, steps_here, examples_here, start_step, final_step) -> None:
+    """RUN/ddp.json: what each rank did (gathered to rank 0) and a checksum of each rank's
+    weights -- equal checksums show that the ranks' gradients were averaged."""
+    checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
+    mine = torch.tensor([ctx.rank, steps_here, examples_here, checksum], dtype=torch.float64, device=device)
+    if ctx.enabled:
+        gathered = [torch.zeros_like(mine) for _ in range(ctx.world_size)]
+        torch.distributed.all_gather(gathered, mine)
+    else:
+        gathered = [mine]
+    if ctx.is_main:
+        record = {"world_size": ctx.world_size, "start_step": start_step, "final_step": final_step,
+                  "backend": torch.distributed.get_backend() if ctx.enabled else None,
+                  "ranks": [{"rank": int(g[0]), "steps": int(g[1]), "examples": int(g[2]), "weight_checksum": float(g[3])}
+                            for g in (t.cpu() for t in gathered)]}
+        with atomic_write(run_dir / "ddp.json", "w") as handle:
+            json.dump(record, handle, indent=2)
+
+
+def default_batches(s: TrainSettings, image_size, rank: int, world_size: int, start_step: int) -> Iterator[dict]:
+    from .batches import batches_from_folders
+
+    return batches_from_folders(s, image_size, rank, world_size, start_step)

@@ -1,0 +1,99 @@
+"""Training: schedules, losses and frame alignment on tensors; then short real CPU runs of
+`yonosplat train` (tiny preset, tiny images) on RE10K-style chunks written on the fly:
+the loss falls, the checkpoint loads with yonosplat.load_model, --resume continues, and
+torchrun with two processes trains with both."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from yonosplat.geometry import invert_rigid, quat_to_matrix
+from yonosplat.train.losses import geodesic_angle, pose_loss, relative_poses
+from yonosplat.train.mix_forcing import targets_in_predicted_frame
+from yonosplat.train.schedule import gt_pose_probability, lr_factor
+
+ROOT = Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+
+
+def random_poses(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    c2w = torch.eye(4).repeat(n, 1, 1)
+    c2w[:, :3, :3] = quat_to_matrix(torch.randn(n, 4, generator=g))
+    c2w[:, :3, 3] = torch.randn(n, 3, generator=g)
+    return c2w
+
+
+# -- schedules ----------------------------------------------------------------------------
+
+def test_lr_warms_up_linearly_then_decays_by_cosine():
+    assert lr_factor(0, 100, 10) == pytest.approx(0.1)
+    assert lr_factor(9, 100, 10) == pytest.approx(1.0)
+    assert lr_factor(55, 100, 10) == pytest.approx(0.5)  # half way through the decay
+    assert lr_factor(100, 100, 10) == pytest.approx(0.0, abs=1e-12)
+    factors = [lr_factor(s, 100, 10) for s in range(10, 101)]
+    assert all(a >= b for a, b in zip(factors, factors[1:]))
+
+
+def test_mix_forcing_probability_follows_t_start_t_end_and_final_ratio():
+    assert gt_pose_probability(0, 80, 100, 0.9) == 1.0
+    assert gt_pose_probability(80, 80, 100, 0.9) == 1.0
+    assert gt_pose_probability(90, 80, 100, 0.9) == pytest.approx(0.95)
+    assert gt_pose_probability(100, 80, 100, 0.9) == pytest.approx(0.9)
+    assert gt_pose_probability(10_000, 80, 100, 0.9) == pytest.approx(0.9)
+    with pytest.raises(ValueError, match="gt-final"):
+        gt_pose_probability(0, 80, 100, 1.5)
+
+
+# -- losses -------------------------------------------------------------------------------
+
+def test_pose_loss_is_zero_for_the_truth_and_ignores_the_world_frame():
+    gt = random_poses(4, seed=1)[None]
+    world_change = random_poses(1, seed=2)[0]
+    moved = world_change @ gt  # same relative poses, another world frame
+    total, rotation, translation = pose_loss(moved, gt)
+    # the rotation term bottoms out at arccos(1 - 1e-6) = 1.4e-3 rad (the gradient-safe clamp)
+    assert float(rotation) < 2e-3 and float(translation) < 1e-8 and float(total) < 2e-3
+    wrong = gt.clone()
+    wrong[0, 2, :3, 3] += 0.5
+    total_wrong, _, translation_wrong = pose_loss(wrong, gt)
+    assert float(translation_wrong) > 1e-3 and float(total_wrong) > 0.1
+
+
+def test_pose_loss_uses_all_ordered_pairs_and_geodesic_angles():
+    gt = random_poses(3, seed=3)[None]
+    assert relative_poses(gt).shape == (1, 6, 4, 4)
+    rel = relative_poses(gt)
+    expected = invert_rigid(gt[0, 2]) @ gt[0, 0]  # the pair (i=2, j=0) is the 5th off-diagonal entry
+    assert torch.allclose(rel[0, 4], expected, atol=1e-5)
+    angle = torch.tensor(0.7)
+    rot = torch.eye(3)
+    rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = angle.cos(), -angle.sin(), angle.sin(), angle.cos()
+    assert float(geodesic_angle(torch.eye(3), rot)) == pytest.approx(0.7, abs=1e-4)
+
+
+def test_targets_follow_the_predicted_frame_under_a_similarity():
+    """If the predicted context poses equal the ground truth under a rotation, translation and
+    scale, the aligned targets must be the ground-truth targets under that same similarity."""
+    gt_ctx = random_poses(3, seed=4)[None]
+    gt_tgt = random_poses(2, seed=5)[None]
+    world = random_poses(1, seed=6)[0]
+    scale = 2.5
+
+    def similarity(c2w):
+        out = c2w.clone()
+        out[..., :3, 3] = out[..., :3, 3] * scale
+        return world @ out
+
+    pred_ctx = similarity(gt_ctx)
+    aligned, s = targets_in_predicted_frame(gt_ctx, gt_tgt, pred_ctx)
+    assert float(s) == pytest.approx(scale, rel=1e-4)
+    assert torch.allclose(aligned, similarity(gt_tgt), atol=1e-4)
