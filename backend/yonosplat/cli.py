@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "reconstruct",
     "demo",
     "download_weights",
+    "train",
 ]
 
 
