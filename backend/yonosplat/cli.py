@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "demo",
     "download_weights",
     "train",
+    "worker",
 ]
 
 

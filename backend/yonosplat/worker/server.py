@@ -1,0 +1,333 @@
+"""The long-lived worker: keeps a model loaded and serves requests on stdin/stdout.
+
+The main thread only reads frames, so a cancel arrives while a reconstruction runs on
+a job thread; a heartbeat thread sends a frame every ``heartbeat_interval`` seconds while
+a job is busy, so the client can tell a slow worker from a hung one. One job at a time.
+
+stdout belongs to the protocol: ``serve_stdio`` keeps a duplicate of the real stdout for
+the frames and points file descriptor 1 (and sys.stdout) at stderr, so stray prints and
+library output land in the log instead of corrupting the stream. Likewise stdin is
+duplicated and fd 0 pointed at the null device. No network port is ever opened.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import platform
+import socket
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, BinaryIO, Callable
+
+import numpy as np
+
+from .. import __version__
+from ..errors import Cancelled, InputError
+from . import protocol
+from .protocol import Message, ProtocolError, ProtocolVersionError
+
+# Options of a reconstruct request, passed on to yonosplat.reconstruct (plus our own).
+RECONSTRUCT_OPTIONS = {"prune_threshold", "dtype", "include_images"}
+PROGRESS_MIN_INTERVAL = 0.05  # seconds between progress frames of the same stage
+
+
+@dataclass
+class _Job:
+    request_id: Any
+    kind: str
+    cancel: threading.Event = field(default_factory=threading.Event)
+    thread: threading.Thread | None = None
+
+
+class WorkerServer:
+    """Serves one client over a pair of binary streams (normally the process's stdin/stdout)."""
+
+    def __init__(
+        self,
+        reader: BinaryIO,
+        writer: BinaryIO,
+        checkpoint: str | None = None,
+        device: str = "auto",
+        preset: str | None = None,
+        heartbeat_interval: float = 1.0,
+        log: Callable[[str], None] | None = None,
+    ):
+        self._reader = reader
+        self._writer = writer
+        self.checkpoint = checkpoint
+        self.device = device
+        self.preset = preset
+        self.heartbeat_interval = heartbeat_interval
+        self._log = log or (lambda text: print(f"yonosplat worker: {text}", file=sys.stderr, flush=True))
+        self._write_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._model_lock = threading.Lock()
+        self._job: _Job | None = None
+        self._model = None
+        self._stopping = threading.Event()
+        self._client_gone = False
+
+    # ------------------------------------------------------------------ main loop
+
+    def serve(self) -> int:
+        """Serve until shutdown or end of input. Returns the exit code (3 after a protocol error)."""
+        self._send(
+            Message(
+                protocol.HELLO,
+                {
+                    "protocol_version": protocol.PROTOCOL_VERSION,
+                    "yonosplat_version": __version__,
+                    "python_version": platform.python_version(),
+                    "host": socket.gethostname(),
+                    "pid": os.getpid(),
+                },
+            )
+        )
+        heartbeat = threading.Thread(target=self._heartbeat_loop, name="yonosplat-heartbeat", daemon=True)
+        heartbeat.start()
+        try:
+            return self._loop()
+        finally:
+            self._stopping.set()
+            job = self._job
+            if job is not None:
+                job.cancel.set()
+
+    def _loop(self) -> int:
+        while True:
+            try:
+                message = protocol.read_message(self._reader)
+            except ProtocolVersionError as exc:
+                self._send_error(None, exc, fatal=True)
+                return 3
+            except ProtocolError as exc:
+                self._log(f"stopping: {exc}")
+                self._send_error(None, exc, fatal=True)
+                return 3
+            if message is None:  # the client closed our input: it is gone
+                return 0
+            if message.type == protocol.SHUTDOWN:
+                self._send(Message(protocol.BYE, {"id": message.get("id")}))
+                return 0
+            if message.type == protocol.CANCEL:
+                job = self._job
+                if job is not None and job.request_id == message.get("id"):
+                    self._log("cancel requested")
+                    job.cancel.set()
+                continue
+            handler = {protocol.HANDSHAKE: self._handshake, protocol.RECONSTRUCT: self._reconstruct}.get(message.type)
+            if handler is None:
+                self._send_error(message.get("id"), InputError(f"unknown request type {message.type!r}"))
+                continue
+            self._start(message, handler)
+
+    def _start(self, message: Message, handler: Callable[[Message, _Job], Message]) -> None:
+        with self._state_lock:
+            if self._job is not None:
+                busy = InputError(f"the worker is busy with request {self._job.request_id}; send one request at a time")
+                self._send_error(message.get("id"), busy)
+                return
+            job = self._job = _Job(message.get("id"), message.type)
+        job.thread = threading.Thread(target=self._run, args=(job, handler, message), name="yonosplat-job", daemon=True)
+        job.thread.start()
+
+    def _run(self, job: _Job, handler: Callable[[Message, _Job], Message], message: Message) -> None:
+        started = time.perf_counter()
+        reply: Message | None = None
+        error: BaseException | None = None
+        try:
+            reply = handler(message, job)
+        except BaseException as exc:  # reported to the client, never raised out of the thread
+            error = exc
+        # Free the slot before replying: the client may send its next request at once.
+        with self._state_lock:
+            self._job = None
+        if error is not None:
+            self._log(f"{job.kind} {job.request_id}: {type(error).__name__}: {error}")
+            self._send_error(job.request_id, error)
+        else:
+            self._log(f"{job.kind} {job.request_id}: done in {time.perf_counter() - started:.2f} s")
+            self._send(reply)
+
+    def _heartbeat_loop(self) -> None:
+        while not self._stopping.wait(self.heartbeat_interval):
+            job = self._job
+            if job is not None:
+                self._send(Message(protocol.HEARTBEAT, {"id": job.request_id}))
+
+    # ------------------------------------------------------------------ sending
+
+    def _send(self, message: Message) -> None:
+        if self._client_gone:
+            return
+        with self._write_lock:
+            try:
+                protocol.write_message(self._writer, message)
+            except (OSError, ValueError):
+                self._client_gone = True  # broken pipe; the main loop sees end of input next
+
+    def _send_error(self, request_id: Any, exc: BaseException, fatal: bool = False) -> None:
+        fields = {
+            "id": request_id,
+            "error_type": type(exc).__name__,
+            "message": str(exc),
+            "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+            "fatal": fatal,
+        }
+        if isinstance(exc, ProtocolVersionError):
+            fields.update(worker_protocol_version=exc.ours, client_protocol_version=exc.theirs)
+        self._send(Message(protocol.ERROR, fields))
+
+    def _progress(self, job: _Job) -> Callable[[str, float], None]:
+        """A progress callback that forwards to the client, at most every 50 ms per stage."""
+        last = {"stage": None, "time": 0.0}
+
+        def report(stage: str, fraction: float) -> None:
+            now = time.monotonic()
+            fraction = float(fraction)
+            if stage == last["stage"] and fraction < 1.0 and now - last["time"] < PROGRESS_MIN_INTERVAL:
+                return
+            if stage != last["stage"]:
+                self._log(f"{stage}")
+            last.update(stage=stage, time=now)
+            self._send(Message(protocol.PROGRESS, {"id": job.request_id, "stage": stage, "fraction": fraction}))
+
+        return report
+
+    # ------------------------------------------------------------------ requests
+
+    def _handshake(self, message: Message, job: _Job) -> Message:
+        theirs = message.get("protocol_version")
+        if theirs != protocol.PROTOCOL_VERSION:
+            raise ProtocolVersionError(theirs, protocol.PROTOCOL_VERSION, who="the client")
+        model = self._ensure_model(self._progress(job))
+        return Message(protocol.INFO, {"id": job.request_id, **self._describe(model)})
+
+    def _ensure_model(self, progress: Callable[[str, float], None]):
+        with self._model_lock:
+            if self._model is None:
+                progress("loading model", 0.0)
+                import yonosplat  # torch is imported here, after the hello went out
+
+                self._model = yonosplat.load_model(checkpoint=self.checkpoint, device=self.device, preset=self.preset)
+                progress("loading model", 1.0)
+            return self._model
+
+    def _describe(self, model) -> dict[str, Any]:
+        import torch
+
+        parameter = next(iter(model.parameters()), None)
+        device = parameter.device if parameter is not None else torch.device("cpu")
+        config = getattr(model, "cfg", None) or getattr(model, "config", None)
+        info = {
+            "protocol_version": protocol.PROTOCOL_VERSION,
+            "yonosplat_version": __version__,
+            "torch_version": torch.__version__,
+            "device": str(device),
+            "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor(),
+            "model": getattr(config, "name", type(model).__name__),
+            "checkpoint": self.checkpoint,
+            "preset": self.preset,
+            "parameters": int(sum(p.numel() for p in model.parameters())),
+        }
+        model_info = getattr(model, "info", None)
+        if isinstance(model_info, dict):
+            info["model_info"] = model_info
+        return info
+
+    def _reconstruct(self, message: Message, job: _Job) -> Message:
+        names = message.get("names")
+        if not isinstance(names, list) or len(names) != len(message.blobs):
+            raise InputError(
+                f"reconstruct request carries {len(message.blobs)} images but names {names!r}; "
+                "send one name per image"
+            )
+        options = message.get("options") or {}
+        unknown = sorted(set(options) - RECONSTRUCT_OPTIONS)
+        if unknown:
+            raise InputError(f"unknown reconstruct options {unknown}; known: {sorted(RECONSTRUCT_OPTIONS)}")
+        include_images = bool(options.get("include_images", True))
+        passed = {key: options[key] for key in ("prune_threshold", "dtype") if key in options}
+        progress = self._progress(job)
+        model = self._ensure_model(progress)
+
+        images = []
+        for index, (name, data) in enumerate(zip(names, message.blobs)):
+            if job.cancel.is_set():
+                raise Cancelled("reconstruction cancelled while decoding images")
+            progress("decoding images", index / len(names))
+            images.append(decode_image(data, str(name)))
+        progress("decoding images", 1.0)
+
+        import yonosplat
+
+        scene = yonosplat.reconstruct(
+            model,
+            images,
+            intrinsics=message.arrays.get("intrinsics"),
+            c2w=message.arrays.get("c2w"),
+            progress=progress,
+            cancel=job.cancel,
+            **passed,
+        )
+        scene.sources = [str(name) for name in names]
+        scene.info["worker_host"] = socket.gethostname()
+        if job.cancel.is_set():
+            raise Cancelled("reconstruction cancelled")
+        progress("sending result", 1.0)
+        return protocol.reconstruction_to_message(scene, job.request_id, include_images=include_images)
+
+
+def decode_image(data: bytes, name: str) -> np.ndarray:
+    """Encoded image bytes -> uint8 HxWx3 RGB, handled exactly like a file read in process
+    (EXIF orientation, gray, alpha onto white, 16-bit), so both paths give the same arrays."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    from ..io import images as image_io
+
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            image.load()
+            image = ImageOps.exif_transpose(image)
+            return image_io._pil_to_rgb8(image, name)  # the same conversion load_image applies to files
+    except UnidentifiedImageError:
+        raise InputError(f"cannot decode image {name}: the bytes are not an image Pillow can read") from None
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"cannot decode image {name}: {exc}; downscale it first") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot decode image {name}: the data is corrupt or truncated ({exc})") from None
+
+
+def claim_stdio() -> tuple[BinaryIO, BinaryIO]:
+    """Take stdin/stdout for the protocol; afterwards fd 1 and sys.stdout write to stderr and
+    fd 0 reads the null device, so nothing else can touch the protocol streams."""
+    sys.stdout.flush()
+    protocol_out = os.fdopen(os.dup(1), "wb")
+    protocol_in = os.fdopen(os.dup(0), "rb")
+    os.dup2(2, 1)
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.close(null)
+    sys.stdout = sys.stderr
+    return protocol_in, protocol_out
+
+
+def serve_stdio(checkpoint: str | None = None, device: str = "auto", preset: str | None = None) -> int:
+    """Run the worker on this process's stdin/stdout (what `yonosplat worker` does)."""
+    protocol_in, protocol_out = claim_stdio()
+    server = WorkerServer(protocol_in, protocol_out, checkpoint=checkpoint, device=device, preset=preset)
+    code = server.serve()
+    job = server._job
+    if job is not None and job.thread is not None:
+        job.thread.join(2.0)
+        if job.thread.is_alive():
+            # A model call that ignores cancel: leave without waiting for it.
+            sys.stderr.flush()
+            os._exit(code)
+    return code
