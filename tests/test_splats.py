@@ -1,0 +1,385 @@
+"""The Gaussian splat object in real Blender (bpy module).
+
+Each Blender scenario runs in a fresh `python` subprocess of this very file (a clean
+bpy state, no interference with other test modules), writes what it measured to a
+folder, and the assertions run here in pytest against independent numpy math.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+WIDTH, HEIGHT = 64, 48
+SH_C0 = 0.28209479177387814
+FIDELITY_SIZES = (0.03, 0.25)  # standard deviations: 1.5 to 12 px at the camera's distance
+
+
+# --------------------------------------------------------------------------------------
+# Shared synthetic data and an independent brute-force 3DGS reference (numpy).
+
+def random_gaussians(count: int, seed: int, sh_bands: int = 1, spread=(1.2, 0.9, 1.0), sizes=(0.02, 0.12)) -> dict:
+    rng = np.random.default_rng(seed)
+    quats = rng.normal(size=(count, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    return {
+        "means": (rng.uniform(-1, 1, (count, 3)) * spread).astype(np.float32),
+        "scales": rng.uniform(*sizes, (count, 3)).astype(np.float32),
+        "rotations": quats.astype(np.float32),
+        "opacities": rng.uniform(0.3, 1.0, count).astype(np.float32),
+        "sh": (rng.normal(size=(count, sh_bands, 3)) * 0.8).astype(np.float32),
+    }
+
+
+def quat_to_matrix(q):
+    """wxyz -> rotation matrix, through scipy (xyzw), independent of the add-on's own code."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.asarray(q, dtype=np.float64)[:, [1, 2, 3, 0]]).as_matrix()
+
+
+def covariances(scales, rotations):
+    axes = quat_to_matrix(rotations) * np.asarray(scales, dtype=np.float64)[:, None, :]
+    return axes @ np.swapaxes(axes, 1, 2)
+
+
+def reference_render(means, covs, opacities, colours, w2c, K, width, height, dilation=0.3):
+    """Per pixel centre, every Gaussian front to back: alpha = min(0.99, o exp(-q/2)), skipped below 1/255."""
+    cam = means @ w2c[:3, :3].T + w2c[:3, 3]
+    keep = cam[:, 2] > 0.01
+    cam, covs, opacities, colours = cam[keep], covs[keep], opacities[keep], colours[keep]
+    order = np.argsort(cam[:, 2])
+    cam, covs, opacities, colours = cam[order], covs[order], opacities[order], colours[order]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x, y, z = cam.T
+    jac = np.zeros((len(cam), 2, 3))
+    jac[:, 0, 0], jac[:, 0, 2] = fx / z, -fx * x / z ** 2
+    jac[:, 1, 1], jac[:, 1, 2] = fy / z, -fy * y / z ** 2
+    rot = w2c[:3, :3]
+    cov2d = jac @ rot @ covs @ rot.T @ np.swapaxes(jac, 1, 2) + dilation * np.eye(2)
+    conic = np.linalg.inv(cov2d)
+    centre = np.stack([fx * x / z + cx, fy * y / z + cy], -1)
+    px, py = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    pixels = np.stack([px.ravel(), py.ravel()], -1)
+    d = pixels[:, None, :] - centre[None]  # (P, N, 2)
+    q = np.einsum("pni,nij,pnj->pn", d, conic, d)
+    alpha = np.minimum(0.99, opacities[None] * np.exp(-0.5 * q))
+    alpha[alpha < 1 / 255] = 0
+    transmittance = np.cumprod(np.concatenate([np.ones((len(pixels), 1)), 1 - alpha[:, :-1]], 1), 1)
+    image = (transmittance * alpha) @ colours
+    return image.reshape(height, width, 3)
+
+
+def psnr(a, b):
+    mse = np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)
+    return float(10 * np.log10(1.0 / mse))
+
+
+# --------------------------------------------------------------------------------------
+# Scenarios that run inside Blender (child process).
+
+def _import_splats_alone():
+    """Make `yonosplat_addon.splats` importable without running the add-on's own
+    __init__ (panel, operators, registration), which these tests do not exercise."""
+    import types
+
+    package = types.ModuleType("yonosplat_addon")
+    package.__path__ = [str(REPO / "yonosplat_addon")]
+    sys.modules.setdefault("yonosplat_addon", package)
+
+
+def _blender_setup():
+    sys.path.insert(0, str(REPO / "backend"))
+    _import_splats_alone()
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy
+
+
+def _save(folder: Path, name: str, **arrays):
+    np.savez(folder / f"{name}.npz", **arrays)
+
+
+def scenario_round_trip(folder: Path):
+    bpy = _blender_setup()
+    import bmesh
+
+    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
+
+    data = random_gaussians(200, seed=1, sh_bands=4)
+    obj = build_splat_object("round trip", bpy.context.scene.collection, **data)
+    _save(folder, "identity", **splat_object_to_arrays(obj))
+
+    # Delete vertex 5 the way a user does: in edit mode, and export while still there.
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    edit = bmesh.from_edit_mesh(obj.data)
+    edit.verts.ensure_lookup_table()
+    for vertex in edit.verts:
+        vertex.select = vertex.index == 5
+    bmesh.update_edit_mesh(obj.data)
+    bpy.ops.mesh.delete(type="VERT")
+    _save(folder, "deleted", **splat_object_to_arrays(obj))
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+    similarity = (np.diag([1.7, 1.7, 1.7, 1.0]) @ _rotation_4x4(0.4, (0.3, -0.5, 0.8)))
+    similarity[:3, 3] = (0.5, -2.0, 1.25)
+    obj.matrix_world = _matrix(similarity)
+    _save(folder, "similarity", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
+
+    sheared = np.array([[1.5, 0.4, 0.0, 1.0], [0.0, 0.7, 0.2, 0.0], [0.3, 0.0, -1.1, 2.0], [0, 0, 0, 1.0]])
+    obj.matrix_world = _matrix(sheared)
+    _save(folder, "sheared", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
+
+
+def _matrix(array):
+    """numpy (rows) -> mathutils.Matrix. A plain nested list assigned to matrix_world is
+    read column by column, which silently transposes it."""
+    import mathutils
+
+    return mathutils.Matrix(np.asarray(array).tolist())
+
+
+def _rotation_4x4(angle, axis):
+    from scipy.spatial.transform import Rotation
+
+    axis = np.asarray(axis) / np.linalg.norm(axis)
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_rotvec(angle * axis).as_matrix()
+    return matrix
+
+
+def _add_camera(bpy, scene, name="camera"):
+    """A camera at (0.3, -0.2, 4.5), slightly turned, with an off-centre principal point."""
+    data = bpy.data.cameras.new(name)
+    data.lens, data.sensor_width, data.sensor_fit = 30.0, 36.0, "HORIZONTAL"
+    data.shift_x, data.shift_y = 0.06, -0.04
+    camera = bpy.data.objects.new(name, data)
+    matrix = _rotation_4x4(0.15, (1.0, 0.5, 0.0))
+    matrix[:3, 3] = (0.3, -0.2, 4.5)
+    camera.matrix_world = _matrix(matrix)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    return camera
+
+
+def scenario_instances(folder: Path):
+    bpy = _blender_setup()
+    from yonosplat_addon.splats import build_splat_object
+    from yonosplat_addon.splats.nodes import input_identifier
+
+    scene = bpy.context.scene
+    _add_camera(bpy, scene)
+    data = random_gaussians(2000, seed=2)
+    data["means"][:7] = (0.0, 0.0, 9.0)  # behind the camera (z = 4.5 looking down -z): culled
+    obj = build_splat_object("instances", scene.collection, **data, preview_density=0.25)
+    modifier = obj.modifiers[0]
+    identifier = {name: input_identifier(modifier.node_group, name) for name in ("Preview Density", "Resolution X")}
+    counts = {"density_input": modifier[identifier["Preview Density"]], "resolution_x_input": None}
+
+    def evaluate(key):
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        geometry = obj.evaluated_get(depsgraph).evaluated_geometry()
+        instances = geometry.instances_pointcloud()
+        counts[key] = len(instances.points) if instances is not None else 0
+        counts[key + "_realised_vertices"] = len(geometry.mesh.vertices) if geometry.mesh else 0
+
+    evaluate("viewport_default")  # the depsgraph Python gets is the viewport one: Is Viewport is true
+    modifier[identifier["Preview Density"]] = 1.0
+    obj.update_tag()
+    evaluate("viewport_full")
+    scene.render.resolution_x, scene.render.resolution_percentage = 640, 50
+    bpy.context.view_layer.update()
+    counts["resolution_x_input"] = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).modifiers[0][
+        identifier["Resolution X"]]
+    (folder / "counts.json").write_text(json.dumps(counts))
+
+
+def scenario_fidelity(folder: Path):
+    bpy = _blender_setup()
+    from yonosplat_addon.splats import apply_splat_render_settings, build_splat_object
+
+    scene = bpy.context.scene
+    camera = _add_camera(bpy, scene)
+    data = random_gaussians(300, seed=3, sizes=FIDELITY_SIZES)
+    # Built with the default preview density: the render must still draw every splat.
+    obj = build_splat_object("fidelity", scene.collection, **data)
+    placement = _rotation_4x4(0.3, (0.0, 0.0, 1.0))
+    placement[:3, 3] = (0.1, 0.05, -0.3)
+    obj.matrix_world = _matrix(placement)
+    scene.render.engine = "CYCLES"
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = WIDTH, HEIGHT, 100
+    apply_splat_render_settings(scene)
+    scene.render.filepath = str(folder / "cycles.png")
+    bpy.ops.render.render(write_still=True)
+    cam = camera.data
+    _save(folder, "scene", placement=placement, camera_to_world=np.array(camera.matrix_world),
+          lens=cam.lens, sensor_width=cam.sensor_width, shift=np.array([cam.shift_x, cam.shift_y]), **data)
+
+
+SCENARIOS = {"round_trip": scenario_round_trip, "instances": scenario_instances, "fidelity": scenario_fidelity}
+
+
+def run_in_blender(name: str, folder: Path) -> Path:
+    result = subprocess.run([sys.executable, __file__, name, str(folder)], capture_output=True, text=True,
+                            timeout=300, cwd=REPO)
+    assert result.returncode == 0, f"Blender scenario {name} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return folder
+
+
+# --------------------------------------------------------------------------------------
+# Tests.
+
+@pytest.fixture(scope="module")
+def round_trip(tmp_path_factory):
+    return run_in_blender("round_trip", tmp_path_factory.mktemp("round_trip"))
+
+
+def _load(folder, name):
+    return dict(np.load(folder / f"{name}.npz"))
+
+
+def test_identity_round_trip_is_exact(round_trip):
+    data = random_gaussians(200, seed=1, sh_bands=4)
+    out = _load(round_trip, "identity")
+    for key, values in data.items():
+        np.testing.assert_allclose(out[key], values, atol=1e-5, err_msg=key)
+
+
+def test_deleted_vertex_stays_deleted(round_trip):
+    data = random_gaussians(200, seed=1, sh_bands=4)
+    out = _load(round_trip, "deleted")
+    keep = np.arange(200) != 5
+    assert out["means"].shape == (199, 3)
+    for key, values in data.items():
+        np.testing.assert_allclose(out[key], values[keep], atol=1e-5, err_msg=key)
+
+
+def test_similarity_transform_is_applied_exactly(round_trip):
+    data = random_gaussians(200, seed=1, sh_bands=4)
+    out = _load(round_trip, "similarity")
+    matrix = out["matrix"]
+    linear = matrix[:3, :3]
+    np.testing.assert_allclose(out["means"], data["means"] @ linear.T + matrix[:3, 3], atol=1e-5)
+    factor = np.cbrt(np.linalg.det(linear))
+    np.testing.assert_allclose(out["scales"], data["scales"] * factor, atol=1e-5)
+    expected_rotations = (linear / factor) @ quat_to_matrix(data["rotations"])
+    np.testing.assert_allclose(quat_to_matrix(out["rotations"]), expected_rotations, atol=1e-5)
+    np.testing.assert_allclose(out["opacities"], data["opacities"], atol=1e-6)
+    np.testing.assert_allclose(out["sh"], data["sh"], atol=1e-6)
+
+
+def test_sheared_transform_moves_covariances(round_trip):
+    data = random_gaussians(200, seed=1, sh_bands=4)
+    out = _load(round_trip, "sheared")
+    linear = out["matrix"][:3, :3]
+    expected = linear @ covariances(data["scales"], data["rotations"]) @ linear.T
+    got = covariances(out["scales"], out["rotations"])
+    np.testing.assert_allclose(got, expected, atol=1e-5 * np.abs(expected).max())
+    np.testing.assert_allclose(out["means"], data["means"] @ linear.T + out["matrix"][:3, 3], atol=1e-5)
+    assert np.all(np.isclose(np.linalg.norm(out["rotations"], axis=1), 1.0, atol=1e-5))
+
+
+def test_points_are_instanced_not_realised_and_density_thins_the_viewport(tmp_path):
+    counts = json.loads((run_in_blender("instances", tmp_path) / "counts.json").read_text())
+    visible = 2000 - 7  # seven points sit behind the camera
+    assert counts["density_input"] == pytest.approx(0.25)
+    assert counts["viewport_full"] == visible
+    assert counts["viewport_full_realised_vertices"] == 0
+    assert counts["viewport_default_realised_vertices"] == 0
+    # A binomial(1993, 0.25) count lies within 5 standard deviations of its mean.
+    expected, spread = 0.25 * visible, 5 * np.sqrt(visible * 0.25 * 0.75)
+    assert abs(counts["viewport_default"] - expected) < spread, counts
+    assert counts["resolution_x_input"] == 320  # driven: 640 px at 50 %
+
+
+def _fidelity_reference(folder):
+    scene = _load(folder, "scene")
+    placement = scene["placement"]
+    linear = placement[:3, :3]
+    means = scene["means"] @ linear.T + placement[:3, 3]
+    covs = linear @ covariances(scene["scales"], scene["rotations"]) @ linear.T
+    colours = np.clip(SH_C0 * scene["sh"][:, 0] + 0.5, 0, None)
+    c2w = scene["camera_to_world"] @ np.diag([1.0, -1.0, -1.0, 1.0])  # Blender camera -> OpenCV axes
+    w2c = np.linalg.inv(c2w)
+    focal = scene["lens"] * WIDTH / scene["sensor_width"]
+    size = max(WIDTH, HEIGHT)
+    K = np.array([[focal, 0, WIDTH / 2 - scene["shift"][0] * size],
+                  [0, focal, HEIGHT / 2 + scene["shift"][1] * size], [0, 0, 1]])
+    return means, covs, scene, colours, w2c, K
+
+
+def _read_png(path):
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255.0
+
+
+@pytest.fixture(scope="module")
+def fidelity(tmp_path_factory):
+    return run_in_blender("fidelity", tmp_path_factory.mktemp("fidelity"))
+
+
+def test_cycles_render_matches_brute_force_splatting(fidelity):
+    means, covs, scene, colours, w2c, K = _fidelity_reference(fidelity)
+    expected = reference_render(means, covs, scene["opacities"], colours, w2c, K, WIDTH, HEIGHT)
+    rendered = _read_png(fidelity / "cycles.png")
+    assert rendered.shape == (HEIGHT, WIDTH, 3)
+    assert expected.mean() > 0.05  # the splats really are in view
+    assert psnr(rendered, expected) >= 30.0
+
+
+def test_cycles_render_matches_backend_rasterizer(fidelity):
+    torch = pytest.importorskip("torch")
+    render = pytest.importorskip("yonosplat.render")
+    if not hasattr(render, "rasterize"):
+        pytest.skip("yonosplat.render.rasterize is not there yet")
+    means, _, scene, _, w2c, K = _fidelity_reference(fidelity)
+    placement = scene["placement"]
+    from scipy.spatial.transform import Rotation
+
+    turn = Rotation.from_matrix(placement[:3, :3]).as_quat()[[3, 0, 1, 2]]
+    world_quats = _quat_multiply(turn[None], scene["rotations"].astype(np.float64))
+    as_tensor = lambda array: torch.as_tensor(np.asarray(array), dtype=torch.float32)  # noqa: E731
+    colours, _, _ = render.rasterize(as_tensor(means), as_tensor(world_quats), as_tensor(scene["scales"]),
+                                     as_tensor(scene["opacities"]), as_tensor(scene["sh"]), as_tensor(w2c[None]),
+                                     as_tensor(K[None]), WIDTH, HEIGHT, sh_degree=0)
+    expected = colours[0].detach().numpy().astype(np.float64)
+    assert psnr(_read_png(fidelity / "cycles.png"), expected) >= 30.0
+
+
+def _quat_multiply(a, b):
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def test_bad_input_names_the_array(tmp_path):
+    code = (
+        "import sys; sys.path[:0] = [%r, %r]\n"
+        "from test_splats import _import_splats_alone; _import_splats_alone()\n"
+        "import bpy, numpy as np\n"
+        "from yonosplat_addon.splats import build_splat_object\n"
+        "before = (len(bpy.data.objects), len(bpy.data.meshes))\n"
+        "try:\n"
+        "    build_splat_object('bad', bpy.context.scene.collection, np.zeros((4, 3)), np.zeros((4, 2)),\n"
+        "                       np.zeros((4, 4)), np.zeros(4), np.zeros((4, 1, 3)))\n"
+        "except ValueError as error:\n"
+        "    print('ERROR:', error)\n"
+        "print('UNCHANGED:', before == (len(bpy.data.objects), len(bpy.data.meshes)))\n"
+    ) % (str(REPO / "tests"), str(REPO / "backend"))
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "ERROR: splat scales must have shape (4, 3)" in result.stdout, result.stdout + result.stderr
+    assert "UNCHANGED: True" in result.stdout  # nothing half-built is left behind
+
+
+if __name__ == "__main__":
+    SCENARIOS[sys.argv[1]](Path(sys.argv[2]))

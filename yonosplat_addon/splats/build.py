@@ -1,0 +1,121 @@
+"""Create the Gaussian splat object: a face-less mesh with one vertex per Gaussian and
+the Gaussian's parameters as point attributes, drawn by the splat node tree.
+
+All data goes in with `foreach_set` on flat float32 arrays: about 0.3 s for a million
+points, where `from_pydata` or Python loops take ten times longer.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from . import names
+from .material import get_or_build_material
+from .nodes import get_or_build_node_group, input_identifier
+
+try:  # the backend's error type when the backend is importable (it needs no torch)
+    from yonosplat.errors import InputError
+except ImportError:  # pragma: no cover - the add-on without its backend on sys.path
+    InputError = ValueError
+
+
+def build_splat_object(name: str, collection: bpy.types.Collection, means, scales, rotations, opacities, sh,
+                       preview_density: float = 0.2) -> bpy.types.Object:
+    """A new object in ``collection`` holding the Gaussians, world positions, identity matrix.
+
+    means (N,3), scales (N,3) standard deviations, rotations (N,4) wxyz, opacities (N,)
+    in [0,1], sh (N,K,3) with K = (degree+1)^2. preview_density: fraction of splats
+    drawn in the viewport (renders draw all of them).
+    """
+    arrays = _checked_arrays(means, scales, rotations, opacities, sh)
+    if not 0.0 <= float(preview_density) <= 1.0:
+        raise InputError(f"preview_density must lie in [0, 1], got {preview_density}")
+    count = arrays["means"].shape[0]
+    num_coefficients = arrays["sh"].shape[1]
+
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(count)
+    mesh.vertices.foreach_set("co", arrays["means"].ravel())
+    _add_attribute(mesh, names.SCALE, "FLOAT_VECTOR", "vector", arrays["scales"])
+    _add_attribute(mesh, names.ROTATION, "QUATERNION", "value", arrays["rotations"])
+    _add_attribute(mesh, names.OPACITY, "FLOAT", "value", arrays["opacities"])
+    _add_attribute(mesh, names.SH_DC, "FLOAT_VECTOR", "vector", arrays["sh"][:, 0])
+    for k in range(num_coefficients - 1):
+        _add_attribute(mesh, names.sh_rest_name(k), "FLOAT_VECTOR", "vector", arrays["sh"][:, k + 1])
+    mesh.update()
+
+    obj = bpy.data.objects.new(name, mesh)
+    obj[names.MARKER_PROPERTY] = 1
+    obj[names.SH_DEGREE_PROPERTY] = int(round(np.sqrt(num_coefficients))) - 1
+    collection.objects.link(obj)
+    add_splat_modifier(obj, preview_density)
+    return obj
+
+
+def add_splat_modifier(obj: bpy.types.Object, preview_density: float = 0.2) -> bpy.types.NodesModifier:
+    """Attach the splat node tree; its render resolution follows the scene through drivers."""
+    material = get_or_build_material()
+    node_group = get_or_build_node_group(material)
+    modifier = obj.modifiers.new(names.MODIFIER_NAME, "NODES")
+    modifier.node_group = node_group
+    modifier[input_identifier(node_group, "Preview Density")] = float(preview_density)
+    if obj.data.materials.get(material.name) is None:
+        obj.data.materials.append(material)  # so the material shows in the object's slots
+    scene = bpy.context.scene
+    _drive_resolution(obj, modifier, node_group, scene)
+    return modifier
+
+
+def _drive_resolution(obj, modifier, node_group, scene) -> None:
+    """Drive Resolution X/Y from the scene's render size (a simple expression: no Python
+    evaluation needed, so it also works with auto-run scripts disabled)."""
+    for axis in ("x", "y"):
+        identifier = input_identifier(node_group, f"Resolution {axis.upper()}")
+        modifier[identifier] = int(getattr(scene.render, f"resolution_{axis}")
+                                   * scene.render.resolution_percentage / 100)
+        fcurve = obj.driver_add(f'modifiers["{modifier.name}"]["{identifier}"]')
+        driver = fcurve.driver
+        driver.type = "SCRIPTED"
+        for variable_name, path in (("size", f"render.resolution_{axis}"), ("percent", "render.resolution_percentage")):
+            variable = driver.variables.new()
+            variable.name = variable_name
+            variable.type = "SINGLE_PROP"
+            variable.targets[0].id_type = "SCENE"
+            variable.targets[0].id = scene
+            variable.targets[0].data_path = path
+        driver.expression = "size * percent / 100"
+
+
+def _add_attribute(mesh, name: str, data_type: str, field: str, values: np.ndarray) -> None:
+    attribute = mesh.attributes.new(name, data_type, "POINT")
+    attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
+
+
+def _checked_arrays(means, scales, rotations, opacities, sh) -> dict:
+    """float32 arrays of consistent shapes, or an InputError that says which input is wrong."""
+    arrays = {
+        "means": np.asarray(means, dtype=np.float32),
+        "scales": np.asarray(scales, dtype=np.float32),
+        "rotations": np.asarray(rotations, dtype=np.float32),
+        "opacities": np.asarray(opacities, dtype=np.float32).reshape(-1),
+        "sh": np.asarray(sh, dtype=np.float32),
+    }
+    count = arrays["means"].shape[0] if arrays["means"].ndim == 2 else -1
+    expected = {"means": (count, 3), "scales": (count, 3), "rotations": (count, 4), "opacities": (count,)}
+    for key, shape in expected.items():
+        if arrays[key].shape != shape or count < 0:
+            raise InputError(f"splat {key} must have shape {shape} (N = number of means), got {arrays[key].shape}")
+    if arrays["sh"].ndim == 2 and arrays["sh"].shape == (count, 3):
+        arrays["sh"] = arrays["sh"][:, None, :]  # DC band only
+    k = arrays["sh"].shape[1] if arrays["sh"].ndim == 3 else 0
+    if arrays["sh"].shape != (count, k, 3) or k not in (1, 4, 9, 16):
+        raise InputError(f"splat sh must have shape (N, K, 3) with K in 1, 4, 9, 16, got {arrays['sh'].shape}")
+    for key, values in arrays.items():
+        if not np.isfinite(values).all():
+            raise InputError(f"splat {key} contain NaN or infinite values; check the reconstruction")
+    if (arrays["scales"] < 0).any():
+        raise InputError("splat scales must be standard deviations (>= 0), not log scales")
+    if ((arrays["opacities"] < 0) | (arrays["opacities"] > 1)).any():
+        raise InputError("splat opacities must lie in [0, 1] (activated), not logits")
+    return arrays

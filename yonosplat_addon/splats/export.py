@@ -1,0 +1,144 @@
+"""Read a splat object back into arrays: what the user sees, in world space.
+
+Deleted vertices are simply absent from the mesh. The object's matrix is applied:
+positions as points; for a rotation with uniform scale the Gaussians' quaternions
+and scales are composed exactly; any other matrix (non-uniform scale, shear,
+mirror) transforms each covariance A Sigma A^T and re-decomposes it into scales and
+a rotation. Higher SH bands are copied unchanged (not rotated with the object).
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from . import names
+from .build import InputError
+
+
+def is_splat_object(obj) -> bool:
+    return obj is not None and obj.type == "MESH" and bool(obj.get(names.MARKER_PROPERTY))
+
+
+def splat_object_to_arrays(obj: bpy.types.Object) -> dict:
+    """dict(means (N,3), scales (N,3), rotations (N,4) wxyz, opacities (N,), sh (N,K,3)), float32, world space."""
+    if not is_splat_object(obj):
+        label = getattr(obj, "name", obj)
+        raise InputError(f"object {label!r} is not a YoNoSplat Gaussian object; select one made by "
+                         f"YoNoSplat (reconstruct or import a Gaussian PLY)")
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()  # edits (deletions) live in the edit mesh until flushed
+    mesh = obj.data
+    count = len(mesh.vertices)
+    local = {
+        "means": _read(mesh, "position", "vector", count, 3),
+        "scales": _read(mesh, names.SCALE, "vector", count, 3),
+        "rotations": _read(mesh, names.ROTATION, "value", count, 4),
+        "opacities": _read(mesh, names.OPACITY, "value", count, 1).reshape(count),
+    }
+    bands = [_read(mesh, names.SH_DC, "vector", count, 3)]
+    k = 0
+    while names.sh_rest_name(k) in mesh.attributes:
+        bands.append(_read(mesh, names.sh_rest_name(k), "vector", count, 3))
+        k += 1
+    local["sh"] = np.stack(bands, axis=1)
+    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    return apply_matrix(local, matrix)
+
+
+def apply_matrix(arrays: dict, matrix: np.ndarray) -> dict:
+    """Gaussians moved by a 4x4 affine matrix (numpy; the object's matrix_world)."""
+    if np.array_equal(matrix, np.eye(4)):
+        return {key: np.ascontiguousarray(value, dtype=np.float32) for key, value in arrays.items()}
+    linear = matrix[:3, :3]
+    means = arrays["means"].astype(np.float64) @ linear.T + matrix[:3, 3]
+    similarity = _similarity_factor(linear)
+    if similarity is not None:
+        rotation_quat = matrix_to_quat(linear / similarity)[None]
+        rotations = quat_multiply(rotation_quat, arrays["rotations"].astype(np.float64))
+        scales = arrays["scales"].astype(np.float64) * similarity
+    else:
+        scales, rotations = _transform_covariances(arrays["scales"], arrays["rotations"], linear)
+    out = dict(arrays)
+    out.update(means=means, scales=scales, rotations=rotations)
+    return {key: np.ascontiguousarray(value, dtype=np.float32) for key, value in out.items()}
+
+
+def _similarity_factor(linear: np.ndarray) -> float | None:
+    """c when linear = c * R with R a proper rotation (c > 0), else None."""
+    gram = linear.T @ linear
+    c_squared = np.trace(gram) / 3.0
+    if c_squared <= 0 or np.linalg.det(linear) <= 0:
+        return None
+    if not np.allclose(gram, c_squared * np.eye(3), rtol=0, atol=1e-6 * c_squared):
+        return None
+    return float(np.sqrt(c_squared))
+
+
+def _transform_covariances(scales, rotations, linear):
+    axes = quat_to_matrix(rotations.astype(np.float64)) * scales.astype(np.float64)[:, None, :]  # R S
+    moved = linear[None] @ axes
+    covariances = moved @ np.swapaxes(moved, 1, 2)
+    eigenvalues, eigenvectors = np.linalg.eigh(covariances)
+    # eigh may return a reflection; flipping one axis makes it a rotation, same covariance.
+    flip = np.linalg.det(eigenvectors) < 0
+    eigenvectors[flip, :, 0] *= -1
+    return np.sqrt(np.clip(eigenvalues, 0, None)), matrix_to_quat(eigenvectors)
+
+
+# Quaternions (wxyz) in numpy: the add-on must not need torch. -------------------------
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """Rotation matrices (...,3,3) -> unit quaternions (...,4) wxyz with w >= 0.
+
+    Uses the largest of the four candidate denominators, so it stays accurate near 180 degrees.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    candidates = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    best = np.argmax(candidates, axis=-1)
+    s = np.sqrt(np.clip(np.take_along_axis(candidates, best[..., None], -1)[..., 0], 1e-12, None)) * 2
+    options = np.stack([
+        np.stack([s / 4, (m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
+                  (m[..., 1, 0] - m[..., 0, 1]) / s], -1),
+        np.stack([(m[..., 2, 1] - m[..., 1, 2]) / s, s / 4, (m[..., 0, 1] + m[..., 1, 0]) / s,
+                  (m[..., 0, 2] + m[..., 2, 0]) / s], -1),
+        np.stack([(m[..., 0, 2] - m[..., 2, 0]) / s, (m[..., 0, 1] + m[..., 1, 0]) / s, s / 4,
+                  (m[..., 1, 2] + m[..., 2, 1]) / s], -1),
+        np.stack([(m[..., 1, 0] - m[..., 0, 1]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
+                  (m[..., 1, 2] + m[..., 2, 1]) / s, s / 4], -1),
+    ], -2)
+    q = np.take_along_axis(options, best[..., None, None], -2)[..., 0, :]
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b (rotate by b, then by a)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], -1)
+
+
+def _read(mesh, name: str, field: str, count: int, width: int) -> np.ndarray:
+    attribute = mesh.attributes.get(name)
+    if attribute is None:
+        raise InputError(f"mesh {mesh.name!r} has no {name!r} attribute; it is not a complete YoNoSplat "
+                         f"Gaussian object (rebuild it by importing its PLY again)")
+    values = np.empty(count * width, dtype=np.float32)
+    attribute.data.foreach_get(field, values)
+    return values.reshape(count, width)

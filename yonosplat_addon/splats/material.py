@@ -1,0 +1,65 @@
+"""The splat material: emission of the 3DGS colour, mixed with transparency by the
+Gaussian falloff alpha = min(0.99, opacity * exp(-r^2 / 2)), as the 3DGS rasterizer does.
+
+r^2 comes from the quad's `splat_uv` (sigma units, set by the node tree); opacity and
+the SH DC colour come from the instance (the point the quad was instanced on).
+Only the view-independent band is shaded: higher SH bands are kept for export.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from . import names
+from .graph import NodeGraph
+
+# 3DGS drops contributions below 1/255; matching it keeps faint tails identical.
+MIN_ALPHA = 1.0 / 255.0
+MAX_ALPHA = 0.99
+
+
+def get_or_build_material() -> bpy.types.Material:
+    existing = bpy.data.materials.get(names.MATERIAL_NAME)
+    if existing is not None and existing.get(names.VERSION_PROPERTY) == names.SHADING_VERSION:
+        return existing
+    material = bpy.data.materials.new(names.MATERIAL_NAME)
+    material[names.VERSION_PROPERTY] = names.SHADING_VERSION
+    material.use_nodes = True
+    # EEVEE: dithered (stochastic) transparency converges to order-independent
+    # alpha compositing, which per-object sorting of "blended" cannot give millions of splats.
+    material.surface_render_method = "DITHERED"
+    material.use_transparency_overlap = True
+    _build(material.node_tree)
+    return material
+
+
+def _build(tree: bpy.types.NodeTree) -> None:
+    tree.nodes.clear()
+    g = NodeGraph(tree)
+    uv = g.node("ShaderNodeAttribute", attribute_type="GEOMETRY", attribute_name=names.SPLAT_UV).outputs["Vector"]
+    opacity = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.OPACITY).outputs["Fac"]
+    sh_dc = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SH_DC).outputs["Vector"]
+
+    u, v, _ = g.separate_xyz(uv)
+    radius_sq = g.add(g.mul(u, u), g.mul(v, v))
+    falloff = g.math("EXPONENT", g.mul(radius_sq, -0.5))
+    alpha = g.math("MINIMUM", g.mul(opacity, falloff), MAX_ALPHA)
+    visible = g.math("GREATER_THAN", alpha, MIN_ALPHA - 1e-7)
+    alpha = g.mul(alpha, visible)
+
+    colour = g.vector_math("MULTIPLY_ADD", sh_dc, (names.SH_C0,) * 3)
+    g.feed(colour.node.inputs[2], (0.5, 0.5, 0.5))
+    colour = g.vector_math("MAXIMUM", colour, (0.0, 0.0, 0.0))
+
+    emission = g.node("ShaderNodeEmission", {"Color": _as_colour(g, colour), "Strength": 1.0})
+    transparent = g.node("ShaderNodeBsdfTransparent", {"Color": (1.0, 1.0, 1.0, 1.0)})
+    mix = g.node("ShaderNodeMixShader", {"Fac": alpha})
+    g.links.new(transparent.outputs[0], mix.inputs[1])
+    g.links.new(emission.outputs[0], mix.inputs[2])
+    output = g.node("ShaderNodeOutputMaterial")
+    g.links.new(mix.outputs[0], output.inputs["Surface"])
+
+
+def _as_colour(g: NodeGraph, vector):
+    x, y, z = g.separate_xyz(vector)
+    return g.node("ShaderNodeCombineColor", {"Red": x, "Green": y, "Blue": z}).outputs[0]

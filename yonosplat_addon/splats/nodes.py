@@ -1,0 +1,192 @@
+"""The geometry nodes tree that draws every point of a splat mesh as a camera-facing splat.
+
+Per point (as an instance, never realised) it does what a 3DGS rasterizer does:
+project the 3D covariance through the Jacobian of the active camera's perspective
+projection, add 0.3 px^2 of dilation, and place a quad in the plane through the
+Gaussian's mean parallel to the image plane. Offsets in that plane map linearly to
+pixel offsets, so a quad whose local corners are (+-E, +-E) in units of sigma,
+stretched by a square root (Cholesky factor) of the 2D covariance, shows the same
+ellipse the rasterizer draws. The material turns the quad's `splat_uv` into
+alpha = min(0.99, o * exp(-r^2 / 2)).
+
+Inputs of the modifier:
+- Preview Density: fraction of splats shown in the viewport (a stable random subset).
+- Preview In Render: apply the density in renders too (draft renders, and tests,
+  since background Blender never counts as a viewport).
+- Resolution X / Y: the render size in pixels (driven from the scene), for the
+  dilation, which is defined in pixels.
+- Dilation (px^2), Extent (sigma), Seed, Near Clip.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from . import names
+from .graph import NodeGraph
+
+# (name, socket type, default, min, max) of the modifier's inputs, in panel order.
+INPUTS = (
+    ("Preview Density", "NodeSocketFloat", 0.2, 0.0, 1.0),
+    ("Preview In Render", "NodeSocketBool", False, None, None),
+    ("Resolution X", "NodeSocketInt", 1920, 1, 65536),
+    ("Resolution Y", "NodeSocketInt", 1080, 1, 65536),
+    ("Dilation", "NodeSocketFloat", 0.3, 0.0, 100.0),
+    ("Extent", "NodeSocketFloat", 3.0, 0.5, 10.0),
+    ("Seed", "NodeSocketInt", 0, None, None),
+    ("Near Clip", "NodeSocketFloat", 0.01, 0.0, 1e6),
+)
+
+
+def input_identifier(node_group: bpy.types.NodeTree, name: str) -> str:
+    """The key under which a modifier stores the value of the group input ``name``."""
+    for item in node_group.interface.items_tree:
+        if getattr(item, "in_out", None) == "INPUT" and item.name == name:
+            return item.identifier
+    raise KeyError(f"the splat node group has no input named {name!r}")
+
+
+def get_or_build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
+    """Reuse the file's splat node group if it is current, else build it."""
+    existing = bpy.data.node_groups.get(names.NODE_GROUP_NAME)
+    if existing is not None and existing.get(names.VERSION_PROPERTY) == names.SHADING_VERSION:
+        return existing
+    tree = bpy.data.node_groups.new(names.NODE_GROUP_NAME, "GeometryNodeTree")
+    tree[names.VERSION_PROPERTY] = names.SHADING_VERSION
+    _build(tree, material)
+    return tree
+
+
+def _declare_interface(tree: bpy.types.NodeTree) -> None:
+    tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    for name, socket_type, default, low, high in INPUTS:
+        socket = tree.interface.new_socket(name, in_out="INPUT", socket_type=socket_type)
+        socket.default_value = default
+        if low is not None:
+            socket.min_value = low
+            socket.max_value = high
+
+
+def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
+    _declare_interface(tree)
+    g = NodeGraph(tree)
+    group_in = g.node("NodeGroupInput")
+    group_out = g.node("NodeGroupOutput")
+    param = group_in.outputs
+
+    # Spaces. The mesh lives in object space; the projection needs the camera's frame
+    # with unit axes (Blender ignores a camera object's scale when rendering).
+    self_info = g.node("GeometryNodeObjectInfo", {"Object": g.node("GeometryNodeSelfObject").outputs[0]},
+                       transform_space="ORIGINAL")
+    object_to_world = self_info.outputs["Transform"]
+    camera = g.node("GeometryNodeInputActiveCamera").outputs[0]
+    camera_info = g.node("GeometryNodeObjectInfo", {"Object": camera}, transform_space="ORIGINAL")
+    camera_parts = g.node("FunctionNodeSeparateTransform", {"Transform": camera_info.outputs["Transform"]})
+    camera_to_world = g.node("FunctionNodeCombineTransform", {
+        "Translation": camera_parts.outputs["Translation"],
+        "Rotation": camera_parts.outputs["Rotation"],
+        "Scale": (1.0, 1.0, 1.0)}).outputs[0]
+    world_to_camera = g.node("FunctionNodeInvertMatrix", {"Matrix": camera_to_world}).outputs["Matrix"]
+    object_to_camera = _matmul(g, world_to_camera, object_to_world)
+
+    # Focal lengths in pixels from the camera's own projection matrix, which already
+    # accounts for sensor fit and aspect: P[0][0] = 2 fx / W, P[1][1] = 2 fy / H.
+    projection = g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs["Projection Matrix"]
+    projection_parts = g.node("FunctionNodeSeparateMatrix", {"Matrix": projection}).outputs
+    fx = g.mul(projection_parts[0], g.mul(param["Resolution X"], 0.5))
+    fy = g.mul(projection_parts[5], g.mul(param["Resolution Y"], 0.5))
+
+    # The Gaussian's mean in the camera frame (Blender camera: x right, y up, looking down -z).
+    position = g.node("GeometryNodeInputPosition").outputs[0]
+    mean_camera = g.node("FunctionNodeTransformPoint", {"Vector": position, "Transform": object_to_camera}).outputs[0]
+    x, y, z = g.separate_xyz(mean_camera)
+    depth = g.mul(z, -1.0)
+
+    # M = object_to_camera * R * S, so the camera-frame covariance is M M^T.
+    scale = _named_attribute(g, names.SCALE, "FLOAT_VECTOR")
+    rotation = _named_attribute(g, names.ROTATION, "QUATERNION")
+    gaussian_axes = g.node("FunctionNodeCombineTransform", {
+        "Translation": (0.0, 0.0, 0.0), "Rotation": rotation, "Scale": scale}).outputs[0]
+    axes_in_camera = _matmul(g, object_to_camera, gaussian_axes)
+    axes_transposed = g.node("FunctionNodeTransposeMatrix", {"Matrix": axes_in_camera}).outputs[0]
+
+    # Rows of the projection Jacobian J (pixels per unit): the image x = fx X / D, y = fy Y / D.
+    inv_depth = g.div(1.0, depth)
+    inv_depth_sq = g.mul(inv_depth, inv_depth)
+    jacobian_row_x = g.combine_xyz(g.mul(fx, inv_depth), 0.0, g.mul(g.mul(fx, x), inv_depth_sq))
+    jacobian_row_y = g.combine_xyz(0.0, g.mul(fy, inv_depth), g.mul(g.mul(fy, y), inv_depth_sq))
+    # T = J M (2x3); each row is M^T applied to a row of J.
+    t_row_x = g.node("FunctionNodeTransformDirection", {"Direction": jacobian_row_x,
+                                                        "Transform": axes_transposed}).outputs[0]
+    t_row_y = g.node("FunctionNodeTransformDirection", {"Direction": jacobian_row_y,
+                                                        "Transform": axes_transposed}).outputs[0]
+
+    # 2D covariance [[a, b], [b, c]] = T T^T + dilation * I, and its Cholesky factor L.
+    cov_a = g.add(g.dot(t_row_x, t_row_x), param["Dilation"])
+    cov_b = g.dot(t_row_x, t_row_y)
+    cov_c = g.add(g.dot(t_row_y, t_row_y), param["Dilation"])
+    l11 = g.math("SQRT", cov_a)
+    l21 = g.div(cov_b, l11)
+    l22 = g.math("SQRT", g.math("MAXIMUM", g.sub(cov_c, g.mul(l21, l21)), 1e-12))
+
+    # Quad frame in the camera: a pixel offset (dx, dy) at depth D is (dx D / fx, dy D / fy, 0).
+    metres_per_px_x = g.div(depth, fx)
+    metres_per_px_y = g.div(depth, fy)
+    quad_in_camera = g.node("FunctionNodeCombineMatrix")
+    columns = (
+        (g.mul(l11, metres_per_px_x), g.mul(l21, metres_per_px_y), 0.0, 0.0),
+        (0.0, g.mul(l22, metres_per_px_y), 0.0, 0.0),
+        (0.0, 0.0, metres_per_px_x, 0.0),  # any non-zero normal keeps the matrix invertible
+        (x, y, z, 1.0),
+    )
+    for column, values in enumerate(columns):
+        for row, value in enumerate(values):
+            g.feed(quad_in_camera.inputs[column * 4 + row], value)
+    world_to_object = g.node("FunctionNodeInvertMatrix", {"Matrix": object_to_world}).outputs["Matrix"]
+    quad_in_object = _matmul(g, world_to_object, _matmul(g, camera_to_world, quad_in_camera.outputs[0]))
+
+    # Which points become splats: in front of the camera, and in the viewport (or when
+    # asked) a stable random subset of Preview Density.
+    random_keep = g.node("FunctionNodeRandomValue", data_type="BOOLEAN")
+    g.feed(random_keep.inputs["Probability"], param["Preview Density"])
+    g.feed(random_keep.inputs["ID"], g.node("GeometryNodeInputIndex").outputs[0])
+    g.feed(random_keep.inputs["Seed"], param["Seed"])
+    previewing = g.node("FunctionNodeBooleanMath", {0: g.node("GeometryNodeIsViewport").outputs[0],
+                                                    1: param["Preview In Render"]}, operation="OR").outputs[0]
+    density_keep = g.node("GeometryNodeSwitch", {"Switch": previewing, "False": True,
+                                                 "True": random_keep.outputs[3]}, input_type="BOOLEAN").outputs[0]
+    in_front = g.node("FunctionNodeCompare", {"A": depth, "B": param["Near Clip"]},
+                      data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+    selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: in_front}, operation="AND").outputs[0]
+
+    # The quad: corners at (+-Extent, +-Extent), which are also its sigma coordinates.
+    extent_twice = g.mul(param["Extent"], 2.0)
+    grid = g.node("GeometryNodeMeshGrid", {"Size X": extent_twice, "Size Y": extent_twice,
+                                           "Vertices X": 2, "Vertices Y": 2})
+    quad = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": grid.outputs["Mesh"], "Name": names.SPLAT_UV,
+                                                      "Value": g.node("GeometryNodeInputPosition").outputs[0]},
+                  data_type="FLOAT_VECTOR", domain="POINT")
+    quad = g.node("GeometryNodeSetMaterial", {"Geometry": quad.outputs[0], "Material": material})
+
+    # Higher SH bands are only needed for export: keep them out of the instances.
+    slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": param["Geometry"],
+                                                  "Name": names.SH_REST_PREFIX + "*"})
+    slim.inputs["Pattern Mode"].default_value = "Wildcard"
+    instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Selection": selected,
+                                                        "Instance": quad.outputs[0]})
+    placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
+                                                         "Transform": quad_in_object})
+    g.links.new(placed.outputs[0], group_out.inputs[0])
+
+
+def _matmul(g: NodeGraph, left, right):
+    node = g.node("FunctionNodeMatrixMultiply")
+    g.feed(node.inputs[0], left)
+    g.feed(node.inputs[1], right)
+    return node.outputs[0]
+
+
+def _named_attribute(g: NodeGraph, name: str, data_type: str):
+    node = g.node("GeometryNodeInputNamedAttribute", {"Name": name}, data_type=data_type)
+    return node.outputs["Attribute"]

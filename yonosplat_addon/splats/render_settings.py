@@ -1,0 +1,51 @@
+"""Scene settings under which Blender's render of splats matches a 3DGS rasterizer.
+
+3DGS composites display-encoded colours directly. Blender composites in linear light
+and then applies a view transform, so:
+- view transform 'Raw' (no tone curve, no sRGB encode): the emission value written
+  to the PNG is the 3DGS colour, and soft edges blend in the same space as in 3DGS.
+  (Emitting the sRGB-to-linear colour under 'Standard' blends edges in linear light
+  and loses about 18 dB against the rasterizer.)
+- a 1-pixel box pixel filter, like a rasterizer's one sample per pixel area;
+- enough transparent bounces for deep stacks of overlapping splats;
+- no denoising and no dithering of the 8-bit output, both of which change pixels;
+- optionally a black world, the rasterizer's default background.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+WORLD_NAME = "YoNoSplat Black"
+
+
+def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True, samples: int = 64,
+                                transparent_bounces: int = 1024) -> None:
+    """Set colour management, Cycles sampling/filtering and (optionally) the world for splats."""
+    view = scene.view_settings
+    view.view_transform = "Raw"
+    view.look = "None"
+    view.exposure = 0.0
+    view.gamma = 1.0
+    view.use_curve_mapping = False
+    scene.render.dither_intensity = 0.0
+    scene.render.film_transparent = False
+    scene.render.image_settings.color_management = "FOLLOW_SCENE"
+
+    cycles = scene.cycles
+    cycles.samples = int(samples)
+    cycles.use_adaptive_sampling = False
+    cycles.use_denoising = False
+    cycles.pixel_filter_type = "BOX"
+    cycles.filter_width = 1.0
+    cycles.transparent_max_bounces = int(transparent_bounces)
+
+    if black_world:
+        world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
+        world.use_nodes = True
+        background = world.node_tree.nodes.get("Background")
+        if background is not None:
+            background.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+            background.inputs["Strength"].default_value = 0.0
+        world.color = (0.0, 0.0, 0.0)
+        scene.world = world
