@@ -1,0 +1,100 @@
+"""Differentiable Gaussian rendering: `rasterize` (pure PyTorch on CPU, gsplat on CUDA)
+and `render_preview` (a PNG of a reconstruction seen from its input cameras)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..geometry import build_covariance
+from .sh import num_sh_coeffs
+
+__all__ = ["rasterize", "render_preview"]
+
+
+def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacities: Tensor, colors: Tensor,
+              viewmats: Tensor, Ks: Tensor, width: int, height: int, sh_degree: int | None = None,
+              covars: Tensor | None = None, backgrounds: Tensor | None = None, near_plane: float = 0.01,
+              far_plane: float = 1e10, backend: str = "auto") -> tuple[Tensor, Tensor, Tensor]:
+    """Render N Gaussians into C cameras, with gsplat's conventions.
+
+    means (N,3); either quats (N,4) wxyz + scales (N,3) standard deviations, or covars
+    (N,3,3); opacities (N,) in [0,1]; colors (N,D) or (C,N,D) values when sh_degree is
+    None, else SH coefficients (N,K,3) with K >= (sh_degree+1)^2; viewmats (C,4,4)
+    world-to-camera in OpenCV axes; Ks (C,3,3) in pixels; backgrounds (C,D).
+    backend: "auto" (gsplat on CUDA when installed, else torch), "torch" or "gsplat".
+
+    Returns colours (C,H,W,D), alphas (C,H,W,1) and expected depths (C,H,W,1)
+    (alpha-normalised camera z; 0 where nothing was drawn).
+    """
+    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+                  backgrounds)
+    use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and torch.cuda.is_available()
+                                         and _gsplat_available())
+    if backend not in ("auto", "torch", "gsplat"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
+    if use_gsplat:
+        from .gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(means, quats, scales, covars, opacities, colors, viewmats, Ks, width, height,
+                                sh_degree, backgrounds, near_plane, far_plane)
+    from .torch_rasterizer import rasterize_torch
+
+    if covars is None:
+        covars = build_covariance(scales, quats)
+    return rasterize_torch(means, covars, opacities, colors, viewmats, Ks, int(width), int(height), sh_degree,
+                           backgrounds, near_plane, far_plane)
+
+
+def _gsplat_available() -> bool:
+    from .gsplat_backend import gsplat_available
+
+    return gsplat_available()
+
+
+def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+                  backgrounds) -> None:
+    """Shape checks with messages that say which argument is wrong and what is expected."""
+    def fail(msg: str):
+        raise ValueError(f"rasterize: {msg}")
+
+    if means.dim() != 2 or means.shape[-1] != 3:
+        fail(f"means must be (N, 3), got {tuple(means.shape)}")
+    n = means.shape[0]
+    if covars is None:
+        if quats is None or scales is None:
+            fail("pass either covars (N, 3, 3) or both quats (N, 4) and scales (N, 3)")
+        if tuple(quats.shape) != (n, 4):
+            fail(f"quats must be ({n}, 4) wxyz, got {tuple(quats.shape)}")
+        if tuple(scales.shape) != (n, 3):
+            fail(f"scales must be ({n}, 3), got {tuple(scales.shape)}")
+    elif tuple(covars.shape) != (n, 3, 3):
+        fail(f"covars must be ({n}, 3, 3), got {tuple(covars.shape)}")
+    if tuple(opacities.shape) != (n,):
+        fail(f"opacities must be ({n},), got {tuple(opacities.shape)}")
+    if viewmats.dim() != 3 or viewmats.shape[-2:] != (4, 4):
+        fail(f"viewmats must be (C, 4, 4) world-to-camera matrices, got {tuple(viewmats.shape)}")
+    c = viewmats.shape[0]
+    if tuple(Ks.shape) != (c, 3, 3):
+        fail(f"Ks must be ({c}, 3, 3) pixel intrinsics, got {tuple(Ks.shape)}")
+    if int(width) <= 0 or int(height) <= 0:
+        fail(f"width and height must be positive, got {width}x{height}")
+    if sh_degree is None:
+        if not (colors.dim() == 2 and colors.shape[0] == n) and not (colors.dim() == 3 and colors.shape[:2] == (c, n)):
+            fail(f"colors must be ({n}, D) or ({c}, {n}, D) when sh_degree is None, got {tuple(colors.shape)}")
+    else:
+        if not 0 <= int(sh_degree) <= 3:
+            fail(f"sh_degree must be 0..3 or None, got {sh_degree}")
+        need = num_sh_coeffs(int(sh_degree))
+        if colors.dim() != 3 or colors.shape[0] != n or colors.shape[1] < need or colors.shape[2] != 3:
+            fail(f"colors must be SH coefficients ({n}, >={need}, 3) for sh_degree {sh_degree}, "
+                 f"got {tuple(colors.shape)}")
+    if backgrounds is not None and tuple(backgrounds.shape) != (c, colors.shape[-1]):
+        fail(f"backgrounds must be ({c}, {colors.shape[-1]}), got {tuple(backgrounds.shape)}")
+
+
+def render_preview(*args, **kwargs):
+    """See `yonosplat.render.preview.render_preview` (imported lazily)."""
+    from .preview import render_preview as _render_preview
+
+    return _render_preview(*args, **kwargs)

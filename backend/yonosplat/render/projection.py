@@ -1,0 +1,84 @@
+"""Project 3D Gaussians into cameras (EWA splatting, as in 3DGS and gsplat).
+
+Conventions: viewmats are world-to-camera in OpenCV axes (x right, y down, z forward),
+K in pixels, pixel (i, j) has its centre at (j + 0.5, i + 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+# Added to every projected 2D covariance (in px^2) so that sub-pixel Gaussians still
+# cover a pixel; gsplat's eps2d, without the opacity compensation term.
+DILATION_PX2 = 0.3
+# Alphas below this are skipped; above ALPHA_MAX they are capped (3DGS rasterizer).
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+
+
+@dataclass
+class Projected:
+    """Per camera and Gaussian (C, N, ...) screen-space quantities."""
+
+    means2d: Tensor  # (C, N, 2) pixels
+    conics: Tensor  # (C, N, 3) inverse 2D covariance (a, b, c): q = a dx^2 + 2 b dx dy + c dy^2
+    depths: Tensor  # (C, N) camera-space z
+    cov2d: Tensor  # (C, N, 3) dilated 2D covariance (xx, xy, yy)
+    visible: Tensor  # (C, N) bool: in front of the camera, inside near/far, non-degenerate
+    cam_centres: Tensor  # (C, 3) camera centres in world space
+
+
+def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+            near_plane: float, far_plane: float) -> Projected:
+    rot = viewmats[:, :3, :3]
+    trans = viewmats[:, :3, 3]
+    p_cam = torch.einsum("cij,nj->cni", rot, means) + trans[:, None, :]
+    x, y, z = p_cam.unbind(-1)
+    cov_cam = rot[:, None] @ covars[None] @ rot.transpose(-1, -2)[:, None]
+
+    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
+    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
+    visible = (z > near_plane) & (z < far_plane)
+    # Avoid dividing by ~0 for culled Gaussians; their values are masked out later.
+    z_safe = torch.where(visible, z, torch.ones_like(z))
+
+    # The Jacobian is evaluated at a point clamped to a little beyond the image edges
+    # (as 3DGS does) so that Gaussians far outside the view do not blow up.
+    lim_x_pos = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lim_x_neg = cx / fx + 0.3 * (0.5 * width / fx)
+    lim_y_pos = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
+    tx = z_safe * torch.maximum(torch.minimum(x / z_safe, lim_x_pos), -lim_x_neg)
+    ty = z_safe * torch.maximum(torch.minimum(y / z_safe, lim_y_pos), -lim_y_neg)
+    zeros = torch.zeros_like(z_safe)
+    jac = torch.stack(
+        [fx / z_safe, zeros, -fx * tx / z_safe**2, zeros, fy / z_safe, -fy * ty / z_safe**2], dim=-1
+    ).reshape(*z.shape, 2, 3)
+    cov2 = jac @ cov_cam @ jac.transpose(-1, -2)
+    cxx = cov2[..., 0, 0] + DILATION_PX2
+    cxy = cov2[..., 0, 1]
+    cyy = cov2[..., 1, 1] + DILATION_PX2
+    det = cxx * cyy - cxy * cxy
+    visible = visible & (det > 0)
+    det_safe = torch.where(visible, det, torch.ones_like(det))
+    conics = torch.stack([cyy / det_safe, -cxy / det_safe, cxx / det_safe], dim=-1)
+    means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
+    cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
+    return Projected(means2d, conics, z, torch.stack([cxx, cxy, cyy], -1), visible, cam_centres)
+
+
+def pixel_extents(cov2d: Tensor, opacities: Tensor) -> tuple[Tensor, Tensor]:
+    """Half-widths (x, y) in pixels of the region where alpha >= 1/255.
+
+    alpha = o * exp(-q/2) >= 1/255 holds for q <= 2 ln(255 o); the axis-aligned bounding
+    box of that ellipse has half-widths sqrt(q_max * var_x), sqrt(q_max * var_y).
+    Zero or negative q_max means the Gaussian is never visible.
+    """
+    q_max = 2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))
+    q_max = q_max.clamp_min(0.0)
+    ext_x = torch.sqrt(q_max * cov2d[..., 0].clamp_min(0))
+    ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
+    return ext_x, ext_y
