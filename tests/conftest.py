@@ -1,0 +1,49 @@
+"""Shared pytest fixtures (kept small).
+
+- ``repo_root``: the repository root (Path).
+- ``extension_zip``: the repository zipped as an installable Blender extension, built
+  once per session with tools/build_extension.py.
+- ``run_bpy``: run a Python file in a fresh ``.venv`` Python with bpy, with
+  BLENDER_USER_RESOURCES pointing at a scratch folder (it must be set before bpy
+  starts, hence a subprocess); returns the CompletedProcess.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory) -> Path:
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    try:
+        import build_extension
+    finally:
+        sys.path.pop(0)
+    return build_extension.build(tmp_path_factory.mktemp("extension") / "yonosplat.zip")
+
+
+@pytest.fixture(scope="session")
+def run_bpy(tmp_path_factory):
+    def run(script: str | os.PathLike, *args: str, timeout: float = 600, env: dict | None = None):
+        resources = tmp_path_factory.mktemp("blender_user")
+        full_env = dict(os.environ, BLENDER_USER_RESOURCES=str(resources), PYTHONUNBUFFERED="1")
+        full_env.update(env or {})
+        return subprocess.run(
+            [sys.executable, str(script), *map(str, args)],
+            capture_output=True, text=True, timeout=timeout, env=full_env, cwd=str(REPO_ROOT),
+        )
+
+    return run

@@ -1,0 +1,135 @@
+"""Camera conventions: OpenCV (the backend) <-> Blender, both directions, pure numpy.
+
+OpenCV cameras look along +z with image y pointing down; Blender cameras look along
+-z with y up. The same camera-to-world matrix therefore differs by a flip of the
+camera's y and z axes:  matrix_world = c2w @ diag(1, -1, -1, 1)  (and back again, the
+flip is its own inverse).
+
+Intrinsics use continuous pixel coordinates: the image spans [0, W] x [0, H], so a
+centred principal point is (W/2, H/2). Blender has square pixels; fx is used and fy is
+reported by ``intrinsics_from_blender`` as equal to fx.
+
+No bpy import here: the functions take plain numbers so tests and the batch command
+can use them anywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Flips a camera's y and z axes: OpenCV camera frame <-> Blender camera frame.
+AXIS_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+# The Z-up option: maps the OpenCV world (x right, y down, z forward of camera 0) to
+# Blender's Z-up world by x -> X, y -> -Z, z -> Y, i.e. a rotation of -90 degrees
+# about X. Camera 0 then looks along +Y with its image "up" along +Z.
+ZUP_FROM_OPENCV = np.array(
+    [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, -1.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+ZUP_ROTATION_X_RADIANS = -np.pi / 2
+
+DEFAULT_SENSOR_WIDTH_MM = 36.0
+
+
+@dataclass
+class BlenderCameraSettings:
+    """What to put on a ``bpy.types.Camera`` (and the scene's render size)."""
+
+    lens: float  # mm
+    sensor_width: float  # mm
+    sensor_fit: str  # always "HORIZONTAL" when made from K
+    shift_x: float
+    shift_y: float
+    width: int  # render resolution, pixels
+    height: int
+
+
+def opencv_c2w_to_blender_matrix(c2w: np.ndarray) -> np.ndarray:
+    """OpenCV camera-to-world (4x4) -> Blender camera ``matrix_world``."""
+    return _as_4x4(c2w, "c2w") @ AXIS_FLIP
+
+
+def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
+    """Blender camera ``matrix_world`` -> OpenCV camera-to-world, with any object scale removed."""
+    m = _as_4x4(matrix_world, "matrix_world").copy()
+    lengths = np.linalg.norm(m[:3, :3], axis=0)
+    if np.any(lengths < 1e-12):
+        raise ValueError("camera matrix_world has a zero scale axis; reset the camera's scale to 1")
+    m[:3, :3] /= lengths
+    return m @ AXIS_FLIP
+
+
+def intrinsics_to_blender(
+    K: np.ndarray, width: int, height: int, sensor_width: float = DEFAULT_SENSOR_WIDTH_MM
+) -> BlenderCameraSettings:
+    """Pixel K of a W x H image -> Blender lens/shift with a horizontal sensor fit."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"intrinsics must be a 3x3 matrix, got shape {K.shape}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
+    if not fx > 0:
+        raise ValueError(f"focal length fx must be positive, got {fx}")
+    longest = max(width, height)
+    return BlenderCameraSettings(
+        lens=float(fx * sensor_width / width),
+        sensor_width=float(sensor_width),
+        sensor_fit="HORIZONTAL",
+        shift_x=float((width / 2.0 - cx) / longest),
+        shift_y=float((cy - height / 2.0) / longest),
+        width=int(width),
+        height=int(height),
+    )
+
+
+def intrinsics_from_blender(
+    lens: float,
+    sensor_width: float,
+    sensor_height: float,
+    sensor_fit: str,
+    shift_x: float,
+    shift_y: float,
+    width: int,
+    height: int,
+) -> np.ndarray:
+    """Blender camera settings rendered at W x H -> pixel K (square pixels)."""
+    if width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    if sensor_fit == "AUTO":
+        # AUTO fits sensor_width to the longer image side.
+        focal_px = lens * max(width, height) / sensor_width
+    elif sensor_fit == "HORIZONTAL":
+        focal_px = lens * width / sensor_width
+    elif sensor_fit == "VERTICAL":
+        focal_px = lens * height / sensor_height
+    else:
+        raise ValueError(f"unknown sensor_fit {sensor_fit!r}")
+    longest = max(width, height)
+    cx = width / 2.0 - shift_x * longest
+    cy = height / 2.0 + shift_y * longest
+    return np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+
+
+def project_opencv(K: np.ndarray, c2w: np.ndarray, point_world: np.ndarray) -> np.ndarray:
+    """Pinhole projection of a world point to pixel (u, v); used to check the conversions."""
+    w2c = np.linalg.inv(_as_4x4(c2w, "c2w"))
+    p = w2c[:3, :3] @ np.asarray(point_world, dtype=np.float64) + w2c[:3, 3]
+    uvw = np.asarray(K, dtype=np.float64) @ p
+    return uvw[:2] / uvw[2]
+
+
+def _as_4x4(matrix, what: str) -> np.ndarray:
+    m = np.array(matrix, dtype=np.float64)
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
+    if m.shape != (4, 4):
+        raise ValueError(f"{what} must be a 4x4 (or 3x4) matrix, got shape {m.shape}")
+    return m

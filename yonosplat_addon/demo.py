@@ -1,0 +1,119 @@
+"""The demo: reconstruct the bundled sample scene, save it as a .blend and render it.
+
+    from yonosplat_addon.demo import write_demo
+    write_demo("out/demo")        # -> out/demo/scene.blend, out/demo/render.png, out/demo/demo.json
+
+Runs in bpy (module or ``blender -b``) without the add-on being registered. The render
+is Cycles on the CPU from the first input camera, small and with few samples, under
+the splat render settings (view transform 'Raw', box filter; see splats.render_settings).
+When the backend's rasterizer is available, the same view is rasterized too and the
+PSNR between the two is written to demo.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def samples_dir() -> Path:
+    import yonosplat
+
+    return Path(yonosplat.__file__).resolve().parent / "assets" / "samples" / "scene"
+
+
+def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None = None, preset: str | None = None,
+               device: str = "auto", render_width: int = 128, samples: int = 32) -> dict:
+    """Reconstruct the samples into a fresh scene; returns the paths written and a few figures."""
+    import bpy
+
+    from . import backend_path, jobs, runner, scene_builder
+    from .cli_command import save_blend
+    from .splats import apply_splat_render_settings
+
+    backend_path.ensure_backend_importable()
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = samples_dir()
+    if not inputs.is_dir():
+        raise FileNotFoundError(f"bundled samples not found at {inputs}; reinstall the backend")
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    request = runner.ReconstructionRequest(inputs=[str(inputs)], checkpoint=checkpoint, preset=preset, device=device)
+    outcome = jobs.ReconstructionJob(request).run_sync()
+    collection = scene_builder.build_result(scene, outcome, "scene", z_up=True, preview_density=0.2)
+    camera = next(o for o in collection.objects if o.type == "CAMERA")
+    scene.camera = camera
+
+    apply_splat_render_settings(scene, samples=samples)
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    recon = outcome.reconstruction
+    width, height = (int(v) for v in recon.image_sizes[0])
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = max(1, min(100, int(round(100 * render_width / width))))
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGB"
+
+    render_path = out / "render.png"
+    blend_path = out / "scene.blend"
+    with tempfile.TemporaryDirectory(dir=out) as tmp:
+        scene.render.filepath = os.path.join(tmp, "render.png")
+        bpy.ops.render.render(write_still=True)
+        shutil.move(os.path.join(tmp, "render.png"), render_path)  # same folder: a rename
+    save_blend(str(blend_path))
+
+    summary = {
+        "blend": str(blend_path),
+        "render": str(render_path),
+        "gaussians": recon.num_gaussians,
+        "views": recon.num_views,
+        "render_size": [scene.render.resolution_x * scene.render.resolution_percentage // 100,
+                        scene.render.resolution_y * scene.render.resolution_percentage // 100],
+        "cycles_samples": samples,
+    }
+    summary.update(_fidelity(render_path, recon, summary["render_size"]))
+    from yonosplat.io.atomic import atomic_write
+
+    with atomic_write(out / "demo.json", "w") as handle:
+        json.dump(summary, handle, indent=2)
+    return summary
+
+
+def _fidelity(render_path: Path, recon, size) -> dict:
+    """PSNR of the Cycles render against the backend's rasterizer from the same camera."""
+    try:
+        import torch
+        from PIL import Image
+        from yonosplat.render import rasterize
+    except ImportError as exc:
+        return {"psnr_cycles_vs_rasterizer": None, "psnr_note": f"rasterizer unavailable: {exc}"}
+    width, height = size
+    K = recon.intrinsics[0].astype(np.float64).copy()
+    K[0] *= width / float(recon.image_sizes[0][0])
+    K[1] *= height / float(recon.image_sizes[0][1])
+    w2c = np.linalg.inv(recon.c2w[0].astype(np.float64))
+    with torch.no_grad():
+        colors, _, _ = rasterize(
+            torch.from_numpy(recon.means).float(), torch.from_numpy(recon.rotations).float(),
+            torch.from_numpy(recon.scales).float(), torch.from_numpy(recon.opacities).float(),
+            torch.from_numpy(recon.sh).float(), torch.from_numpy(w2c[None]).float(),
+            torch.from_numpy(K[None]).float(), width, height,
+            sh_degree=recon.sh_degree, backgrounds=torch.zeros(1, 3),
+        )
+    reference = colors[0].clamp(0, 1).numpy()
+    cycles = np.asarray(Image.open(render_path).convert("RGB"), dtype=np.float64) / 255.0
+    reference_8bit = np.round(reference * 255.0) / 255.0
+    mse = float(np.mean((cycles - reference_8bit) ** 2))
+    psnr = float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+    from yonosplat.io.atomic import atomic_write
+
+    with atomic_write(render_path.with_name("rasterizer.png"), "wb") as handle:
+        Image.fromarray((reference_8bit * 255).astype(np.uint8)).save(handle, format="PNG")
+    return {"psnr_cycles_vs_rasterizer": round(psnr, 2)}

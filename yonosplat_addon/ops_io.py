@@ -1,0 +1,202 @@
+"""Import/export operators: Gaussian PLY files and camera files (transforms.json, COLMAP text).
+
+PLY goes through the backend's numpy-only ``yonosplat.io.ply`` and the splat object's
+``splats.build_splat_object`` / ``splats.splat_object_to_arrays``; cameras through
+``camera_files`` (which wraps ``yonosplat.io.cameras``). Every import creates its data
+inside ``scene_builder.scene_transaction``, so a bad file leaves the scene unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+from mathutils import Matrix
+
+from . import camera_convert, camera_files, scene_builder
+
+
+def _field(cloud, name: str):
+    return cloud[name] if isinstance(cloud, dict) else getattr(cloud, name)
+
+
+def _report_error(op, what: str, exc: BaseException):
+    op.report({"ERROR"}, f"YoNoSplat: {what}: {exc}")
+    return {"CANCELLED"}
+
+
+class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
+    """Import a 3D Gaussian splatting PLY file as a splat object"""
+
+    bl_idname = "yonosplat.import_ply"
+    bl_label = "Import Gaussian PLY"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ".ply"
+    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
+    z_up: BoolProperty(name="Z-Up", default=False,
+                       description="The file is in an OpenCV world (y down): rotate it into Blender's Z-up")
+    preview_density: FloatProperty(name="Preview Density", default=0.2, min=0.001, max=1.0)
+
+    def execute(self, context):
+        from yonosplat.io.ply import read_ply
+
+        from .splats import build_splat_object
+
+        path = bpy.path.abspath(self.filepath)
+        try:
+            cloud = read_ply(path)
+        except Exception as exc:
+            return _report_error(self, f"cannot import {path}", exc)
+        name = os.path.splitext(os.path.basename(path))[0]
+        try:
+            with scene_builder.scene_transaction(context.scene):
+                obj = build_splat_object(
+                    name, context.collection, _field(cloud, "means"), _field(cloud, "scales"),
+                    _field(cloud, "rotations"), _field(cloud, "opacities"), _field(cloud, "sh"),
+                    preview_density=self.preview_density,
+                )
+                if self.z_up:
+                    obj.matrix_world = Matrix(camera_convert.ZUP_FROM_OPENCV.tolist())
+        except Exception as exc:
+            return _report_error(self, f"cannot import {path}", exc)
+        for other in context.selected_objects:
+            other.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        self.report({"INFO"}, f"YoNoSplat: imported {len(obj.data.vertices):,} Gaussians from {path}")
+        return {"FINISHED"}
+
+
+class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
+    """Export the active splat object as a 3D Gaussian splatting PLY (what you see: deletions and transform applied)"""
+
+    bl_idname = "yonosplat.export_ply"
+    bl_label = "Export Gaussian PLY"
+
+    filename_ext = ".ply"
+    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        from .splats import is_splat_object
+
+        if not is_splat_object(context.active_object):
+            cls.poll_message_set("Make a YoNoSplat splat object active")
+            return False
+        return True
+
+    def execute(self, context):
+        from yonosplat.io.ply import write_ply
+
+        from .splats import splat_object_to_arrays
+
+        path = bpy.path.abspath(self.filepath)
+        obj = context.active_object
+        try:
+            arrays = splat_object_to_arrays(obj)
+            write_ply(path, arrays)
+        except Exception as exc:
+            return _report_error(self, f"cannot export {obj.name!r} to {path}", exc)
+        self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}")
+        return {"FINISHED"}
+
+
+CAMERA_FORMATS = [
+    ("NERFSTUDIO", "transforms.json", "nerfstudio / instant-ngp transforms.json (OpenGL camera axes)"),
+    ("COLMAP", "COLMAP text", "cameras.txt + images.txt in the chosen folder"),
+]
+
+
+class YONOSPLAT_OT_import_cameras(bpy.types.Operator, ImportHelper):
+    """Import cameras from a transforms.json or a COLMAP text model (cameras.txt + images.txt)"""
+
+    bl_idname = "yonosplat.import_cameras"
+    bl_label = "Import Cameras"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json;*.txt", options={"HIDDEN"})
+    z_up: BoolProperty(name="Z-Up", default=False,
+                       description="The cameras are in an OpenCV world (y down): rotate them into Blender's Z-up")
+
+    def execute(self, context):
+        path = bpy.path.abspath(self.filepath)
+        try:
+            cameras = camera_files.read_known_cameras(path)
+        except Exception as exc:
+            return _report_error(self, f"cannot import cameras from {path}", exc)
+        world = camera_convert.ZUP_FROM_OPENCV if self.z_up else np.eye(4)
+        name = os.path.splitext(os.path.basename(path.rstrip(os.sep)))[0] or "cameras"
+        try:
+            with scene_builder.scene_transaction(context.scene):
+                collection = bpy.data.collections.new(name)
+                context.scene.collection.children.link(collection)
+                for cam in cameras:
+                    camera_files.add_camera_object(collection, cam, world)
+        except Exception as exc:
+            return _report_error(self, f"cannot import cameras from {path}", exc)
+        self.report({"INFO"}, f"YoNoSplat: imported {len(cameras)} cameras into '{collection.name}'")
+        return {"FINISHED"}
+
+
+class YONOSPLAT_OT_export_cameras(bpy.types.Operator, ExportHelper):
+    """Export the selected cameras (all scene cameras if none is selected)"""
+
+    bl_idname = "yonosplat.export_cameras"
+    bl_label = "Export Cameras"
+
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+    format: EnumProperty(name="Format", items=CAMERA_FORMATS, default="NERFSTUDIO")
+
+    def execute(self, context):
+        cameras = [o for o in context.selected_objects if o.type == "CAMERA"]
+        if not cameras:
+            cameras = [o for o in context.scene.objects if o.type == "CAMERA"]
+        if not cameras:
+            self.report({"ERROR"}, "YoNoSplat: no cameras to export; add or select cameras first")
+            return {"CANCELLED"}
+        path = bpy.path.abspath(self.filepath)
+        try:
+            written = camera_files.write_cameras(path, self.format, cameras, context.scene)
+        except Exception as exc:
+            return _report_error(self, f"cannot export cameras to {path}", exc)
+        self.report({"INFO"}, f"YoNoSplat: wrote {len(cameras)} cameras to {written}")
+        return {"FINISHED"}
+
+
+def _menu_import(self, context):
+    self.layout.operator(YONOSPLAT_OT_import_ply.bl_idname, text="Gaussian Splats (.ply)")
+    self.layout.operator(YONOSPLAT_OT_import_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
+
+
+def _menu_export(self, context):
+    self.layout.operator(YONOSPLAT_OT_export_ply.bl_idname, text="Gaussian Splats (.ply)")
+    self.layout.operator(YONOSPLAT_OT_export_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
+
+
+classes = (YONOSPLAT_OT_import_ply, YONOSPLAT_OT_export_ply, YONOSPLAT_OT_import_cameras, YONOSPLAT_OT_export_cameras)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
+
+
+def register_menus():
+    bpy.types.TOPBAR_MT_file_import.append(_menu_import)
+    bpy.types.TOPBAR_MT_file_export.append(_menu_export)
+
+
+def unregister_menus():
+    bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
+    bpy.types.TOPBAR_MT_file_export.remove(_menu_export)

@@ -1,0 +1,214 @@
+"""Add-on preferences: where the backend runs, and the buttons that set it up.
+
+- backend_mode / worker_command: run in Blender's Python or in a worker process.
+- Install Dependencies: pip into the extension's user folder (only with online access).
+- Test Connection: reports device, torch version and model of the chosen backend.
+- Download Official Weights: the backend's downloader (only with online access).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import bpy
+from bpy.props import EnumProperty, StringProperty
+
+from . import backend_path, deps_install, runner
+
+BACKEND_MODES = [
+    ("IN_PROCESS", "In Blender", "Run the backend inside Blender's Python (needs PyTorch there)"),
+    ("SUBPROCESS", "Worker Process", "Run the backend in a separate Python started by the worker command"),
+]
+
+OFFLINE_REASON = (
+    "Online access is disabled: enable Preferences > System > Network > Allow Online Access "
+    "(or start Blender with --online-mode) to let the add-on download"
+)
+
+
+class YONOSPLAT_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = backend_path.ADDON_PACKAGE
+
+    backend_mode: EnumProperty(name="Backend", items=BACKEND_MODES, default="IN_PROCESS")
+    worker_command: StringProperty(
+        name="Worker Command",
+        description="Command that starts a worker, split like a shell would but run without one, "
+        "e.g. '/path/to/python -m yonosplat.worker'",
+        default="",
+    )
+    model_preset: StringProperty(
+        name="Model Preset",
+        description="Developer option: a built-in untrained network such as 'tiny' instead of a checkpoint",
+        default="",
+    )
+
+    def draw(self, context):
+        layout = self.layout
+        layout.prop(self, "backend_mode")
+        if self.backend_mode == "SUBPROCESS":
+            layout.prop(self, "worker_command")
+        else:
+            missing = backend_path.missing_requirements()
+            box = layout.box()
+            if missing:
+                box.label(text="Missing in Blender's Python: " + ", ".join(missing), icon="ERROR")
+            else:
+                box.label(text="All backend dependencies found", icon="CHECKMARK")
+            row = box.row()
+            row.enabled = bpy.app.online_access
+            row.operator(YONOSPLAT_OT_install_dependencies.bl_idname, icon="IMPORT")
+            if not bpy.app.online_access:
+                box.label(text=OFFLINE_REASON, icon="INFO")
+            if _install_job is not None:
+                box.label(text=f"pip: {_install_job.status}")
+        layout.operator(YONOSPLAT_OT_test_connection.bl_idname, icon="PLUGIN")
+        layout.prop(self, "model_preset")
+
+
+def get_preferences(context=None):
+    """The add-on preferences, or the defaults when the add-on is not registered (e.g. demo)."""
+    context = context or bpy.context
+    addon = context.preferences.addons.get(backend_path.ADDON_PACKAGE)
+    if addon is not None and addon.preferences is not None:
+        return addon.preferences
+    return SimpleNamespace(backend_mode="IN_PROCESS", worker_command="", model_preset="")
+
+
+_install_job: deps_install.PipInstall | None = None
+
+
+class YONOSPLAT_OT_install_dependencies(bpy.types.Operator):
+    """Install PyTorch (CPU) and the backend's other dependencies into this add-on's folder"""
+
+    bl_idname = "yonosplat.install_dependencies"
+    bl_label = "Install Dependencies"
+
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        if not bpy.app.online_access:
+            cls.poll_message_set(OFFLINE_REASON)
+            return False
+        return _install_job is None or _install_job.done.is_set()
+
+    def execute(self, context):
+        global _install_job
+        if not bpy.app.online_access:  # poll is skipped by some callers: check again
+            self.report({"ERROR"}, OFFLINE_REASON)
+            return {"CANCELLED"}
+        target = backend_path.user_site_packages(create=True)
+        if target is None:
+            self.report({"ERROR"}, "the add-on is not installed as an extension; install it first")
+            return {"CANCELLED"}
+        _install_job = deps_install.PipInstall(deps_install.pip_command(target)).start()
+        if bpy.app.background:
+            _install_job.done.wait()
+            return self._finish(context)
+        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
+        context.window_manager.progress_begin(0, 1)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            _install_job.cancel()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        context.workspace.status_text_set(f"YoNoSplat pip: {_install_job.status}")
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        if not _install_job.done.is_set():
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        context.window_manager.progress_end()
+        context.workspace.status_text_set(None)
+        return self._finish(context)
+
+    def _finish(self, context):
+        backend_path.ensure_backend_importable()
+        if _install_job.returncode == 0:
+            self.report({"INFO"}, _install_job.outcome())
+            return {"FINISHED"}
+        self.report({"ERROR"}, _install_job.outcome())
+        return {"CANCELLED"}
+
+
+class YONOSPLAT_OT_test_connection(bpy.types.Operator):
+    """Load the backend with the current settings and report its device, torch version and model"""
+
+    bl_idname = "yonosplat.test_connection"
+    bl_label = "Test Connection"
+
+    def execute(self, context):
+        prefs = get_preferences(context)
+        scene_settings = getattr(context.scene, "yonosplat", None)
+        checkpoint = None
+        device = "auto"
+        if scene_settings is not None:
+            device = scene_settings.device
+            if scene_settings.model_source == "CHECKPOINT":
+                checkpoint = bpy.path.abspath(scene_settings.checkpoint) or None
+        try:
+            info = runner.test_connection(prefs.backend_mode, prefs.worker_command, checkpoint,
+                                          prefs.model_preset or None, device)
+        except Exception as exc:
+            self.report({"ERROR"}, f"backend not reachable: {exc}")
+            return {"CANCELLED"}
+        text = ", ".join(f"{key}: {value}" for key, value in info.items())
+        self.report({"INFO"}, f"backend OK - {text}")
+        return {"FINISHED"}
+
+
+class YONOSPLAT_OT_download_weights(bpy.types.Operator):
+    """Download the official YoNoSplat weights (CC BY-NC 4.0, non-commercial) with the backend's downloader"""
+
+    bl_idname = "yonosplat.download_weights"
+    bl_label = "Download Official Weights"
+
+    @classmethod
+    def poll(cls, context):
+        if not bpy.app.online_access:
+            cls.poll_message_set(OFFLINE_REASON)
+            return False
+        return True
+
+    def execute(self, context):
+        if not bpy.app.online_access:
+            self.report({"ERROR"}, OFFLINE_REASON)
+            return {"CANCELLED"}
+        backend_path.ensure_backend_importable()
+        try:
+            from yonosplat import weights
+        except ImportError as exc:
+            self.report({"ERROR"}, f"this backend has no weight downloader ({exc}); use 'yonosplat download-weights'")
+            return {"CANCELLED"}
+        download = getattr(weights, "download_official", None)
+        if download is None:
+            self.report({"ERROR"}, "this backend has no yonosplat.weights.download_official; use 'yonosplat download-weights'")
+            return {"CANCELLED"}
+        try:
+            path = download()
+        except Exception as exc:
+            self.report({"ERROR"}, f"download failed: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"official weights saved to {path}")
+        return {"FINISHED"}
+
+
+classes = (
+    YONOSPLAT_AP_preferences,
+    YONOSPLAT_OT_install_dependencies,
+    YONOSPLAT_OT_test_connection,
+    YONOSPLAT_OT_download_weights,
+)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

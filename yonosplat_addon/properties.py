@@ -1,0 +1,84 @@
+"""The panel's settings (one PropertyGroup on each scene) and the last run's state."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+INPUT_MODES = [
+    ("FOLDER", "Folder", "Every image in a folder"),
+    ("FILES", "Files", "Chosen image files"),
+    ("VIDEO", "Video", "Frames sampled evenly from a video"),
+]
+MODEL_SOURCES = [
+    ("DEFAULT", "Default", "The model bundled with the add-on (or the downloaded official weights)"),
+    ("CHECKPOINT", "Checkpoint", "A checkpoint file or folder of your own"),
+]
+DEVICES = [
+    ("auto", "Auto", "The GPU if PyTorch sees one, else the CPU"),
+    ("cpu", "CPU", "Always the CPU"),
+    ("cuda", "CUDA", "An NVIDIA GPU"),
+    ("mps", "Apple GPU", "Metal on Apple silicon"),
+]
+
+
+class YONOSPLAT_PG_settings(bpy.types.PropertyGroup):
+    input_mode: EnumProperty(name="Input", items=INPUT_MODES, default="FOLDER")
+    directory: StringProperty(name="Folder", subtype="DIR_PATH", description="Folder of input images")
+    file_list: StringProperty(
+        name="Files", description="Input image files, one path per line (use the file browser button)"
+    )
+    video_path: StringProperty(name="Video", subtype="FILE_PATH", description="Input video file")
+    views: IntProperty(
+        name="Views", default=0, min=0, soft_max=32,
+        description="How many views to sample evenly from the input (0: all images, 8 frames of a video)",
+    )
+    use_scene_poses: BoolProperty(
+        name="Known Poses", default=False,
+        description="Use the selected scene cameras as known poses (matched to images by name, else by order)",
+    )
+    use_scene_intrinsics: BoolProperty(
+        name="Known Intrinsics", default=False,
+        description="Use the selected scene cameras' lens and shift as known intrinsics",
+    )
+    model_source: EnumProperty(name="Model", items=MODEL_SOURCES, default="DEFAULT")
+    checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Model checkpoint (.safetensors or folder)")
+    device: EnumProperty(name="Device", items=DEVICES, default="auto")
+    prune_threshold: FloatProperty(
+        name="Prune Below", default=0.005, min=0.0, max=1.0, precision=4, step=0.1,
+        description="Drop Gaussians whose opacity is below this value",
+    )
+    preview_density: FloatProperty(
+        name="Preview Density", default=1.0, min=0.001, max=1.0, subtype="FACTOR",
+        description="Fraction of splats drawn in the viewport; renders always use all of them",
+    )
+    z_up: BoolProperty(
+        name="Z-Up", default=True,
+        description="Turn the reconstruction's OpenCV world (y down) into Blender's Z-up "
+        "(a -90 degree rotation about X); ignored when poses come from scene cameras",
+    )
+
+    # State of the current / last run, shown by the panel (not saved as settings).
+    running: BoolProperty(default=False, options={"SKIP_SAVE"})
+    progress: FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR", options={"SKIP_SAVE"})
+    stage: StringProperty(default="", options={"SKIP_SAVE"})
+    last_summary: StringProperty(name="Last Result", default="")
+
+
+def settings(context) -> YONOSPLAT_PG_settings:
+    return context.scene.yonosplat
+
+
+classes = (YONOSPLAT_PG_settings,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.yonosplat = bpy.props.PointerProperty(type=YONOSPLAT_PG_settings)
+
+
+def unregister():
+    del bpy.types.Scene.yonosplat
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
