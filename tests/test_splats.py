@@ -262,8 +262,13 @@ def test_deleted_vertex_stays_deleted(round_trip):
         np.testing.assert_allclose(out[key], values[keep], atol=1e-5, err_msg=key)
 
 
+def _without_vertex_5(data):
+    keep = np.arange(len(data["means"])) != 5
+    return {key: values[keep] for key, values in data.items()}
+
+
 def test_similarity_transform_is_applied_exactly(round_trip):
-    data = random_gaussians(200, seed=1, sh_bands=4)
+    data = _without_vertex_5(random_gaussians(200, seed=1, sh_bands=4))  # deleted before
     out = _load(round_trip, "similarity")
     matrix = out["matrix"]
     linear = matrix[:3, :3]
@@ -277,7 +282,7 @@ def test_similarity_transform_is_applied_exactly(round_trip):
 
 
 def test_sheared_transform_moves_covariances(round_trip):
-    data = random_gaussians(200, seed=1, sh_bands=4)
+    data = _without_vertex_5(random_gaussians(200, seed=1, sh_bands=4))  # deleted before
     out = _load(round_trip, "sheared")
     linear = out["matrix"][:3, :3]
     expected = linear @ covariances(data["scales"], data["rotations"]) @ linear.T

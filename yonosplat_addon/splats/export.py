@@ -26,9 +26,19 @@ def splat_object_to_arrays(obj: bpy.types.Object) -> dict:
         label = getattr(obj, "name", obj)
         raise InputError(f"object {label!r} is not a YoNoSplat Gaussian object; select one made by "
                          f"YoNoSplat (reconstruct or import a Gaussian PLY)")
-    if obj.mode == "EDIT":
-        obj.update_from_editmode()  # edits (deletions) live in the edit mesh until flushed
-    mesh = obj.data
+    if obj.mode != "EDIT":
+        return _mesh_to_arrays(obj.data, np.array(obj.matrix_world, dtype=np.float64))
+    # In edit mode the edits (deletions) live in the edit mesh, and the mesh's attribute
+    # API shows that edit mesh: flush it, then read a plain copy.
+    obj.update_from_editmode()
+    snapshot = obj.data.copy()
+    try:
+        return _mesh_to_arrays(snapshot, np.array(obj.matrix_world, dtype=np.float64))
+    finally:
+        bpy.data.meshes.remove(snapshot)
+
+
+def _mesh_to_arrays(mesh, matrix: np.ndarray) -> dict:
     count = len(mesh.vertices)
     local = {
         "means": _read(mesh, "position", "vector", count, 3),
@@ -42,7 +52,6 @@ def splat_object_to_arrays(obj: bpy.types.Object) -> dict:
         bands.append(_read(mesh, names.sh_rest_name(k), "vector", count, 3))
         k += 1
     local["sh"] = np.stack(bands, axis=1)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
     return apply_matrix(local, matrix)
 
 
