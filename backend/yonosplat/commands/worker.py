@@ -20,10 +20,15 @@ def register(subparsers) -> None:
             "yonosplat.worker.client.WorkerClient starts it. Log output goes to stderr."
         ),
     )
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The worker's options (shared with `python -m yonosplat.worker`)."""
     parser.add_argument("--checkpoint", default=None, help="model checkpoint (default: the bundled model)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps (default: auto)")
     parser.add_argument("--preset", default=None, help="an untrained seeded network of this size, e.g. tiny (tests)")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

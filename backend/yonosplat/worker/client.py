@@ -90,6 +90,7 @@ class _Connection:
         self.proc = subprocess.Popen(
             argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=cwd, **kwargs
         )
+        _enlarge_pipe(self.proc.stdout)
         self.inbox: queue.Queue = queue.Queue()
         self._outbox: queue.Queue = queue.Queue()
         self.stderr_tail: deque[str] = deque(maxlen=STDERR_TAIL_LINES)
@@ -451,6 +452,17 @@ class WorkerClient:
             exc = RemoteError(f"the worker `{self.command}` failed: {error_type}: {text}")
         exc.remote_traceback = message.get("traceback")  # type: ignore[attr-defined]
         return exc
+
+
+def _enlarge_pipe(pipe) -> None:
+    """Ask Linux for a 1 MiB pipe buffer (default 64 KiB): large results then move in far
+    fewer context switches. Best effort: other systems and limits keep the default."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(pipe.fileno(), fcntl.F_SETPIPE_SZ, 1 << 20)
+    except (ImportError, AttributeError, OSError):
+        pass
 
 
 def _format_tail(tail: str) -> str:

@@ -97,6 +97,14 @@ class WorkerServer:
             if job is not None:
                 job.cancel.set()
 
+    def wait_until_idle(self, timeout: float) -> bool:
+        """Wait for the running job (if any) to end; False if it still runs after ``timeout`` s."""
+        job = self._job
+        if job is not None and job.thread is not None:
+            job.thread.join(timeout)
+            return not job.thread.is_alive()
+        return True
+
     def _loop(self) -> int:
         while True:
             try:
@@ -323,11 +331,8 @@ def serve_stdio(checkpoint: str | None = None, device: str = "auto", preset: str
     protocol_in, protocol_out = claim_stdio()
     server = WorkerServer(protocol_in, protocol_out, checkpoint=checkpoint, device=device, preset=preset)
     code = server.serve()
-    job = server._job
-    if job is not None and job.thread is not None:
-        job.thread.join(2.0)
-        if job.thread.is_alive():
-            # A model call that ignores cancel: leave without waiting for it.
-            sys.stderr.flush()
-            os._exit(code)
+    if not server.wait_until_idle(2.0):
+        # A model call that ignores cancel: leave without waiting for it.
+        sys.stderr.flush()
+        os._exit(code)
     return code
