@@ -201,6 +201,16 @@ def scenario_instances(folder: Path):
         identifier["Resolution X"]]
     (folder / "counts.json").write_text(json.dumps(counts))
 
+    # Without a scene camera the splats fall back to flat ellipses across their two largest axes.
+    scene.camera = None
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    geometry = obj.evaluated_get(depsgraph).evaluated_geometry()  # keep it alive while reading
+    instances = geometry.instances_pointcloud()
+    transforms = instances.attributes["instance_transform"]
+    flat = np.empty(len(transforms.data) * 16, dtype=np.float32)
+    transforms.data.foreach_get("value", flat)
+    _save(folder, "oriented", transforms=flat.reshape(-1, 4, 4))
+
 
 def scenario_fidelity(folder: Path):
     bpy = _blender_setup()
@@ -292,8 +302,13 @@ def test_sheared_transform_moves_covariances(round_trip):
     assert np.all(np.isclose(np.linalg.norm(out["rotations"], axis=1), 1.0, atol=1e-5))
 
 
-def test_points_are_instanced_not_realised_and_density_thins_the_viewport(tmp_path):
-    counts = json.loads((run_in_blender("instances", tmp_path) / "counts.json").read_text())
+@pytest.fixture(scope="module")
+def instanced(tmp_path_factory):
+    return run_in_blender("instances", tmp_path_factory.mktemp("instances"))
+
+
+def test_points_are_instanced_not_realised_and_density_thins_the_viewport(instanced):
+    counts = json.loads((instanced / "counts.json").read_text())
     visible = 2000 - 7  # seven points sit behind the camera
     assert counts["density_input"] == pytest.approx(0.25)
     assert counts["viewport_full"] == visible
@@ -303,6 +318,26 @@ def test_points_are_instanced_not_realised_and_density_thins_the_viewport(tmp_pa
     expected, spread = 0.25 * visible, 5 * np.sqrt(visible * 0.25 * 0.75)
     assert abs(counts["viewport_default"] - expected) < spread, counts
     assert counts["resolution_x_input"] == 320  # driven: 640 px at 50 %
+
+
+def test_without_camera_splats_span_their_two_largest_axes(instanced):
+    folder = instanced
+    data = random_gaussians(2000, seed=2)
+    data["means"][:7] = (0.0, 0.0, 9.0)
+    transforms = _load(folder, "oriented")["transforms"]
+    assert len(transforms) == 2000  # nothing is culled without a camera
+    # foreach_get gives each 4x4 column by column; transpose to rows.
+    matrices = np.swapaxes(transforms, 1, 2).astype(np.float64)
+    axes = quat_to_matrix(data["rotations"]) * data["scales"][:, None, :]  # columns: sigma-scaled axes
+    for index in range(7, 2000, 97):
+        largest_two = np.argsort(data["scales"][index])[1:]
+        got = matrices[index, :3, :2]
+        np.testing.assert_allclose(matrices[index, :3, 3], data["means"][index], atol=1e-5)
+        # The quad's two axes are the two largest Gaussian axes, up to order and sign.
+        for column in got.T:
+            matches = [min(np.abs(column - axes[index][:, a]).max(), np.abs(column + axes[index][:, a]).max())
+                       for a in largest_two]
+            assert min(matches) < 1e-5, (index, column, axes[index])
 
 
 def _fidelity_reference(folder):

@@ -15,6 +15,9 @@ Inputs of the modifier:
   since background Blender never counts as a viewport).
 - Resolution X / Y: the render size in pixels (driven from the scene), for the
   dilation, which is defined in pixels.
+- Face Camera: on (default), splats are exact from the scene's active camera; off, or
+  when the scene has no camera, each Gaussian is drawn as a flat ellipse across its two
+  largest axes (view-independent, a rough look for orbiting around in the viewport).
 - Dilation (px^2), Extent (sigma), Seed, Near Clip.
 """
 
@@ -29,6 +32,7 @@ from .graph import NodeGraph
 INPUTS = (
     ("Preview Density", "NodeSocketFloat", 0.2, 0.0, 1.0),
     ("Preview In Render", "NodeSocketBool", False, None, None),
+    ("Face Camera", "NodeSocketBool", True, None, None),
     ("Resolution X", "NodeSocketInt", 1920, 1, 65536),
     ("Resolution Y", "NodeSocketInt", 1080, 1, 65536),
     ("Dilation", "NodeSocketFloat", 0.3, 0.0, 100.0),
@@ -146,8 +150,15 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     world_to_object = g.node("FunctionNodeInvertMatrix", {"Matrix": object_to_world}).outputs["Matrix"]
     quad_in_object = _matmul(g, world_to_object, _matmul(g, camera_to_world, quad_in_camera.outputs[0]))
 
-    # Which points become splats: in front of the camera, and in the viewport (or when
-    # asked) a stable random subset of Preview Density.
+    oriented = _oriented_quad(g, gaussian_axes, scale, position)
+    has_camera = g.node("FunctionNodeCompare", {"A": g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs[
+        "Focal Length"], "B": 0.0}, data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+    facing = g.node("FunctionNodeBooleanMath", {0: param["Face Camera"], 1: has_camera}, operation="AND").outputs[0]
+    quad_transform = g.node("GeometryNodeSwitch", {"Switch": facing, "False": oriented, "True": quad_in_object},
+                            input_type="MATRIX").outputs[0]
+
+    # Which points become splats: in front of the camera (when facing it), and in the
+    # viewport (or when asked) a stable random subset of Preview Density.
     random_keep = g.node("FunctionNodeRandomValue", data_type="BOOLEAN")
     g.feed(random_keep.inputs["Probability"], param["Preview Density"])
     g.feed(random_keep.inputs["ID"], g.node("GeometryNodeInputIndex").outputs[0])
@@ -158,7 +169,9 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
                                                  "True": random_keep.outputs[3]}, input_type="BOOLEAN").outputs[0]
     in_front = g.node("FunctionNodeCompare", {"A": depth, "B": param["Near Clip"]},
                       data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
-    selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: in_front}, operation="AND").outputs[0]
+    not_facing = g.node("FunctionNodeBooleanMath", {0: facing}, operation="NOT").outputs[0]
+    drawable = g.node("FunctionNodeBooleanMath", {0: in_front, 1: not_facing}, operation="OR").outputs[0]
+    selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: drawable}, operation="AND").outputs[0]
 
     # The quad: corners at (+-Extent, +-Extent), which are also its sigma coordinates.
     extent_twice = g.mul(param["Extent"], 2.0)
@@ -176,8 +189,43 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Selection": selected,
                                                         "Instance": quad.outputs[0]})
     placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
-                                                         "Transform": quad_in_object})
+                                                         "Transform": quad_transform})
     g.links.new(placed.outputs[0], group_out.inputs[0])
+
+
+def _oriented_quad(g: NodeGraph, gaussian_axes, scale, position):
+    """Object-space quad transform spanning the Gaussian's two largest axes (in sigma units)."""
+    sx, sy, sz = g.separate_xyz(scale)
+    x_smallest = g.mul(g.math("LESS_THAN", sx, g.add(sy, 1e-12)), g.math("LESS_THAN", sx, g.add(sz, 1e-12)))
+    y_over_z = g.math("GREATER_THAN", sy, sz)
+    smallest = g.mul(g.sub(1.0, x_smallest), g.add(1.0, y_over_z))  # 0 (x), 1 (y) or 2 (z)
+    axes = [g.node("FunctionNodeTransformDirection", {"Direction": direction, "Transform": gaussian_axes}).outputs[0]
+            for direction in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+    first = _pick(g, smallest, (axes[1], axes[0], axes[0]))
+    second = _pick(g, smallest, (axes[2], axes[2], axes[1]))
+    # A thin but non-zero normal keeps the transform invertible even for flat Gaussians.
+    normal = g.vector_math("SCALE", g.vector_math("NORMALIZE", g.vector_math("CROSS_PRODUCT", first, second)))
+    g.feed(normal.node.inputs["Scale"], g.mul(g.vector_math("LENGTH", first), 0.01))
+    return _matrix_from_columns(g, (first, second, normal, position))
+
+
+def _pick(g: NodeGraph, index, vectors):
+    switch = g.node("GeometryNodeIndexSwitch", data_type="VECTOR")
+    while len(switch.index_switch_items) < len(vectors):
+        switch.index_switch_items.new()
+    g.feed(switch.inputs["Index"], g.node("FunctionNodeFloatToInt", {0: index}, rounding_mode="ROUND").outputs[0])
+    for item, vector in enumerate(vectors):
+        g.feed(switch.inputs[f"Item_{item}"], vector)
+    return switch.outputs[0]
+
+
+def _matrix_from_columns(g: NodeGraph, columns):
+    """A 4x4 affine matrix whose first three columns are axes and whose last is a point."""
+    matrix = g.node("FunctionNodeCombineMatrix")
+    for column, vector in enumerate(columns):
+        for row, component in enumerate(g.separate_xyz(vector)):
+            g.feed(matrix.inputs[column * 4 + row], component)
+    return matrix.outputs[0]
 
 
 def _matmul(g: NodeGraph, left, right):
