@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "download_weights",
     "train",
     "worker",
+    "make_data",
 ]
 
 

@@ -1,0 +1,11 @@
+"""Training data: dataset formats and view sampling.
+
+    re10k.py       RealEstate10K chunks (pixelSplat layout) and evaluation indices
+    nerfstudio.py  nerfstudio / DL3DV scene folders (transforms.json + images/)
+    scenes.py      SceneRecord, the representation both readers return
+    sampling.py    farthest-point context sampling within a frame gap, target choice
+    dataset.py     the torch Dataset for training (layout detection, crops, normalisation, flips)
+
+Synthetic data comes from ``yonosplat make-data`` (commands/make_data.py), which renders
+with Blender in a child process (yonosplat_addon/datagen) and writes both formats.
+"""

@@ -1,0 +1,261 @@
+"""`yonosplat make-data`: render procedural Blender scenes into training datasets.
+
+The rendering runs in a child process (``python -m datagen`` from yonosplat_addon/,
+which imports bpy); this process never imports bpy. It reads the child's progress lines,
+and packs each finished scene into the requested formats:
+
+    OUT/re10k/{train,test}/NNNNNN.torch + index.json    (RE10K chunks)
+    OUT/nerfstudio/{train,test}/<scene>/transforms.json + images/
+
+Scene i depends only on (--seed, i). The last round(N * --test-fraction) scenes form the
+test split. A second run into the same OUT skips scenes that are already there, so an
+interrupted run resumes, and a larger --scenes extends a dataset. Ctrl-C stops the
+child; every file is written atomically and chunks that were not finished are not
+written, so OUT stays consistent.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..cli import UserError
+from ..io.atomic import atomic_write
+
+FORMATS = ("re10k", "nerfstudio")
+STAGING = ".renders"
+
+
+def scene_key(seed: int, index: int) -> str:
+    """Must match yonosplat_addon/datagen/generate.py (the child checks nothing; we check it)."""
+    return f"synth_s{seed}_{index:05d}"
+
+
+def datagen_root() -> Path:
+    """yonosplat_addon/ of this checkout: the folder that holds the `datagen` package."""
+    root = Path(__file__).resolve().parents[3] / "yonosplat_addon"
+    if not (root / "datagen" / "generate.py").is_file():
+        raise UserError(f"the scene generator is missing: expected {root / 'datagen'}; "
+                        "make-data runs from a source checkout of the project")
+    return root
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("make-data", help="render synthetic training scenes with Blender (bpy)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="dataset folder (created; existing scenes are kept and skipped)")
+    p.add_argument("--scenes", type=int, required=True, help="number of scenes")
+    p.add_argument("--frames", type=int, default=24, help="frames per scene (default 24)")
+    p.add_argument("--size", type=int, nargs="+", default=[224], metavar="PX",
+                   help="image size in pixels: one number (square) or WIDTH HEIGHT (default 224)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=["re10k", "nerfstudio", "both"], default="both")
+    p.add_argument("--samples", type=int, default=4, help="Cycles samples per pixel (denoised; default 4)")
+    p.add_argument("--no-denoise", action="store_true", help="turn the OpenImageDenoise denoiser off")
+    p.add_argument("--device", choices=["auto", "cpu"], default="auto", help="auto: Cycles on a GPU when one is found")
+    p.add_argument("--test-fraction", type=float, default=0.1, help="share of scenes in the test split")
+    p.add_argument("--chunk-size", type=int, default=8, help="scenes per RE10K chunk file (default 8)")
+    p.add_argument("--image-format", choices=["png", "jpeg"], default="png", help="image encoding in RE10K chunks")
+    p.set_defaults(func=run)
+
+
+def _validate(args) -> tuple[int, int]:
+    problems = []
+    if args.scenes < 1:
+        problems.append(f"--scenes must be at least 1 (got {args.scenes})")
+    if args.frames < 2:
+        problems.append(f"--frames must be at least 2 (got {args.frames}): training needs two views per scene")
+    if len(args.size) not in (1, 2) or min(args.size) < 8 or max(args.size) > 4096:
+        problems.append(f"--size takes one or two numbers between 8 and 4096 (got {args.size})")
+    if args.samples < 1:
+        problems.append(f"--samples must be at least 1 (got {args.samples})")
+    if not 0.0 <= args.test_fraction <= 1.0:
+        problems.append(f"--test-fraction must be between 0 and 1 (got {args.test_fraction})")
+    if args.chunk_size < 1:
+        problems.append(f"--chunk-size must be at least 1 (got {args.chunk_size})")
+    if problems:
+        raise UserError("; ".join(problems))
+    return (args.size[0], args.size[0]) if len(args.size) == 1 else (args.size[0], args.size[1])
+
+
+def run(args) -> int:
+    width, height = _validate(args)
+    if importlib.util.find_spec("bpy") is None:
+        raise UserError(f"bpy is not importable in {sys.executable}; make-data renders with Blender's Python "
+                        "module: install it into this environment (pip install bpy==5.0.1, Python 3.11)")
+    formats = FORMATS if args.format == "both" else (args.format,)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n_test = int(round(args.scenes * args.test_fraction))
+    split_of = {i: ("test" if i >= args.scenes - n_test else "train") for i in range(args.scenes)}
+    packer = ScenePacker(out, formats, args.chunk_size, args.image_format)
+    todo = [i for i in range(args.scenes) if not packer.has(scene_key(args.seed, i), split_of[i])]
+    if not todo:
+        print(f"make-data: all {args.scenes} scenes are already in {out}", file=sys.stderr)
+        return 0
+    staging = out / STAGING
+    staging.mkdir(exist_ok=True)
+    command = [sys.executable, "-m", "datagen", "--out", str(staging), "--seed", str(args.seed),
+               "--indices", ",".join(map(str, todo)), "--frames", str(args.frames),
+               "--size", str(width), str(height), "--samples", str(args.samples), "--device", args.device]
+    if args.no_denoise:
+        command.append("--no-denoise")
+    log_path = staging / "blender.log"
+    started = _now()
+    try:
+        device = _render(command, log_path, len(todo), args.frames, args.seed, split_of, packer)
+    finally:
+        packer.flush()  # finished scenes are kept even when interrupted
+        shutil.rmtree(staging / "partial", ignore_errors=True)
+    seconds = _now() - started
+    _write_summary(out, args, width, height, formats, len(todo), seconds, device)
+    shutil.rmtree(staging, ignore_errors=True)
+    print(f"make-data: {len(todo)} scenes ({len(todo) * args.frames} frames) in {seconds:.0f} s "
+          f"({seconds / (len(todo) * args.frames):.2f} s per frame, {device}) -> {out}", file=sys.stderr)
+    return 0
+
+
+def _now() -> float:
+    import time
+
+    return time.perf_counter()
+
+
+def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
+    """Run the child, show progress, pack scenes as they finish; returns the render device."""
+    from tqdm import tqdm
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(datagen_root())] + [p for p in [env.get("PYTHONPATH")] if p])
+    device = "unknown"
+    with open(log_path, "w") as log, tqdm(total=n_scenes * frames, unit="frame", desc="rendering") as bar:
+        child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+        try:
+            done = 0
+            for line in child.stdout:
+                try:
+                    event = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # not one of ours
+                kind = event.get("event")
+                if kind == "start":
+                    device = event.get("device", device)
+                elif kind == "frame":
+                    bar.update(1)
+                elif kind == "scene":
+                    folder = Path(event["folder"])
+                    if folder.name != scene_key(seed, event["scene"]):
+                        raise UserError(f"the generator wrote {folder.name}, expected {scene_key(seed, event['scene'])}; "
+                                        "yonosplat_addon/datagen and the backend disagree on scene names")
+                    packer.add(folder, split_of[event["scene"]])
+                    shutil.rmtree(folder, ignore_errors=True)
+                    done += 1
+                    bar.set_postfix(scenes=f"{done}/{n_scenes}")
+                elif kind == "error":
+                    raise UserError(event.get("message", "the scene generator failed"))
+            code = child.wait()
+        except BaseException:
+            _stop(child)
+            raise
+    if code != 0:
+        tail = "".join(Path(log_path).read_text(errors="replace").splitlines(keepends=True)[-15:])
+        raise UserError(f"the scene generator exited with code {code}; the end of {log_path}:\n{tail}")
+    return device
+
+
+def _stop(child: subprocess.Popen) -> None:
+    """End the child we started (it may already have had the terminal's Ctrl-C)."""
+    if child.poll() is None:
+        child.terminate()
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+class ScenePacker:
+    """Turns finished render folders into RE10K chunks and nerfstudio scenes."""
+
+    def __init__(self, out: Path, formats, chunk_size: int, image_format: str):
+        from ..data import re10k
+
+        self.out, self.formats, self.chunk_size, self.image_format = out, formats, chunk_size, image_format
+        self.index: dict[str, dict[str, str]] = {}
+        self.pending: dict[str, list[dict]] = {"train": [], "test": []}
+        self.next_chunk: dict[str, int] = {}
+        for split in ("train", "test"):
+            folder = out / "re10k" / split
+            self.index[split] = re10k.read_index(folder) if (folder / re10k.INDEX_FILE).is_file() else {}
+            numbers = [int(p.stem) for p in re10k.chunk_files(folder) if p.stem.isdigit()]
+            self.next_chunk[split] = max(numbers, default=-1) + 1
+
+    def has(self, key: str, split: str) -> bool:
+        present = []
+        if "re10k" in self.formats:
+            present.append(key in self.index[split])
+        if "nerfstudio" in self.formats:
+            present.append((self.out / "nerfstudio" / split / key / "transforms.json").is_file())
+        return all(present)
+
+    def add(self, folder: Path, split: str) -> None:
+        from ..data import nerfstudio, re10k
+        from ..data.scenes import normalized_k
+
+        meta = json.loads((folder / "cameras.json").read_text())
+        key, width, height = meta["key"], meta["width"], meta["height"]
+        k = np.asarray(meta["K"], dtype=np.float64)
+        c2w = np.asarray(meta["c2w_opencv"], dtype=np.float64)
+        encoded = [(folder / name).read_bytes() for name in meta["frames"]]
+        if "nerfstudio" in self.formats:
+            final = self.out / "nerfstudio" / split / key
+            partial = final.with_name(f".{key}.partial")
+            shutil.rmtree(partial, ignore_errors=True)
+            nerfstudio.write_scene(partial, encoded, c2w, k, image_names=meta["frames"])
+            shutil.rmtree(final, ignore_errors=True)
+            os.replace(partial, final)  # the scene folder appears complete or not at all
+        if "re10k" in self.formats and key not in self.index[split]:
+            if self.image_format == "jpeg":
+                encoded = [re10k.encode_image(re10k.decode_image(data, key), "jpeg") for data in encoded]
+            k_norm = np.repeat(normalized_k(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)[None], len(c2w), 0)
+            self.pending[split].append(re10k.make_example(key, encoded, c2w, k_norm, url=f"synthetic:{meta['kind']}-{meta['path']}"))
+            if len(self.pending[split]) >= self.chunk_size:
+                self._write_chunk(split)
+
+    def flush(self) -> None:
+        for split in ("train", "test"):
+            if self.pending[split]:
+                self._write_chunk(split)
+
+    def _write_chunk(self, split: str) -> None:
+        from ..data import re10k
+
+        folder = self.out / "re10k" / split
+        name = f"{self.next_chunk[split]:06d}{re10k.CHUNK_SUFFIX}"
+        re10k.write_chunk(folder / name, self.pending[split])
+        for example in self.pending[split]:
+            self.index[split][example["key"]] = name
+        re10k.write_index(folder, self.index[split])  # after the chunk: the index never names a missing file
+        self.next_chunk[split] += 1
+        self.pending[split] = []
+
+
+def _write_summary(out: Path, args, width, height, formats, rendered, seconds, device) -> None:
+    """OUT/make_data.json: how the data was made, for model cards and for reproducing it."""
+    summary = {
+        "command": "yonosplat make-data",
+        "scenes": args.scenes, "frames": args.frames, "size": [width, height], "seed": args.seed,
+        "formats": list(formats), "samples": args.samples, "denoise": not args.no_denoise,
+        "test_fraction": args.test_fraction, "device": device,
+        "last_run": {"rendered_scenes": rendered, "seconds": round(seconds, 1),
+                     "seconds_per_frame": round(seconds / max(1, rendered * args.frames), 3)},
+    }
+    with atomic_write(out / "make_data.json", "w") as handle:
+        json.dump(summary, handle, indent=1)

@@ -1,0 +1,15 @@
+"""Entry point: ``python -m datagen`` (with yonosplat_addon/ on sys.path) or
+``blender --background --python yonosplat_addon/datagen/__main__.py -- ARGS``."""
+
+import os
+import sys
+
+if __package__ in (None, ""):  # run as a script file (Blender --python): import the package by path
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from datagen.generate import main
+else:
+    from .generate import main
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    sys.exit(main(argv))

@@ -1,0 +1,105 @@
+"""Cycles set-up and frame rendering (bpy).
+
+Speed choices, measured in benchmarks/results/datagen_speed.json: few samples (default
+8) with OpenImageDenoise on, which removes the noise such low sample counts leave; at
+most 4 light bounces; persistent data so that only the camera changes between frames
+of one scene (the scene's BVH is built once). Cycles runs on a GPU when Blender finds
+one (OptiX, CUDA, HIP, oneAPI or Metal) and falls back to the CPU otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+
+# OpenCV camera axes (y down, z forward) -> Blender camera axes (y up, looking down -z).
+OPENCV_TO_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
+SENSOR_WIDTH_MM = 36.0
+GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+
+
+def enable_gpu() -> str:
+    """Turn on the first GPU backend with a device; returns its name, or "CPU"."""
+    try:
+        prefs = bpy.context.preferences.addons["cycles"].preferences
+    except KeyError:
+        return "CPU"
+    for backend in GPU_BACKENDS:
+        try:
+            prefs.compute_device_type = backend
+        except TypeError:  # this build has no such backend
+            continue
+        devices = prefs.get_devices_for_type(backend)
+        if any(device.type != "CPU" for device in devices):
+            for device in devices:
+                device.use = device.type != "CPU"
+            return backend
+    prefs.compute_device_type = "NONE"
+    return "CPU"
+
+
+def denoiser_available() -> bool:
+    """OpenImageDenoise ships with the bpy wheel on x86-64; check instead of assuming."""
+    return bool(getattr(bpy.app.build_options, "openimagedenoise", True))
+
+
+def configure_cycles(width: int, height: int, samples: int, denoise: bool, device: str, seed: int) -> None:
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    cycles = scene.cycles
+    cycles.device = "CPU" if device == "CPU" else "GPU"
+    cycles.samples = samples
+    cycles.use_adaptive_sampling = False  # equal work per pixel: reproducible timing
+    cycles.seed = seed
+    cycles.use_denoising = denoise and denoiser_available()
+    if cycles.use_denoising:
+        cycles.denoiser = "OPENIMAGEDENOISE"
+        cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+        cycles.denoising_prefilter = "FAST"
+    cycles.max_bounces = 4
+    cycles.diffuse_bounces = 2
+    cycles.glossy_bounces = 2
+    cycles.transmission_bounces = 2
+    cycles.transparent_max_bounces = 2
+    cycles.caustics_reflective = False
+    cycles.caustics_refractive = False
+    cycles.sample_clamp_indirect = 10.0  # fireflies are worse than a little bias
+    scene.render.use_persistent_data = True
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = False
+    # Images as a camera would store them: sRGB display values, no filmic look.
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGB"
+    scene.render.image_settings.color_depth = "8"
+    scene.render.image_settings.compression = 15  # fast to write, PNGs are small anyway
+
+
+def add_camera(K: np.ndarray, width: int, height: int) -> bpy.types.Object:
+    """A camera whose projection equals the pixel intrinsics K (square pixels)."""
+    cam_data = bpy.data.cameras.new("camera")
+    cam_data.sensor_fit = "HORIZONTAL"
+    cam_data.sensor_width = SENSOR_WIDTH_MM
+    cam_data.lens = float(K[0, 0]) * SENSOR_WIDTH_MM / width
+    cam_data.shift_x = (width / 2 - float(K[0, 2])) / max(width, height)
+    cam_data.shift_y = (float(K[1, 2]) - height / 2) / max(width, height)
+    cam_data.clip_start, cam_data.clip_end = 0.05, 200.0
+    cam = bpy.data.objects.new("camera", cam_data)
+    bpy.context.scene.collection.objects.link(cam)
+    bpy.context.scene.camera = cam
+    return cam
+
+
+def set_camera_pose(cam: bpy.types.Object, c2w_opencv: np.ndarray) -> None:
+    from mathutils import Matrix
+
+    cam.matrix_world = Matrix((c2w_opencv @ OPENCV_TO_BLENDER).tolist())
+
+
+def render_frame(path: str) -> None:
+    bpy.context.scene.render.filepath = os.path.abspath(path)
+    bpy.ops.render.render(write_still=True)
