@@ -32,9 +32,10 @@ RUNTIME_REQUIREMENTS = {
 
 def user_site_packages(create: bool = False) -> str | None:
     """The extension's private ``site-packages`` folder, or None outside an installed extension."""
+    bpy = sys.modules.get("bpy")  # inside Blender it is always loaded; elsewhere do not start it
+    if bpy is None:
+        return None
     try:
-        import bpy
-
         return bpy.utils.extension_path_user(ADDON_PACKAGE, path="site-packages", create=create)
     except Exception:  # not installed as an extension (e.g. imported from the repository)
         return None

@@ -5,6 +5,10 @@ OpenCV cameras look along +z with image y pointing down; Blender cameras look al
 camera's y and z axes:  matrix_world = c2w @ diag(1, -1, -1, 1)  (and back again, the
 flip is its own inverse).
 
+Blender's lens shift is measured in units of the image side the sensor is fitted to
+(the width for a horizontal fit, the longer side for AUTO), so for portrait images
+the shift is not (W/2 - cx) / max(W, H).
+
 Intrinsics use continuous pixel coordinates: the image spans [0, W] x [0, H], so a
 centred principal point is (W/2, H/2). Blender has square pixels; fx is used and fy is
 reported by ``intrinsics_from_blender`` as equal to fx.
@@ -78,13 +82,14 @@ def intrinsics_to_blender(
     fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
     if not fx > 0:
         raise ValueError(f"focal length fx must be positive, got {fx}")
-    longest = max(width, height)
+    # With a horizontal fit both shifts are in units of the image width (checked with
+    # world_to_camera_view on portrait and landscape images).
     return BlenderCameraSettings(
         lens=float(fx * sensor_width / width),
         sensor_width=float(sensor_width),
         sensor_fit="HORIZONTAL",
-        shift_x=float((width / 2.0 - cx) / longest),
-        shift_y=float((cy - height / 2.0) / longest),
+        shift_x=float((width / 2.0 - cx) / width),
+        shift_y=float((cy - height / 2.0) / width),
         width=int(width),
         height=int(height),
     )
@@ -103,18 +108,19 @@ def intrinsics_from_blender(
     """Blender camera settings rendered at W x H -> pixel K (square pixels)."""
     if width <= 0 or height <= 0:
         raise ValueError(f"image size must be positive, got {width}x{height}")
+    # The fitted image side spans the sensor; shifts are in units of that same side.
     if sensor_fit == "AUTO":
         # AUTO fits sensor_width to the longer image side.
-        focal_px = lens * max(width, height) / sensor_width
+        fitted_px, sensor_mm = max(width, height), sensor_width
     elif sensor_fit == "HORIZONTAL":
-        focal_px = lens * width / sensor_width
+        fitted_px, sensor_mm = width, sensor_width
     elif sensor_fit == "VERTICAL":
-        focal_px = lens * height / sensor_height
+        fitted_px, sensor_mm = height, sensor_height
     else:
         raise ValueError(f"unknown sensor_fit {sensor_fit!r}")
-    longest = max(width, height)
-    cx = width / 2.0 - shift_x * longest
-    cy = height / 2.0 + shift_y * longest
+    focal_px = lens * fitted_px / sensor_mm
+    cx = width / 2.0 - shift_x * fitted_px
+    cy = height / 2.0 + shift_y * fitted_px
     return np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
 
 

@@ -1,0 +1,609 @@
+"""The add-on installed in real Blender (bpy module): every operator, end to end.
+
+One subprocess of this very file (``python test_addon_blender.py --session OUT ZIP``)
+installs the extension zip into a scratch BLENDER_USER_RESOURCES, runs every scenario
+in turn and writes what it saw to OUT/results.json; the tests below check those
+records. Scenarios use the real backend with the seeded random ``tiny`` network (no
+trained weights are needed to test the plumbing) on small generated images.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+ADDON_MODULE = "bl_ext.user_default.yonosplat"
+OPERATORS = [
+    "reconstruct", "cancel", "import_ply", "export_ply", "import_cameras", "export_cameras",
+    "install_dependencies", "test_connection", "download_weights", "select_images",
+]
+
+
+# ====================================================================== the session (bpy)
+
+def _data_snapshot():
+    import bpy
+
+    kinds = ("objects", "meshes", "cameras", "images", "collections", "materials", "node_groups")
+    snap = {kind: sorted(i.name for i in getattr(bpy.data, kind)) for kind in kinds}
+    r = bpy.context.scene.render
+    snap["render"] = [r.resolution_x, r.resolution_y, r.resolution_percentage]
+    snap["children"] = sorted(c.name for c in bpy.context.scene.collection.children)
+    return snap
+
+
+def _write_images(folder: Path, count: int, size=(80, 60), seed=0, broken: str | None = None):
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        base = rng.integers(0, 255, (size[1] // 4, size[0] // 4, 3), dtype=np.uint8)
+        Image.fromarray(base).resize(size, Image.NEAREST).save(folder / f"view_{i}.png")
+    if broken:
+        (folder / broken).write_bytes(b"this is not a png")
+    return folder
+
+
+def _random_gaussians(count: int, seed: int):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(count, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return {
+        "means": rng.uniform(-1, 1, (count, 3)).astype(np.float32),
+        "scales": rng.uniform(0.01, 0.1, (count, 3)).astype(np.float32),
+        "rotations": q.astype(np.float32),
+        "opacities": rng.uniform(0.05, 0.95, count).astype(np.float32),
+        "sh": rng.normal(size=(count, 4, 3)).astype(np.float32) * 0.5,
+    }
+
+
+def _look_at_c2w(position, target):
+    """OpenCV c2w for a camera at ``position`` looking at ``target`` (y down)."""
+    z = np.asarray(target, float) - position
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, -1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, position
+    return m
+
+
+def _select_only(objects):
+    import bpy
+
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(False)
+    for obj in objects:
+        obj.select_set(True)
+    if objects:
+        bpy.context.view_layer.objects.active = objects[0]
+
+
+def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenarios
+    import bpy
+
+    results = {}
+
+    def scenario(name):
+        def wrap(fn):
+            try:
+                results[name] = {"ok": True, **(fn() or {})}
+            except BaseException as exc:  # recorded and reported by the pytest side
+                results[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+            with open(out / "results.json", "w") as handle:
+                json.dump(results, handle, indent=1, default=str)
+            return fn
+        return wrap
+
+    @scenario("install")
+    def _():
+        result = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+        return {
+            "result": sorted(result),
+            "enabled": ADDON_MODULE in bpy.context.preferences.addons,
+            "operators": {op: hasattr(bpy.types, f"YONOSPLAT_OT_{op}") for op in OPERATORS},
+            "panel": hasattr(bpy.types, "YONOSPLAT_PT_main"),
+            "scene_settings": hasattr(bpy.context.scene, "yonosplat"),
+            "torch_imported": "torch" in sys.modules,
+            "addon_file": sys.modules[ADDON_MODULE].__file__,
+        }
+
+    addon = sys.modules[ADDON_MODULE + ".yonosplat_addon"]
+    from importlib import import_module
+
+    jobs = import_module(addon.__name__ + ".jobs")
+    runner = import_module(addon.__name__ + ".runner")
+    scene_builder = import_module(addon.__name__ + ".scene_builder")
+    cli_command = import_module(addon.__name__ + ".cli_command")
+    camera_convert = import_module(addon.__name__ + ".camera_convert")
+    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
+    images = out / "images"
+    scene_a = _write_images(images / "scene_a", 3, seed=1)
+    scene = bpy.context.scene
+
+    @scenario("offline_buttons")
+    def _():
+        messages = {}
+        for op in ("install_dependencies", "download_weights"):
+            try:
+                getattr(bpy.ops.yonosplat, op)()
+                messages[op] = "ran"
+            except RuntimeError as exc:
+                messages[op] = str(exc)
+        return {"online_access": bpy.app.online_access, "messages": messages}
+
+    @scenario("cancel_when_idle")
+    def _():
+        return {"result": sorted(bpy.ops.yonosplat.cancel())}
+
+    @scenario("reconstruct")
+    def _():
+        before = _data_snapshot()
+        result = bpy.ops.yonosplat.reconstruct(directory=str(scene_a), model_preset="tiny", device="cpu",
+                                               z_up=True, preview_density=0.5)
+        new = [c for c in bpy.data.collections if c.name not in before["collections"]]
+        objects = [(o.name, o.type) for c in new for o in c.objects]
+        splats = [o for c in new for o in c.objects if o.type == "MESH"]
+        cams = [o for c in new for o in c.objects if o.type == "CAMERA"]
+        return {
+            "result": sorted(result),
+            "collections": [c.name for c in new],
+            "objects": objects,
+            "splat_points": len(splats[0].data.vertices) if splats else 0,
+            "splat_is_marked": bool(splats and splats[0].get("yonosplat_splats")),
+            "camera_backgrounds": [bool(c.data.background_images and c.data.background_images[0].image) for c in cams],
+            "camera_images": sorted(str(c.get("yonosplat_image")) for c in cams),
+            "render": [scene.render.resolution_x, scene.render.resolution_y],
+            "summary": scene.yonosplat.last_summary,
+            "torch_imported": "torch" in sys.modules,
+        }
+
+    @scenario("projection")
+    def _():
+        from bpy_extras.object_utils import world_to_camera_view
+        from mathutils import Vector
+
+        from yonosplat.reconstruction import Reconstruction
+
+        # Two views: a landscape and a portrait image, both with off-centre principal points.
+        sizes = np.array([[120, 80], [90, 160]], dtype=np.int32)
+        Ks = np.array([[[110.0, 0, 52.3], [0, 110.0, 47.9], [0, 0, 1]],
+                       [[140.0, 0, 38.2], [0, 140.0, 91.4], [0, 0, 1]]], dtype=np.float32)
+        c2w = np.stack([_look_at_c2w(np.array([0.3, -0.2, -3.0]), [0, 0, 0]),
+                        _look_at_c2w(np.array([2.5, -0.5, -1.5]), [0.1, 0, 0.2])]).astype(np.float32)
+        g = _random_gaussians(50, seed=3)
+        recon = Reconstruction(
+            means=g["means"] * 0.3, covariances=np.tile(np.eye(3, dtype=np.float32), (50, 1, 1)) * 1e-4,
+            scales=g["scales"], rotations=g["rotations"], opacities=g["opacities"], sh=g["sh"],
+            view_index=np.zeros(50, np.int32), c2w=c2w, intrinsics=Ks, image_sizes=sizes,
+            predicted_focal=Ks[:, [0, 1], [0, 1]], model_intrinsics=Ks, model_size=(224, 224),
+        )
+        outcome = runner.ReconstructionOutcome(recon, ["land.png", "portrait.png"], [None, None], [])
+        collection = scene_builder.build_result(scene, outcome, "projection", z_up=True)
+        cams = {o["yonosplat_image"]: o for o in collection.objects if o.type == "CAMERA"}
+        errors = []
+        for view, name in enumerate(["land.png", "portrait.png"]):
+            width, height = (int(v) for v in sizes[view])
+            scene.render.resolution_x, scene.render.resolution_y = width, height
+            scene.render.resolution_percentage = 100
+            for point in recon.means[:10].astype(np.float64):
+                expected = camera_convert.project_opencv(Ks[view], c2w[view], point)
+                blender_point = camera_convert.ZUP_FROM_OPENCV[:3, :3] @ point
+                ndc = world_to_camera_view(scene, cams[name], Vector(blender_point))
+                got = np.array([ndc.x * width, (1.0 - ndc.y) * height])
+                errors.append(float(np.max(np.abs(got - expected))))
+        return {"max_error_px": max(errors), "points": len(errors)}
+
+    @scenario("blender_camera_to_opencv")
+    def _():
+        """Scene cameras used as known intrinsics: every sensor fit, both orientations."""
+        from bpy_extras.object_utils import world_to_camera_view
+        from mathutils import Vector
+
+        snapshot_cameras = import_module(addon.__name__ + ".scene_cameras").snapshot_cameras
+        errors = {}
+        for fit in ("AUTO", "HORIZONTAL", "VERTICAL"):
+            for width, height in ((120, 80), (90, 160)):
+                data = bpy.data.cameras.new("probe")
+                data.sensor_fit, data.sensor_width, data.sensor_height = fit, 36.0, 20.0
+                data.lens, data.shift_x, data.shift_y = 40.0, 0.07, -0.04
+                obj = bpy.data.objects.new("probe", data)
+                scene.collection.objects.link(obj)
+                obj.location, obj.rotation_euler = (0.3, -4.0, 0.5), (1.4, 0.1, 0.2)
+                bpy.context.view_layer.update()
+                scene.render.resolution_x, scene.render.resolution_y = width, height
+                snap = snapshot_cameras([obj])[0]
+                K, c2w = snap.intrinsics(width, height), snap.c2w()
+                worst = 0.0
+                for point in ((0.1, 0.05, 0.3), (-0.3, 0.2, 0.9), (0.5, 1.0, -0.2)):
+                    ndc = world_to_camera_view(scene, obj, Vector(point))
+                    got = np.array([ndc.x * width, (1.0 - ndc.y) * height])
+                    worst = max(worst, float(np.abs(got - camera_convert.project_opencv(K, c2w, point)).max()))
+                errors[f"{fit} {width}x{height}"] = worst
+                bpy.data.objects.remove(obj)
+                bpy.data.cameras.remove(data)
+        return {"errors": errors}
+
+    @scenario("reconstruct_fails_unchanged")
+    def _():
+        bad = _write_images(images / "scene_bad", 2, seed=2, broken="view_9.png")
+        before = _data_snapshot()
+        try:
+            bpy.ops.yonosplat.reconstruct(directory=str(bad), model_preset="tiny", device="cpu")
+            message = None
+        except RuntimeError as exc:
+            message = str(exc)
+        return {"message": message, "unchanged": _data_snapshot() == before, "summary": scene.yonosplat.last_summary}
+
+    @scenario("cancel_from_thread")
+    def _():
+        import threading
+
+        fired = []
+
+        def cancel_from_another_thread(job, stage, fraction):
+            if not fired:
+                thread = threading.Thread(target=lambda: fired.append(jobs.cancel_active()))
+                thread.start()
+                thread.join()
+
+        before = _data_snapshot()
+        jobs.progress_listeners.append(cancel_from_another_thread)
+        try:
+            result = bpy.ops.yonosplat.reconstruct(directory=str(scene_a), model_preset="tiny", device="cpu")
+        finally:
+            jobs.progress_listeners.remove(cancel_from_another_thread)
+        return {"result": sorted(result), "fired": fired, "unchanged": _data_snapshot() == before,
+                "summary": scene.yonosplat.last_summary}
+
+    @scenario("scene_cameras_mismatch")
+    def _():
+        cams = []
+        for name in ("other_a", "other_b"):
+            cam = bpy.data.objects.new(name, bpy.data.cameras.new(name))
+            scene.collection.objects.link(cam)
+            cams.append(cam)
+        _select_only(cams)
+        before = _data_snapshot()
+        try:
+            bpy.ops.yonosplat.reconstruct(directory=str(scene_a), model_preset="tiny", use_scene_poses=True)
+            message = None
+        except RuntimeError as exc:
+            message = str(exc)
+        unchanged = _data_snapshot() == before
+        for cam in cams:
+            bpy.data.objects.remove(cam)
+        return {"message": message, "unchanged": unchanged}
+
+    @scenario("scene_cameras_known_poses")
+    def _():
+        from mathutils import Matrix, Vector
+
+        cams = []
+        positions = [(-1.0, -6.0, 1.5), (0.0, -6.5, 1.6), (1.0, -6.0, 1.5)]
+        for i, position in enumerate(positions):
+            data = bpy.data.cameras.new(f"view_{i}")
+            data.lens, data.shift_x = 35.0 + i, 0.05 * i
+            cam = bpy.data.objects.new(f"view_{i}", data)
+            # Blender cameras look down their -Z with +Y up: aim each at (0, 0, 1).
+            aim = (Vector((0.0, 0.0, 1.0)) - Vector(position)).to_track_quat("-Z", "Y")
+            cam.matrix_world = Matrix.Translation(position) @ aim.to_matrix().to_4x4()
+            scene.collection.objects.link(cam)
+            cams.append(cam)
+        bpy.context.view_layer.update()
+        matrices_before = [np.array(c.matrix_world) for c in cams]
+        _select_only(list(reversed(cams)))
+        result = bpy.ops.yonosplat.reconstruct(directory=str(scene_a), model_preset="tiny", device="cpu",
+                                               use_scene_poses=True, use_scene_intrinsics=True, z_up=True)
+        collection = bpy.data.collections[-1]
+        new_objects = [(o.name, o.type) for o in collection.objects]
+        splat = next(o for o in collection.objects if o.type == "MESH")
+        points = np.empty(len(splat.data.vertices) * 3, np.float32)
+        splat.data.vertices.foreach_get("co", points)
+        points = points.reshape(-1, 3) @ np.array(splat.matrix_world)[:3, :3].T + np.array(splat.matrix_world)[:3, 3]
+        in_front = np.zeros(len(points), bool)
+        for cam in cams:
+            c2w = camera_convert.blender_matrix_to_opencv_c2w(cam.matrix_world)
+            depth = (points - c2w[:3, 3]) @ c2w[:3, 2]
+            in_front |= depth > 0
+        moved = max(float(np.abs(np.array(c.matrix_world) - m).max()) for c, m in zip(cams, matrices_before))
+        for cam in cams:
+            bpy.data.objects.remove(cam)
+        return {"result": sorted(result), "new_objects": new_objects, "cameras_moved": moved,
+                "fraction_in_front": float(in_front.mean()), "splat_matrix_is_identity":
+                bool(np.allclose(np.array(splat.matrix_world), np.eye(4)))}
+
+    @scenario("ply_round_trip")
+    def _():
+        from yonosplat.io.ply import read_ply, write_ply
+
+        g = _random_gaussians(500, seed=4)
+        write_ply(out / "in.ply", g)
+        result_import = bpy.ops.yonosplat.import_ply(filepath=str(out / "in.ply"))
+        obj = bpy.context.view_layer.objects.active
+        result_export = bpy.ops.yonosplat.export_ply(filepath=str(out / "out.ply"))
+        a, b = read_ply(out / "in.ply"), read_ply(out / "out.ply")
+        field = (lambda c, k: c[k] if isinstance(c, dict) else getattr(c, k))
+        diffs = {k: float(np.max(np.abs(np.asarray(field(a, k)) - np.asarray(field(b, k))))) for k in g}
+        # Deleted points stay deleted and the object transform is applied.
+        import bmesh
+
+        bm = bmesh.new()
+        bm.from_mesh(obj.data)
+        bm.verts.ensure_lookup_table()
+        bmesh.ops.delete(bm, geom=[bm.verts[i] for i in range(0, 500, 2)], context="VERTS")
+        bm.to_mesh(obj.data)
+        bm.free()
+        obj.location = (1.0, 2.0, 3.0)
+        bpy.context.view_layer.update()
+        bpy.ops.yonosplat.export_ply(filepath=str(out / "edited.ply"))
+        c = read_ply(out / "edited.ply")
+        kept_means = np.asarray(field(c, "means"))
+        expected = g["means"][1::2] + np.array([1.0, 2.0, 3.0], np.float32)
+        return {"import": sorted(result_import), "export": sorted(result_export), "diffs": diffs,
+                "edited_count": int(len(kept_means)),
+                "edited_error": float(np.max(np.abs(np.sort(kept_means, axis=0) - np.sort(expected, axis=0))))}
+
+    @scenario("ply_bad_inputs")
+    def _():
+        plain = out / "plain.ply"
+        plain.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+                         "property float z\nend_header\n0 0 0\n")
+        before = _data_snapshot()
+        try:
+            bpy.ops.yonosplat.import_ply(filepath=str(plain))
+            import_message = None
+        except RuntimeError as exc:
+            import_message = str(exc)
+        unchanged = _data_snapshot() == before
+        blocker = out / "a_file"
+        blocker.write_text("x")
+        try:
+            bpy.ops.yonosplat.export_ply(filepath=str(blocker / "cannot.ply"))
+            export_message = None
+        except RuntimeError as exc:
+            export_message = str(exc)
+        return {"import_message": import_message, "unchanged": unchanged, "export_message": export_message}
+
+    @scenario("cameras_round_trip")
+    def _():
+        cams = [o for o in bpy.data.collections["projection"].objects if o.type == "CAMERA"]
+        _select_only(cams)
+        bpy.ops.yonosplat.export_cameras(filepath=str(out / "transforms.json"), format="NERFSTUDIO")
+        bpy.ops.yonosplat.export_cameras(filepath=str(out / "colmap"), format="COLMAP")
+        report = {}
+        for label, path in (("nerfstudio", out / "transforms.json"), ("colmap", out / "colmap")):
+            names_before = set(bpy.data.collections.keys())
+            bpy.ops.yonosplat.import_cameras(filepath=str(path))
+            collection = next(bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in names_before)
+            imported = {o["yonosplat_image"]: o for o in collection.objects}
+            errors = []
+            for cam in cams:
+                twin = imported[cam["yonosplat_image"]]
+                errors.append(float(np.abs(np.array(twin.matrix_world) - np.array(cam.matrix_world)).max()))
+                for attr in ("lens", "shift_x", "shift_y"):
+                    errors.append(abs(getattr(twin.data, attr) - getattr(cam.data, attr)))
+            report[label] = {"count": len(imported), "max_error": max(errors)}
+        return report
+
+    @scenario("worker_thread_job")
+    def _():
+        import threading
+        import time
+
+        threads = set()
+        listener = lambda job, stage, fraction: threads.add(threading.current_thread().name)  # noqa: E731
+        jobs.progress_listeners.append(listener)
+        try:
+            job = jobs.ReconstructionJob(runner.ReconstructionRequest(inputs=[str(scene_a)], preset="tiny", device="cpu"))
+            job.start()
+            stages, polls, deadline = set(), 0, time.monotonic() + 300
+            while not job.poll() and time.monotonic() < deadline:
+                stages.add(job.stage)
+                polls += 1
+                time.sleep(0.02)
+        finally:
+            jobs.progress_listeners.remove(listener)
+        return {"finished": job.finished, "error": repr(job.error), "threads": sorted(threads),
+                "main_thread": threading.current_thread().name, "polls": polls,
+                "gaussians": job.outcome.reconstruction.num_gaussians if job.outcome else 0}
+
+    @scenario("worker_process_mode")
+    def _():
+        prefs.backend_mode = "SUBPROCESS"
+        prefs.worker_command = f"{sys.executable} -m yonosplat.worker --preset tiny --device cpu"
+        try:
+            connection = sorted(bpy.ops.yonosplat.test_connection())
+            before = set(bpy.data.collections.keys())
+            result = bpy.ops.yonosplat.reconstruct(filepaths="\n".join(str(scene_a / f"view_{i}.png") for i in range(2)))
+            new = [bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in before]
+            kinds = sorted(o.type for c in new for o in c.objects)
+        finally:
+            prefs.backend_mode, prefs.worker_command = "IN_PROCESS", ""
+            runner.close_workers()
+        return {"connection": connection, "result": sorted(result), "kinds": kinds}
+
+    @scenario("test_connection")
+    def _():
+        prefs.model_preset = "tiny"
+        try:
+            return {"result": sorted(bpy.ops.yonosplat.test_connection())}
+        finally:
+            prefs.model_preset = ""
+
+    @scenario("batch_command")
+    def _():
+        import contextlib
+        import io
+
+        blend = out / "batch" / "scene.blend"
+        code = cli_command.main(["reconstruct", str(scene_a / "view_0.png"), str(scene_a / "view_1.png"),
+                                 "--out", str(blend), "--preset", "tiny", "--device", "cpu", "--zup"])
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr):
+            bad = cli_command.main(["reconstruct", str(scene_a), "--out", str(out / "a_file" / "x.blend"),
+                                    "--preset", "tiny"])
+        # The saved file opens and holds the reconstruction.
+        with bpy.data.libraries.load(str(blend)) as (data_from, _data_to):
+            saved = {"objects": list(data_from.objects), "cameras": list(data_from.cameras)}
+        return {"code": code, "exists": blend.is_file(), "saved": saved, "bad_code": bad,
+                "bad_stderr": stderr.getvalue(), "leftovers": [p.name for p in blend.parent.iterdir() if p.name.startswith(".")]}
+
+    @scenario("disable")
+    def _():
+        bpy.ops.preferences.addon_disable(module=ADDON_MODULE)
+        return {"operators_left": [op for op in OPERATORS if hasattr(bpy.types, f"YONOSPLAT_OT_{op}")],
+                "panel_left": hasattr(bpy.types, "YONOSPLAT_PT_main")}
+
+
+# ====================================================================== pytest side
+
+if __name__ != "__main__":
+    import pytest
+
+    @pytest.fixture(scope="module")
+    def results(tmp_path_factory, extension_zip, run_bpy):
+        out = tmp_path_factory.mktemp("addon_session")
+        proc = run_bpy(__file__, "--session", out, extension_zip, timeout=900)
+        path = out / "results.json"
+        recorded = json.loads(path.read_text()) if path.exists() else {}
+        recorded["_process"] = {"returncode": proc.returncode, "stderr": proc.stderr[-4000:]}
+        return recorded
+
+    def scenario(results, name):
+        record = results.get(name)
+        assert record is not None, f"scenario {name!r} did not run: {results['_process']}"
+        assert record["ok"], record.get("traceback") or record.get("error")
+        return record
+
+    def test_install_registers_everything_without_torch(results):
+        r = scenario(results, "install")
+        assert r["result"] == ["FINISHED"] and r["enabled"]
+        assert all(r["operators"].values()), r["operators"]
+        assert r["panel"] and r["scene_settings"]
+        assert r["torch_imported"] is False
+        assert "/extensions/user_default/yonosplat/" in r["addon_file"].replace(os.sep, "/")
+
+    def test_network_buttons_explain_why_they_are_disabled_offline(results):
+        r = scenario(results, "offline_buttons")
+        assert r["online_access"] is False
+        for message in r["messages"].values():
+            assert "Online access is disabled" in message and "Allow Online Access" in message
+
+    def test_cancel_without_a_run_reports_nothing_to_cancel(results):
+        assert scenario(results, "cancel_when_idle")["result"] == ["CANCELLED"]
+
+    def test_reconstruct_in_background_creates_cameras_and_splats(results):
+        r = scenario(results, "reconstruct")
+        assert r["result"] == ["FINISHED"]
+        assert r["collections"] == ["scene_a"]
+        assert sorted(t for _, t in r["objects"]) == ["CAMERA", "CAMERA", "CAMERA", "MESH"]
+        assert r["camera_images"] == ["view_0.png", "view_1.png", "view_2.png"]
+        assert all(r["camera_backgrounds"])
+        assert r["splat_is_marked"] and r["splat_points"] > 0
+        assert r["render"] == [80, 60]  # the input images' size
+        assert f"{r['splat_points']:,} Gaussians from 3 views" in r["summary"]
+
+    def test_imported_camera_projects_like_opencv_pinhole(results):
+        r = scenario(results, "projection")
+        assert r["points"] == 20
+        assert r["max_error_px"] < 0.01, r
+
+    def test_scene_cameras_convert_to_opencv_for_every_sensor_fit(results):
+        errors = scenario(results, "blender_camera_to_opencv")["errors"]
+        assert len(errors) == 6 and max(errors.values()) < 0.01, errors
+
+    def test_worker_process_mode_reconstructs_through_the_worker(results):
+        r = scenario(results, "worker_process_mode")
+        assert r["connection"] == ["FINISHED"] and r["result"] == ["FINISHED"]
+        assert r["kinds"] == ["CAMERA", "CAMERA", "MESH"]
+
+    def test_failing_reconstruct_changes_nothing(results):
+        r = scenario(results, "reconstruct_fails_unchanged")
+        assert r["message"] is not None and "view_9.png" in r["message"]
+        assert r["unchanged"]
+        assert r["summary"].startswith("Failed:")
+
+    def test_cancel_from_another_thread_stops_the_run_and_changes_nothing(results):
+        r = scenario(results, "cancel_from_thread")
+        assert r["fired"] == [True]
+        assert r["result"] == ["CANCELLED"]
+        assert r["unchanged"]
+        assert "Cancelled" in r["summary"]
+
+    def test_unmatched_scene_cameras_get_a_clear_report(results):
+        r = scenario(results, "scene_cameras_mismatch")
+        assert r["message"] and "do not match" in r["message"] and "other_a" in r["message"]
+        assert r["unchanged"]
+
+    def test_known_scene_cameras_stay_and_the_result_lands_in_their_frame(results):
+        r = scenario(results, "scene_cameras_known_poses")
+        assert r["result"] == ["FINISHED"]
+        assert [t for _, t in r["new_objects"]] == ["MESH"]  # no duplicate cameras
+        assert r["cameras_moved"] == 0.0
+        assert r["splat_matrix_is_identity"]  # Z-up is not applied on top of Blender poses
+        assert r["fraction_in_front"] > 0.99
+
+    def test_ply_round_trip_through_blender_is_exact(results):
+        r = scenario(results, "ply_round_trip")
+        assert r["import"] == ["FINISHED"] and r["export"] == ["FINISHED"]
+        assert max(r["diffs"].values()) < 1e-5, r["diffs"]
+        assert r["edited_count"] == 250 and r["edited_error"] < 1e-5
+
+    def test_ply_without_gaussians_and_unwritable_paths_are_reported(results):
+        r = scenario(results, "ply_bad_inputs")
+        assert r["import_message"] and "plain.ply" in r["import_message"]
+        assert r["unchanged"]
+        assert r["export_message"] and "cannot.ply" in r["export_message"]
+
+    def test_cameras_round_trip_through_both_formats(results):
+        r = scenario(results, "cameras_round_trip")
+        for fmt in ("nerfstudio", "colmap"):
+            assert r[fmt]["count"] == 2
+            assert r[fmt]["max_error"] < 1e-4, r
+
+    def test_job_runs_the_backend_off_the_main_thread(results):
+        r = scenario(results, "worker_thread_job")
+        assert r["finished"] and r["error"] == "None" and r["gaussians"] > 0
+        assert r["threads"] == ["yonosplat-reconstruct"] and r["main_thread"] == "MainThread"
+
+    def test_test_connection_reports_the_backend(results):
+        assert scenario(results, "test_connection")["result"] == ["FINISHED"]
+
+    def test_batch_command_writes_a_blend_and_reports_bad_output(results):
+        r = scenario(results, "batch_command")
+        assert r["code"] == 0 and r["exists"] and not r["leftovers"]
+        assert len(r["saved"]["cameras"]) == 2 and any("splats" in name for name in r["saved"]["objects"])
+        assert r["bad_code"] == 2 and "error:" in r["bad_stderr"] and "x.blend" in r["bad_stderr"]
+
+    def test_demo_writes_blend_render_and_fidelity(tmp_path, repo_root):
+        import subprocess
+
+        code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from yonosplat_addon.demo import write_demo; "
+                "print(json.dumps(write_demo(sys.argv[2], preset='tiny', device='cpu', render_width=48, samples=4)))")
+        proc = subprocess.run([sys.executable, "-c", code, str(repo_root), str(tmp_path / "demo")],
+                              capture_output=True, text=True, timeout=600,
+                              env=dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user")))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        summary = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert Path(summary["blend"]).is_file() and Path(summary["render"]).is_file()
+        assert summary["gaussians"] > 0 and summary["views"] >= 2
+        assert json.loads((tmp_path / "demo" / "demo.json").read_text())["gaussians"] == summary["gaussians"]
+        from PIL import Image
+
+        assert Image.open(summary["render"]).size == tuple(summary["render_size"])
+
+    def test_disable_unregisters_everything(results):
+        r = scenario(results, "disable")
+        assert r["operators_left"] == [] and r["panel_left"] is False
+
+
+if __name__ == "__main__" and "--session" in sys.argv:
+    session(Path(sys.argv[sys.argv.index("--session") + 1]), sys.argv[sys.argv.index("--session") + 2])
