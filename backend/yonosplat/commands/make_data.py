@@ -111,9 +111,13 @@ def run(args) -> int:
     started = _now()
     try:
         device = _render(command, log_path, len(todo), args.frames, args.seed, split_of, packer)
-    finally:
-        packer.flush()  # finished scenes are kept even when interrupted
-        shutil.rmtree(staging / "partial", ignore_errors=True)
+    except BaseException:
+        packer.flush()  # scenes rendered before an interruption or failure are kept
+        packer.remove_partial()
+        if not isinstance(sys.exc_info()[1], UserError):  # keep the log for a failed render
+            shutil.rmtree(staging, ignore_errors=True)
+        raise
+    packer.flush()
     seconds = _now() - started
     _write_summary(out, args, width, height, formats, len(todo), seconds, device)
     shutil.rmtree(staging, ignore_errors=True)
@@ -228,6 +232,11 @@ class ScenePacker:
             self.pending[split].append(re10k.make_example(key, encoded, c2w, k_norm, url=f"synthetic:{meta['kind']}-{meta['path']}"))
             if len(self.pending[split]) >= self.chunk_size:
                 self._write_chunk(split)
+
+    def remove_partial(self) -> None:
+        """Drop scene folders that an interruption left half-written."""
+        for partial in (self.out / "nerfstudio").glob("*/.*.partial"):
+            shutil.rmtree(partial, ignore_errors=True)
 
     def flush(self) -> None:
         for split in ("train", "test"):
