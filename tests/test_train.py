@@ -97,3 +97,57 @@ def test_targets_follow_the_predicted_frame_under_a_similarity():
     aligned, s = targets_in_predicted_frame(gt_ctx, gt_tgt, pred_ctx)
     assert float(s) == pytest.approx(scale, rel=1e-4)
     assert torch.allclose(aligned, similarity(gt_tgt), atol=1e-4)
+
+
+# -- a tiny RE10K-style dataset, rendered from random Gaussians ----------------------------
+
+def look_at(centre: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """OpenCV camera-to-world at ``centre`` looking at ``target`` (y down)."""
+    forward = (target - centre) / (target - centre).norm()
+    right = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0]), forward)
+    right = right / right.norm()
+    down = torch.linalg.cross(forward, right)
+    c2w = torch.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, centre
+    return c2w
+
+
+def write_dataset(root: Path, scenes: int = 2, frames: int = 8, size: int = 56) -> Path:
+    """RE10K-style chunks (one per scene) under root/train, from 400 random Gaussians per
+    scene seen by cameras on an arc; returns root."""
+    import numpy as np
+
+    from yonosplat.data import re10k
+    from yonosplat.geometry import invert_rigid as inverse
+    from yonosplat.render import rasterize
+
+    mapping = {}
+    for index in range(scenes):
+        g = torch.Generator().manual_seed(100 + index)
+        n = 400
+        means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([2.0, 2.0, 1.0])
+        scales = 0.05 + 0.1 * torch.rand(n, 3, generator=g)
+        quats = torch.randn(n, 4, generator=g)
+        colors = torch.rand(n, 3, generator=g)
+        opacities = 0.6 + 0.4 * torch.rand(n, generator=g)
+        angles = torch.linspace(-0.35, 0.35, frames)
+        c2w = torch.stack([look_at(torch.stack([3 * a.sin(), torch.tensor(0.1), -3 * a.cos()]), torch.zeros(3))
+                           for a in angles])
+        K_norm = torch.tensor([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]]).expand(frames, 3, 3)
+        K_pix = K_norm.clone()
+        K_pix[:, :2] *= size
+        with torch.no_grad():
+            images, _, _ = rasterize(means, quats, scales, opacities, colors, inverse(c2w), K_pix, size, size,
+                                     backgrounds=torch.full((frames, 3), 0.2))
+        pixels = (images.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+        example = re10k.make_example(f"scene{index}", list(pixels), c2w.double().numpy(), K_norm.double().numpy())
+        name = f"{index:06d}.torch"
+        re10k.write_chunk(root / "train" / name, [example])
+        mapping[example["key"]] = name
+    re10k.write_index(root / "train", mapping)
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("train_data"))

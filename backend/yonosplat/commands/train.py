@@ -41,6 +41,9 @@ def register(subparsers) -> None:
     g.add_argument("--min-views", type=int, default=2, help="fewest context views per step")
     g.add_argument("--max-views", type=int, default=32, help="most context views per step")
     g.add_argument("--targets", type=int, default=4, help="target views rendered per scene")
+    g.add_argument("--min-gap", type=int, default=None, help="fewest frames spanned by the context views (default: the dataset's)")
+    g.add_argument("--max-gap", type=int, default=None, help="most frames spanned by the context views")
+    g.add_argument("--flip", type=float, default=0.5, help="probability of a horizontal flip per scene")
     g.add_argument("--image-size", type=_image_size, default=None, metavar="HxW", help="training resolution (default: the preset's)")
     g = p.add_argument_group("optimisation")
     g.add_argument("--lr", type=float, default=2e-4, help="learning rate of the heads")
@@ -73,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         out=args.out, data=list(args.data), steps=args.steps, preset=args.preset, init=args.init,
         resume=args.resume, batch_size=args.batch_size, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult,
         weight_decay=args.weight_decay, warmup=args.warmup, clip=args.clip, min_views=args.min_views,
-        max_views=args.max_views, targets=args.targets, image_size=args.image_size, t_start=args.t_start,
+        max_views=args.max_views, targets=args.targets,
+        min_gap=args.min_gap, max_gap=args.max_gap, flip=args.flip, image_size=args.image_size, t_start=args.t_start,
         t_end=args.t_end, gt_final=args.gt_final, intrinsics_dropout=args.intrinsics_dropout, dtype=args.dtype,
         checkpointing=args.checkpointing, val_every=args.val_every, save_every=args.save_every,
         log_every=args.log_every, device=args.device, seed=args.seed, workers=args.workers, lpips=args.lpips,

@@ -14,7 +14,7 @@ import json
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -51,6 +51,9 @@ class TrainSettings:
     min_views: int = 2
     max_views: int = 32
     targets: int = 4
+    min_gap: int | None = None  # frames spanned by the context views (None = the dataset's default)
+    max_gap: int | None = None
+    flip: float = 0.5  # probability of a horizontal flip per scene
     image_size: tuple[int, int] | None = None  # (H, W); None = the preset's
     t_start: int | None = None  # None = 80% of --steps
     t_end: int | None = None  # None = --steps
@@ -101,8 +104,10 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append(f"--steps must be at least 1 (got {s.steps})")
     if s.batch_size < 1:
         problems.append(f"--batch-size must be at least 1 (got {s.batch_size})")
-    if not 1 <= s.min_views <= s.max_views:
-        problems.append(f"need 1 <= --min-views <= --max-views (got {s.min_views}, {s.max_views})")
+    if not 2 <= s.min_views <= s.max_views:
+        problems.append(f"need 2 <= --min-views <= --max-views (got {s.min_views}, {s.max_views})")
+    if not 0 <= s.flip <= 1:
+        problems.append(f"--flip must lie in [0, 1] (got {s.flip})")
     if s.targets < 1:
         problems.append(f"--targets must be at least 1 (got {s.targets})")
     if s.lr <= 0 or s.backbone_lr_mult < 0 or s.weight_decay < 0 or s.clip < 0:
@@ -197,6 +202,7 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     ``cancel`` is an object with ``is_set()`` (threading.Event): when it is set, the run saves
     its state at the last completed step and raises Cancelled. Ctrl-C does the same.
     """
+    s = _with_saved_data(s)
     validate_settings(s)
     ctx = ddp.context_from_env()
     device = ddp.resolve_device(s.device, ctx)
@@ -204,9 +210,17 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     log = log or (lambda message: print(message, flush=True))
     main_log = log if ctx.is_main else (lambda message: None)
     try:
-        return _train(s, ctx, device, batches or default_batches, progress and ctx.is_main, cancel, main_log)
+        return _train(s, ctx, device, batches, progress and ctx.is_main, cancel, main_log)
     finally:
         ddp.destroy_process_group()
+
+
+def _with_saved_data(s: TrainSettings) -> TrainSettings:
+    """--resume without --data reads the same folders the run was started with."""
+    saved = Path(s.out) / "settings.json"
+    if s.resume and not s.data and saved.is_file():
+        return replace(s, data=list(json.loads(saved.read_text()).get("data", [])))
+    return s
 
 
 def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
@@ -252,8 +266,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     if ctx.enabled:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
-    stream = batches(s, image_size, ctx.rank, ctx.world_size, start_step)
-    val_batch = None
+    stream = (batches or default_batches)(s, image_size, ctx.rank, ctx.world_size, start_step)
+    val_batch = _to_device(validation_batch(s, image_size), device) if ctx.is_main and batches is None else None
     weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0)
     dtype = autocast_dtype(s.dtype)
     t_start, t_end = s.resolved_mix_forcing()
@@ -277,8 +291,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             if cancel is not None and cancel.is_set():
                 raise Cancelled(f"training cancelled at step {step}")
             batch = _to_device(next(stream), device)
-            if val_batch is None:
-                val_batch = batch  # a fixed batch to watch renders improve on
+            if val_batch is None and ctx.is_main:
+                val_batch = batch  # batches from elsewhere: watch the first one improve
             p_gt = gt_pose_probability(step, t_start, t_end, s.gt_final)
             use_gt = use_ground_truth_poses(p_gt, generator)
             give_k = not use_ground_truth_poses(s.intrinsics_dropout, generator)
@@ -320,10 +334,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 last_row = row
                 if ctx.is_main:
                     metrics.append(row)
-            if (s.val_every and step % s.val_every == 0) or is_last:
-                val_row = _validate(model, val_batch, step, run_dir, ctx, dtype, model_cfg.sh_degree)
-                if ctx.is_main:
-                    metrics.append(val_row)
+            if ctx.is_main and ((s.val_every and step % s.val_every == 0) or is_last):
+                metrics.append(_validate(model, val_batch, step, run_dir, dtype, model_cfg.sh_degree))
             if (s.save_every and step % s.save_every == 0) or is_last:
                 _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
     except (KeyboardInterrupt, Cancelled):
@@ -356,9 +368,10 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 @torch.no_grad()
-def _validate(model, batch, step, run_dir, ctx, dtype, sh_degree) -> dict:
-    """Render the fixed batch with ground-truth poses and with predicted poses; rank 0 saves
-    the grid (context | target GT | render with GT poses) of its first scene."""
+def _validate(model, batch, step, run_dir, dtype, sh_degree) -> dict:
+    """Render the fixed batch with ground-truth poses and with predicted poses (rank 0
+    only, on the bare module: no collective runs); save the grid
+    (context | target GT | render with GT poses) of its first scene."""
     from .losses import psnr
 
     model.eval()
@@ -370,9 +383,8 @@ def _validate(model, batch, step, run_dir, ctx, dtype, sh_degree) -> dict:
     row = {"step": step, "val_psnr": float(psnr(posed.renders, batch["target"]["image"])),
            "val_psnr_pred_poses": float(psnr(pose_free.renders, batch["target"]["image"])),
            "val_pose_rot_rad": pose_free.parts["pose_rot_rad"]}
-    if ctx.is_main:
-        save_image_grid(batch["context"]["image"][0], batch["target"]["image"][0], posed.renders[0],
-                        run_dir / "val" / f"step_{step:06d}.png")
+    save_image_grid(batch["context"]["image"][0], batch["target"]["image"][0], posed.renders[0],
+                    run_dir / "val" / f"step_{step:06d}.png")
     return row
 
 
@@ -409,3 +421,9 @@ def default_batches(s: TrainSettings, image_size, rank: int, world_size: int, st
     from .batches import batches_from_folders
 
     return batches_from_folders(s, image_size, rank, world_size, start_step)
+
+
+def validation_batch(s: TrainSettings, image_size) -> dict:
+    from .batches import validation_batch as fixed_batch
+
+    return fixed_batch(s, image_size)

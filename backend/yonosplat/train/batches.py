@@ -1,0 +1,79 @@
+"""This rank's stream of training batches from the --data folders (yonosplat.data).
+
+Global batch g = step * world_size + rank: every rank reads a different batch at every
+step (DistributedSampler-like sharding), every rank makes exactly one batch per step
+(so no rank waits on another at the end of an epoch), and a resumed run starts from the
+batch it would have read next. Batches come from the data engineer's ViewCountBatchSampler,
+which gives a whole batch one context-view count; the epoch is g // batches_per_epoch.
+
+The loop takes batches in the nested form of objective.py; `nest` converts the dataset's
+flat keys (context_images, context_c2w, ...) to it.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import torch
+from torch.utils.data import DataLoader
+
+from ..errors import InputError
+from ..data.dataset import SamplingConfig, ViewCountBatchSampler, ViewDataset, collate
+
+VALIDATION_VIEWS = 5  # context views of the fixed validation batch (clamped to --min/--max-views)
+
+
+def sampling_config(s, image_size: tuple[int, int]) -> SamplingConfig:
+    defaults = SamplingConfig()
+    return SamplingConfig(
+        image_size=tuple(image_size), min_context=s.min_views, max_context=s.max_views, num_targets=s.targets,
+        min_frame_gap=s.min_gap if s.min_gap is not None else defaults.min_frame_gap,
+        max_frame_gap=s.max_gap if s.max_gap is not None else defaults.max_frame_gap,
+        flip_probability=s.flip, seed=s.seed,
+    )
+
+
+def nest(batch: dict) -> dict:
+    """Flat dataset batch -> {"context": {...}, "target": {...}} as objective.py reads it."""
+    def views(prefix: str) -> dict:
+        return {
+            "image": batch[f"{prefix}_images"],
+            "extrinsics": batch[f"{prefix}_c2w"],
+            "intrinsics": batch[f"{prefix}_K"],
+            "near": batch["near"][:, None].expand(-1, batch[f"{prefix}_images"].shape[1]),
+            "far": batch["far"][:, None].expand(-1, batch[f"{prefix}_images"].shape[1]),
+        }
+
+    return {"context": views("context"), "target": views("target"), "key": batch.get("key")}
+
+
+def batches_from_folders(s, image_size: tuple[int, int], rank: int, world_size: int, start_step: int) -> Iterator[dict]:
+    """Endless batches for ``rank``, starting at ``start_step``."""
+    dataset = ViewDataset(s.data, sampling_config(s, image_size), split="train")
+    sampler = ViewCountBatchSampler(len(dataset), s.batch_size, s.min_views, s.max_views, seed=s.seed, shuffle=True)
+    per_epoch = len(sampler)
+    global_index = start_step * world_size + rank
+    while True:
+        epoch, offset = divmod(global_index, per_epoch)
+        sampler.set_epoch(epoch)
+        dataset.set_epoch(epoch)
+        planned = list(sampler)
+        # This rank's batches of the epoch: offset, offset + world_size, ...
+        mine = planned[offset::world_size]
+        loader = DataLoader(dataset, batch_sampler=mine, collate_fn=collate, num_workers=s.workers)
+        for batch in loader:
+            yield nest(batch)
+            global_index += world_size
+
+
+def validation_batch(s, image_size: tuple[int, int]) -> dict:
+    """A fixed batch for the validation grid: the held-out split when the data has one,
+    otherwise the first training scene; epoch 0, so every run and resume sees the same."""
+    config = sampling_config(s, image_size)
+    config.flip_probability = 0.0
+    try:
+        dataset = ViewDataset(s.data, config, split="test")
+    except InputError:
+        dataset = ViewDataset(s.data, config, split="train")
+    views = min(s.max_views, max(s.min_views, VALIDATION_VIEWS))
+    return nest(collate([dataset[(0, views)]]))
