@@ -1,0 +1,272 @@
+"""The Python API: `load_model` and `reconstruct`.
+
+    model = load_model()                                  # bundled default model
+    model = load_model("re10k_224x224_ctx2to32.ckpt")     # the authors' weights
+    scene = reconstruct(model, ["a.jpg", "b.jpg", "c.jpg"])                 # pose-free, uncalibrated
+    scene = reconstruct(model, images, intrinsics=K)                         # calibrated
+    scene = reconstruct(model, images, intrinsics=K, c2w=poses)              # posed
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint
+from .errors import Cancelled, InputError
+from .geometry import check_rigid, normalize_poses
+from .io.images import load_images, prepare_views
+from .model import YoNoSplat, get_preset, to_world
+from .reconstruction import Reconstruction
+
+DEFAULT_MODEL = Path(__file__).parent / "weights" / "default.safetensors"
+DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
+          "fp16": torch.float16, "float16": torch.float16}
+
+ProgressFn = Callable[[str, float], None]
+
+
+class CancelFlag(Protocol):
+    def is_set(self) -> bool: ...
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device} was asked for, but this torch build sees no CUDA GPU; use --device cpu")
+    return device
+
+
+def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
+    if dtype is None:
+        return torch.float32
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    try:
+        return DTYPES[str(dtype).lower()]
+    except KeyError:
+        raise InputError(f"unknown dtype {dtype!r}; choose fp32 or bf16") from None
+
+
+def load_model(
+    checkpoint: str | Path | None = None,
+    device: str | torch.device = "auto",
+    preset: str | None = None,
+    trust_checkpoint: bool = False,
+) -> YoNoSplat:
+    """Load a network ready for `reconstruct`.
+
+    checkpoint: a path (our .safetensors + .json, a folder, or an official .ckpt), or
+        None for the model bundled with the package.
+    preset: with no checkpoint, a freshly initialised (seeded, untrained) network of that
+        size -- for tests; with an official .ckpt, the layout to build (default official).
+    trust_checkpoint: allow full unpickling of .ckpt files (runs code from the file).
+
+    The returned module has an ``info`` dict: name, trained, source.
+    """
+    if checkpoint is not None:
+        model, info = load_checkpoint(checkpoint, trust=trust_checkpoint, preset=preset or "official")
+    elif preset is not None:
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            model = YoNoSplat(get_preset(preset))
+        info = {"name": f"{preset} (untrained, random weights)", "trained": False, "source": None}
+    elif DEFAULT_MODEL.is_file():
+        model, info = load_checkpoint(DEFAULT_MODEL)
+    else:
+        warnings.warn("no trained default model is bundled; using an UNTRAINED tiny network, whose output is "
+                      "meaningless. Pass a checkpoint (see `yonosplat download-weights`).", stacklevel=2)
+        return load_model(device=device, preset="tiny")
+    model.info = info
+    return model.eval().to(resolve_device(device))
+
+
+def _progress_hooks(model: YoNoSplat, progress: ProgressFn | None, cancel: CancelFlag | None, start: float, span: float):
+    """Report progress and honour cancellation between decoder blocks of the forward pass."""
+    blocks = list(model.backbone.decoder)
+    handles = []
+
+    def make_hook(index: int):
+        def hook(module, args):
+            if cancel is not None and cancel.is_set():
+                raise Cancelled("reconstruction cancelled")
+            if progress is not None:
+                progress("running the network", start + span * index / len(blocks))
+        return hook
+
+    for i, block in enumerate(blocks):
+        handles.append(block.register_forward_pre_hook(make_hook(i)))
+    return handles
+
+
+def _check_cancel(cancel: CancelFlag | None) -> None:
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("reconstruction cancelled")
+
+
+def reconstruct(
+    model: YoNoSplat,
+    images: Sequence[str | Path | np.ndarray],
+    intrinsics: np.ndarray | Sequence[np.ndarray] | None = None,
+    c2w: np.ndarray | Sequence[np.ndarray] | None = None,
+    prune_threshold: float = 0.005,
+    dtype: str | torch.dtype | None = None,
+    progress: ProgressFn | None = None,
+    cancel: CancelFlag | None = None,
+    names: Sequence[str] | None = None,
+    head_chunk: int = 8,
+) -> Reconstruction:
+    """Images -> a Gaussian scene with cameras.
+
+    images: file paths or uint8 HxWx3 arrays, any size (resized and centre-cropped to the
+        network's input size; intrinsics are mapped accordingly).
+    intrinsics: (V, 3, 3) pixel K of those images (calibrated mode), else the network's
+        predicted focal with a centred principal point conditions it.
+    c2w: (V, 4, 4) OpenCV camera-to-world poses (posed mode): normalised as in training,
+        and the result is mapped back into the caller's frame and scale. Without them the
+        predicted poses are used and the scene lives in the first camera's frame.
+    prune_threshold: drop Gaussians with opacity below it (0 keeps all, in network order).
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    report = progress or (lambda stage, fraction: None)
+    report("loading images", 0.0)
+    arrays, loaded_names = _load(images)
+    names = list(names) if names is not None else loaded_names
+    views = len(arrays)
+    if views == 0:
+        raise InputError("no images given")
+    height, width = model.cfg.image_size
+    prepared = prepare_views(arrays, size=(width, height), intrinsics=intrinsics, names=names)
+    poses = _validate_poses(c2w, views)
+    timings["load_s"] = time.perf_counter() - t0
+    _check_cancel(cancel)
+
+    device = next(model.parameters()).device
+    autocast = resolve_dtype(dtype)
+    pixels = torch.from_numpy(prepared.pixels)[None].to(device)
+    K_norm = prepared.normalized_model_intrinsics()
+    K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)
+
+    t1 = time.perf_counter()
+    hooks = _progress_hooks(model, progress, cancel, 0.05, 0.85)
+    try:
+        with torch.no_grad():
+            out = model(pixels, K_tensor, autocast_dtype=None if autocast == torch.float32 else autocast,
+                        head_chunk=head_chunk)
+    finally:
+        for handle in hooks:
+            handle.remove()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    timings["network_s"] = time.perf_counter() - t1
+    _check_cancel(cancel)
+    report("building the scene", 0.92)
+
+    if poses is not None:
+        normalized, scale = normalize_poses(torch.from_numpy(poses).double())
+        gaussians = to_world(out, normalized.float()[None].to(device))
+        to_caller = poses[0].astype(np.float64) @ np.diag([float(scale), float(scale), float(scale), 1.0])
+        cameras = poses.astype(np.float32)
+    else:
+        gaussians = to_world(out, out.c2w)
+        to_caller = np.eye(4)
+        cameras = out.c2w[0].double().cpu().numpy().astype(np.float32)
+
+    result = _to_reconstruction(gaussians, to_caller, out, prepared, cameras)
+    result.images = prepared.crops_uint8
+    result.sources = names
+    result.poses_given = poses is not None
+    result.intrinsics_given = intrinsics is not None
+    if prune_threshold > 0:
+        result = result.subset(result.opacities >= prune_threshold)
+    timings["total_s"] = time.perf_counter() - t0
+    info = getattr(model, "info", {})
+    result.info = {
+        "model": info.get("name", model.cfg.name),
+        "model_trained": bool(info.get("trained", False)),
+        "preset": model.cfg.name,
+        "device": str(device),
+        "dtype": str(autocast).replace("torch.", ""),
+        "views": views,
+        "gaussians": result.num_gaussians,
+        "gaussians_before_pruning": int(out.opacities.numel()),
+        "prune_threshold": prune_threshold,
+        "timings": timings,
+    }
+    report("done", 1.0)
+    return result
+
+
+def _load(images: Sequence[str | Path | np.ndarray]) -> tuple[list[np.ndarray], list[str]]:
+    if isinstance(images, np.ndarray) and images.ndim == 4:
+        images = list(images)
+    if isinstance(images, (str, Path)):
+        raise InputError(f"images must be a list of paths or arrays; got the single path {images!s}, "
+                         "wrap it in a list or use yonosplat.io.images.collect_inputs for folders and videos")
+    if all(isinstance(i, np.ndarray) for i in images):
+        return list(images), [f"array {i}" for i in range(len(images))]
+    if any(isinstance(i, np.ndarray) for i in images):
+        raise InputError("mix of arrays and paths in images; give all paths or all arrays")
+    return load_images(list(images))
+
+
+def _validate_poses(c2w, views: int) -> np.ndarray | None:
+    if c2w is None:
+        return None
+    poses = np.asarray(c2w, dtype=np.float64)
+    if poses.shape != (views, 4, 4):
+        raise InputError(f"c2w has shape {poses.shape}; give one 4x4 camera-to-world matrix per image ({views}, 4, 4)")
+    try:
+        check_rigid(torch.from_numpy(poses), what="c2w pose")
+        if views > 1:
+            normalize_poses(torch.from_numpy(poses))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    return poses
+
+
+def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras: np.ndarray) -> Reconstruction:
+    """Tensors (batch 1) -> numpy, with a similarity transform into the caller's frame."""
+    scale = float(np.cbrt(np.linalg.det(to_caller[:3, :3])))
+    rot = to_caller[:3, :3] / scale
+    means = gaussians.means[0].double().cpu().numpy() @ to_caller[:3, :3].T + to_caller[:3, 3]
+    cov = gaussians.covariances[0].double().cpu().numpy()
+    cov = (scale**2) * (rot @ cov @ rot.T)
+    rotations = gaussians.rotations[0].double()
+    if not np.allclose(rot, np.eye(3)):
+        from .geometry import matrix_to_quat, quat_to_matrix
+        rotations = matrix_to_quat(torch.from_numpy(rot) @ quat_to_matrix(rotations))
+    views, pixels = out.local_means.shape[1:3]
+    width, height = prepared.model_size
+    focal_model = out.focal[0].double().cpu().numpy() * [width, height]
+    model_K = prepared.model_intrinsics
+    if model_K is None:  # the predicted focal with a centred principal point
+        model_K = np.zeros((views, 3, 3))
+        model_K[:, 0, 0], model_K[:, 1, 1] = focal_model[:, 0], focal_model[:, 1]
+        model_K[:, 0, 2], model_K[:, 1, 2], model_K[:, 2, 2] = width / 2, height / 2, 1
+    original_K = np.stack([prepared.k_to_original(model_K[i], i) for i in range(views)])
+    focal_original = np.stack([[focal_model[i, 0] / c.scale_x, focal_model[i, 1] / c.scale_y]
+                               for i, c in enumerate(prepared.crops)])
+    return Reconstruction(
+        means=means.astype(np.float32),
+        covariances=cov.astype(np.float32),
+        scales=(gaussians.scales[0].double().cpu().numpy() * scale).astype(np.float32),
+        rotations=rotations.cpu().numpy().astype(np.float32),
+        opacities=gaussians.opacities[0].float().cpu().numpy(),
+        sh=gaussians.sh[0].float().cpu().numpy(),
+        view_index=np.repeat(np.arange(views, dtype=np.int32), pixels),
+        c2w=cameras,
+        intrinsics=original_K.astype(np.float32),
+        image_sizes=prepared.image_sizes.astype(np.int32),
+        predicted_focal=focal_original.astype(np.float32),
+        model_intrinsics=model_K.astype(np.float32),
+        model_size=(width, height),
+    )

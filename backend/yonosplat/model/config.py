@@ -1,0 +1,90 @@
+"""Network sizes. One code path serves every size; a preset only changes the numbers.
+
+`official` reproduces the released YoNoSplat layout tensor for tensor (DINOv2 ViT-L/14 with
+registers, 36 alternating frame/global decoder blocks, 5-block heads). The small presets
+keep the same structure for CPU tests and for training on modest hardware.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "official"
+    image_size: tuple[int, int] = (224, 224)  # (height, width) the model was trained for
+    patch_size: int = 14
+    # DINOv2 encoder.
+    embed_dim: int = 1024  # shared by encoder and decoder (ICE is added between them)
+    encoder_depth: int = 24
+    encoder_heads: int = 16
+    encoder_registers: int = 4
+    pos_embed_size: int = 518  # pretraining resolution of the position embedding
+    # Alternating frame/global decoder.
+    decoder_depth: int = 36
+    decoder_heads: int = 16
+    decoder_registers: int = 5
+    rope_frequency: float = 100.0
+    # Heads (centre, Gaussian parameters, camera).
+    head_dim: int = 1024
+    head_depth: int = 5
+    head_heads: int = 16
+    camera_dim: int = 512
+    upsample: int = 2  # patch tokens are upsampled by this factor before the heads
+    mlp_ratio: float = 4.0
+    # Intrinsic conditioning and Gaussian parameterisation.
+    ice_degree: int = 4  # real spherical harmonics of the ray direction up to this degree
+    sh_degree: int = 0
+    scale_multiplier: float = 0.001
+    scale_max: float = 0.3
+
+    @property
+    def head_patch_size(self) -> int:
+        return self.patch_size // self.upsample
+
+    @property
+    def num_sh(self) -> int:
+        return (self.sh_degree + 1) ** 2
+
+    @property
+    def gaussian_channels(self) -> int:
+        # opacity logit, 3 scales, quaternion, SH coefficients per colour channel
+        return 1 + 3 + 4 + 3 * self.num_sh
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown model config keys {unknown}")
+        values = dict(data)
+        if "image_size" in values:
+            values["image_size"] = tuple(values["image_size"])
+        return cls(**values)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "official": ModelConfig(),
+    # ~8M parameters: trains on a CPU in hours, runs in well under a second.
+    "small": ModelConfig(
+        name="small", embed_dim=256, encoder_depth=6, encoder_heads=4, pos_embed_size=224,
+        decoder_depth=8, decoder_heads=4, head_dim=192, head_depth=2, head_heads=4, camera_dim=128,
+    ),
+    # ~1M parameters: for tests.
+    "tiny": ModelConfig(
+        name="tiny", embed_dim=64, encoder_depth=2, encoder_heads=2, pos_embed_size=224,
+        decoder_depth=4, decoder_heads=2, head_dim=64, head_depth=1, head_heads=2, camera_dim=32,
+    ),
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,136 @@
+"""Transformer building blocks shared by the encoder, the decoder and the heads.
+
+Attribute names follow the released checkpoint (qkv, proj, ls1.gamma, mlp.fc1 ...) so its
+tensors load without renaming. Attention always goes through
+`scaled_dot_product_attention`: memory stays linear in the token count.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def layer_norm(dim: int) -> nn.LayerNorm:
+    return nn.LayerNorm(dim, eps=1e-6)
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int, out: int | None = None):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, out or dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class LayerScale(nn.Module):
+    def __init__(self, dim: int, init: float):
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), init))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.gamma
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping patches -> tokens (B, h*w, dim), optionally layer-normed."""
+
+    def __init__(self, patch: int, in_channels: int, dim: int, norm: bool = False):
+        super().__init__()
+        self.proj = nn.Conv2d(in_channels, dim, kernel_size=patch, stride=patch)
+        self.norm = layer_norm(dim) if norm else nn.Identity()
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.norm(self.proj(x).flatten(2).transpose(1, 2))
+
+
+class RoPE2D(nn.Module):
+    """2D rotary position embedding: half of each head's channels rotate with the token's
+    row, the other half with its column. Positions are integer (row, col) pairs."""
+
+    def __init__(self, frequency: float = 100.0):
+        super().__init__()
+        self.frequency = frequency
+
+    def _rotate(self, x: Tensor, pos: Tensor) -> Tensor:
+        dim = x.shape[-1]
+        inv_freq = 1.0 / (self.frequency ** (torch.arange(0, dim, 2, device=x.device, dtype=torch.float32) / dim))
+        angles = pos.to(torch.float32)[..., None] * inv_freq  # (B, N, dim/2)
+        angles = torch.cat([angles, angles], dim=-1)[:, None]  # (B, 1, N, dim)
+        cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+        first, second = x.chunk(2, dim=-1)
+        rotated_half = torch.cat([-second, first], dim=-1)
+        return x * cos + rotated_half * sin
+
+    def forward(self, x: Tensor, positions: Tensor) -> Tensor:
+        """x: (B, heads, N, head_dim); positions: (B, N, 2) as (row, col)."""
+        rows, cols = x.chunk(2, dim=-1)
+        return torch.cat([self._rotate(rows, positions[..., 0]), self._rotate(cols, positions[..., 1])], dim=-1)
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, qk_norm: bool = False, rope: RoPE2D | None = None):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.proj = nn.Linear(dim, dim)
+        head_dim = dim // heads
+        if qk_norm:
+            self.q_norm = nn.LayerNorm(head_dim)
+            self.k_norm = nn.LayerNorm(head_dim)
+        else:
+            self.q_norm = self.k_norm = nn.Identity()
+        self.rope = rope
+
+    def forward(self, x: Tensor, positions: Tensor | None = None) -> Tensor:
+        batch, tokens, dim = x.shape
+        qkv = self.qkv(x).reshape(batch, tokens, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)
+        q, k = self.q_norm(q).to(v.dtype), self.k_norm(k).to(v.dtype)
+        if self.rope is not None:
+            q, k = self.rope(q, positions), self.rope(k, positions)
+        x = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(x.transpose(1, 2).reshape(batch, tokens, dim))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block; LayerScale when `layer_scale` is given."""
+
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        mlp_ratio: float = 4.0,
+        layer_scale: float | None = None,
+        qk_norm: bool = False,
+        rope: RoPE2D | None = None,
+    ):
+        super().__init__()
+        self.norm1 = layer_norm(dim)
+        self.attn = Attention(dim, heads, qk_norm=qk_norm, rope=rope)
+        self.ls1 = LayerScale(dim, layer_scale) if layer_scale else nn.Identity()
+        self.norm2 = layer_norm(dim)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.ls2 = LayerScale(dim, layer_scale) if layer_scale else nn.Identity()
+
+    def forward(self, x: Tensor, positions: Tensor | None = None) -> Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), positions))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+def grid_positions(batch: int, rows: int, cols: int, device: torch.device, offset: int = 0) -> Tensor:
+    """(batch, rows*cols, 2) integer (row, col) positions in row-major order."""
+    r = torch.arange(rows, device=device)
+    c = torch.arange(cols, device=device)
+    grid = torch.stack(torch.meshgrid(r, c, indexing="ij"), dim=-1).reshape(1, rows * cols, 2)
+    return (grid + offset).expand(batch, -1, -1)
+
+
+def with_special_positions(positions: Tensor, num_special: int) -> Tensor:
+    """Prepend (0, 0) positions for register tokens (patch positions start at 1)."""
+    zeros = positions.new_zeros(positions.shape[0], num_special, 2)
+    return torch.cat([zeros, positions], dim=1)
