@@ -1,0 +1,225 @@
+"""Benchmark the splat object in Blender (bpy module) with a million Gaussians.
+
+Measures, on this machine:
+- build: build_splat_object (mesh, attributes, modifier, material);
+- export: splat_object_to_arrays (identity, and with a rotated/scaled object), and
+  writing the 3DGS PLY file (yonosplat.io.ply when present, else a numpy writer here);
+- preview: depsgraph evaluation of the splat modifier at the default preview density
+  (the Python depsgraph is the viewport one, so Is Viewport is true), first and repeated,
+  and at full density (what a render evaluates);
+- Blender's own PLY importer (bpy.ops.wm.ply_import) on the same PLY file;
+- fidelity: a Cycles render of 300 splats against a brute-force 3DGS reference (PSNR).
+
+Run:  .venv/bin/python benchmarks/bench_addon.py [--count 1000000]
+Writes benchmarks/results/addon.json and addon.md (and addon.fidelity.png).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+sys.path[:0] = [str(REPO / "backend"), str(REPO / "tests")]
+# Import the splat package without the add-on's registration module (not measured here).
+_package = types.ModuleType("yonosplat_addon")
+_package.__path__ = [str(REPO / "yonosplat_addon")]
+sys.modules.setdefault("yonosplat_addon", _package)
+
+import bpy  # noqa: E402
+import mathutils  # noqa: E402
+
+from yonosplat.io.atomic import atomic_write  # noqa: E402
+from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays  # noqa: E402
+from yonosplat_addon.splats.nodes import input_identifier  # noqa: E402
+
+
+def timed(function, *args, **kwargs):
+    start = time.perf_counter()
+    value = function(*args, **kwargs)
+    return value, time.perf_counter() - start
+
+
+def random_gaussians(count: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    quats = rng.normal(size=(count, 4)).astype(np.float32)
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    return {
+        "means": rng.uniform(-2, 2, (count, 3)).astype(np.float32),
+        "scales": rng.uniform(0.002, 0.02, (count, 3)).astype(np.float32),
+        "rotations": quats,
+        "opacities": rng.uniform(0.05, 1.0, count).astype(np.float32),
+        "sh": rng.normal(size=(count, 1, 3)).astype(np.float32),
+    }
+
+
+def write_ply(path: Path, arrays: dict) -> str:
+    """The standard 3DGS layout; yonosplat.io.ply when it exists."""
+    try:
+        from yonosplat.io.ply import write_ply as project_writer
+    except ImportError:
+        project_writer = None
+    if project_writer is not None:
+        project_writer(path, arrays)
+        return "yonosplat.io.ply.write_ply"
+    count, k = arrays["sh"].shape[:2]
+    opacity = np.clip(arrays["opacities"], 1e-6, 1 - 1e-6)
+    columns = [arrays["means"], np.zeros((count, 3), np.float32), arrays["sh"][:, 0],
+               arrays["sh"][:, 1:].transpose(0, 2, 1).reshape(count, -1),
+               np.log(opacity / (1 - opacity))[:, None], np.log(np.maximum(arrays["scales"], 1e-12)),
+               arrays["rotations"]]
+    table = np.concatenate(columns, axis=1).astype("<f4")
+    names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+             + [f"f_rest_{i}" for i in range(3 * (k - 1))] + ["opacity", "scale_0", "scale_1", "scale_2"]
+             + [f"rot_{i}" for i in range(4)])
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % count
+    header += "".join(f"property float {name}\n" for name in names) + "end_header\n"
+    with atomic_write(path, "wb") as handle:
+        handle.write(header.encode("ascii"))
+        handle.write(table.tobytes())
+    return "numpy writer in bench_addon.py (yonosplat.io.ply not available)"
+
+
+def evaluate(obj) -> int:
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    geometry = obj.evaluated_get(depsgraph).evaluated_geometry()
+    instances = geometry.instances_pointcloud()
+    return len(instances.points) if instances is not None else 0
+
+
+def add_camera(scene):
+    camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+    matrix = np.eye(4)
+    matrix[:3, 3] = (0.0, 0.0, 8.0)
+    camera.matrix_world = mathutils.Matrix(matrix.tolist())
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    return camera
+
+
+def bench_million(count: int, folder: Path) -> dict:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    add_camera(scene)
+    data = random_gaussians(count)
+    results = {"count": count}
+
+    obj, results["build_s"] = timed(build_splat_object, "bench", scene.collection, **data)
+    modifier = obj.modifiers[0]
+    density_key = input_identifier(modifier.node_group, "Preview Density")
+    results["preview_density"] = modifier[density_key]
+
+    shown, results["preview_first_eval_s"] = timed(evaluate, obj)
+    results["preview_instances"] = shown
+    obj.update_tag()
+    _, results["preview_repeat_eval_s"] = timed(evaluate, obj)
+    modifier[density_key] = 1.0
+    obj.update_tag()
+    results["full_instances"], results["full_eval_s"] = timed(evaluate, obj)
+    modifier[density_key] = 0.2
+    obj.update_tag()
+    evaluate(obj)
+
+    arrays, results["export_arrays_s"] = timed(splat_object_to_arrays, obj)
+    obj.matrix_world = mathutils.Matrix.Rotation(0.5, 4, "Z") @ mathutils.Matrix.Scale(1.3, 4)
+    _, results["export_arrays_similarity_s"] = timed(splat_object_to_arrays, obj)
+    obj.matrix_world = mathutils.Matrix.Diagonal((1.0, 2.0, 0.5, 1.0))
+    _, results["export_arrays_nonuniform_s"] = timed(splat_object_to_arrays, obj)
+    ply_path = folder / "bench.ply"
+    results["ply_writer"], results["export_ply_write_s"] = timed(write_ply, ply_path, arrays)
+    results["export_total_s"] = results["export_arrays_s"] + results["export_ply_write_s"]
+    results["ply_bytes"] = ply_path.stat().st_size
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    _, results["blender_ply_import_s"] = timed(bpy.ops.wm.ply_import, filepath=str(ply_path))
+    imported = bpy.context.selected_objects[0]
+    results["blender_ply_import_vertices"] = len(imported.data.vertices)
+    results["blender_ply_import_attributes"] = sorted(a.name for a in imported.data.attributes
+                                                      if not a.name.startswith("."))
+    results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return results
+
+
+def bench_fidelity(folder: Path) -> dict:
+    import test_splats as reference  # the test's brute-force 3DGS renderer and scene
+
+    out = folder / "fidelity"
+    out.mkdir()
+    _, seconds = timed(reference.scenario_fidelity, out)
+    means, covs, scene, colours, w2c, K = reference._fidelity_reference(out)
+    expected = reference.reference_render(means, covs, scene["opacities"], colours, w2c, K,
+                                          reference.WIDTH, reference.HEIGHT)
+    rendered = reference._read_png(out / "cycles.png")
+    from PIL import Image
+
+    side_by_side = np.clip(np.concatenate([rendered, expected], axis=1), 0, 1)
+    with atomic_write(RESULTS / "addon.fidelity.png", "wb") as handle:
+        Image.fromarray((side_by_side * 255 + 0.5).astype(np.uint8)).save(handle, format="PNG")
+    return {"gaussians": 300, "width": reference.WIDTH, "height": reference.HEIGHT, "samples": 64,
+            "psnr_db_vs_bruteforce": reference.psnr(rendered, expected), "build_and_render_s": seconds}
+
+
+def markdown(results: dict) -> str:
+    m, f = results["million"], results["fidelity"]
+    rows = [
+        ("Build object + modifier (build_splat_object)", m["build_s"], "< 1.5 s"),
+        (f"Preview eval, density {m['preview_density']:.2f}, first ({m['preview_instances']} instances)",
+         m["preview_first_eval_s"], "< 1 s"),
+        ("Preview eval, repeated", m["preview_repeat_eval_s"], "< 1 s"),
+        (f"Full eval, density 1 ({m['full_instances']} instances)", m["full_eval_s"], ""),
+        ("Export arrays, identity matrix", m["export_arrays_s"], ""),
+        ("Export arrays, rotation + uniform scale", m["export_arrays_similarity_s"], ""),
+        ("Export arrays, non-uniform scale (covariance re-decomposed)", m["export_arrays_nonuniform_s"], ""),
+        (f"Write PLY ({m['ply_writer']})", m["export_ply_write_s"], ""),
+        ("Export total (arrays + PLY)", m["export_total_s"], "< 1.5 s"),
+        ("Blender's own PLY import (bpy.ops.wm.ply_import), same file", m["blender_ply_import_s"], ""),
+    ]
+    lines = [f"# Splat object benchmark ({m['count']:,} Gaussians)", "",
+             f"Machine: {results['machine']}. Run: `{results['command']}` at {results['when']}.", "",
+             "| step | seconds | target |", "|---|---:|---|"]
+    lines += [f"| {name} | {seconds:.3f} | {target} |" for name, seconds, target in rows]
+    lines += ["", f"Blender's importer made a point mesh of {m['blender_ply_import_vertices']:,} vertices "
+              f"with raw attributes ({', '.join(m['blender_ply_import_attributes'])}): no splat shading.",
+              f"PLY size {m['ply_bytes'] / 2**20:.1f} MiB; peak RSS {m['peak_rss_mib']:.0f} MiB.", "",
+              f"Fidelity: Cycles ({f['samples']} samples) render of {f['gaussians']} splats at "
+              f"{f['width']}x{f['height']} vs a brute-force 3DGS reference: **{f['psnr_db_vs_bruteforce']:.2f} dB** "
+              f"PSNR (build + render {f['build_and_render_s']:.1f} s). Side by side: addon.fidelity.png "
+              "(left Cycles, right reference).", ""]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--count", type=int, default=1_000_000, help="number of Gaussians")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        results = {
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+                       f"bpy {bpy.app.version_string}, Python {platform.python_version()}",
+            "command": f"python benchmarks/bench_addon.py --count {args.count}",
+            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "million": bench_million(args.count, Path(scratch)),
+            "fidelity": bench_fidelity(Path(scratch)),
+        }
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    with atomic_write(RESULTS / "addon.json", "w") as handle:
+        json.dump(results, handle, indent=2)
+    with atomic_write(RESULTS / "addon.md", "w") as handle:
+        handle.write(markdown(results))
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
