@@ -1,0 +1,180 @@
+"""`yonosplat make-data` end to end: real Blender (bpy) renders in a child process,
+real files in both formats, read back with the project's own readers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from yonosplat.data import nerfstudio, re10k
+from yonosplat.data.dataset import SamplingConfig, ViewDataset
+
+REPO = Path(__file__).resolve().parents[1]
+ADDON = REPO / "yonosplat_addon"
+CLI = [sys.executable, "-m", "yonosplat.cli", "make-data"]
+TINY = ["--scenes", "1", "--frames", "4", "--size", "64", "--samples", "4", "--seed", "3", "--test-fraction", "0"]
+
+sys.path.insert(0, str(ADDON))
+from datagen import camera_paths  # noqa: E402  (numpy only: no bpy in this process)
+
+
+def _run(args, timeout=300):
+    return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("made") / "data"
+    result = _run(["--out", str(out), *TINY])
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, result
+
+
+def test_make_data_writes_both_formats_that_load_back(tiny_dataset):
+    out, result = tiny_dataset
+    key = "synth_s3_00000"
+    assert "rendering" in result.stderr  # the tqdm bar
+    index = re10k.read_index(out / "re10k" / "train")
+    assert list(index) == [key]
+    example = re10k.read_chunk(out / "re10k" / "train" / index[key])[0]
+    chunk_scene = re10k.record_from_example(example)
+    ns_scene = nerfstudio.read_scene(out / "nerfstudio" / "train" / key)
+    assert chunk_scene.num_frames == ns_scene.num_frames == 4
+    np.testing.assert_allclose(ns_scene.c2w, chunk_scene.c2w, atol=1e-4)
+    np.testing.assert_allclose(ns_scene.intrinsics, chunk_scene.intrinsics, atol=1e-6)
+    for i in range(4):
+        image = chunk_scene.load_image(i)
+        assert image.shape == (64, 64, 3)
+        np.testing.assert_array_equal(image, ns_scene.load_image(i))
+        assert 10 < image.mean() < 245 and image.std() > 8, f"frame {i} looks blank"
+    # Consecutive frames differ (the camera moves) but not completely (they overlap).
+    a, b = chunk_scene.load_image(0).astype(float), chunk_scene.load_image(1).astype(float)
+    assert 1.0 < np.abs(a - b).mean()
+    summary = json.loads((out / "make_data.json").read_text())
+    assert summary["scenes"] == 1 and summary["last_run"]["rendered_scenes"] == 1
+    assert not (out / ".renders").exists()
+    assert not list(out.rglob("*.tmp")) and not list(out.rglob("*.partial"))
+    # Both layouts feed the training dataset.
+    sample = ViewDataset([out / "re10k", out / "nerfstudio"], SamplingConfig(
+        image_size=(32, 32), min_context=2, max_context=3, num_targets=2, min_frame_gap=1, max_frame_gap=3))[1]
+    assert sample["context_images"].shape[1:] == (3, 32, 32)
+
+
+def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
+    """Rebuild the scene in fresh processes (no rendering): cameras equal the rendered
+    dataset's, objects and materials repeat; another seed gives another scene."""
+    out, _ = tiny_dataset
+    script = (
+        "import json, sys, bpy\n"
+        "from datagen.generate import scene_rng\n"
+        "from datagen.scene import build_random_scene\n"
+        "for seed in map(int, sys.argv[1:]):\n"
+        "    spec = build_random_scene(scene_rng(seed, 0), 4, 64, 64)\n"
+        "    objects = sorted((o.name, [round(x, 6) for x in o.location], [m.name for m in getattr(o.data, 'materials', [])])"
+        " for o in bpy.data.objects)\n"
+        "    print('RESULT' + json.dumps({'c2w': spec.c2w.tolist(), 'K': spec.K.tolist(), 'objects': objects}))\n"
+    )
+
+    def build(*seeds):
+        env = {**os.environ, "PYTHONPATH": str(ADDON)}
+        done = subprocess.run([sys.executable, "-c", script, *map(str, seeds)], capture_output=True, text=True,
+                              timeout=120, env=env)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return [json.loads(x[len("RESULT"):]) for x in done.stdout.splitlines() if x.startswith("RESULT")]
+
+    (first,), (second, other) = build(3), build(3, 4)  # two processes: nothing carried over
+    assert first == second
+    assert first["c2w"] != other["c2w"]
+    rendered = nerfstudio.read_scene(out / "nerfstudio" / "train" / "synth_s3_00000")
+    np.testing.assert_allclose(rendered.c2w, np.array(first["c2w"]), atol=1e-6)
+
+
+def test_second_run_skips_scenes_already_there(tiny_dataset):
+    out, _ = tiny_dataset
+    chunk = out / "re10k" / "train" / "000000.torch"
+    before = chunk.stat().st_mtime_ns
+    result = _run(["--out", str(out), *TINY], timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "already" in result.stderr
+    assert chunk.stat().st_mtime_ns == before
+
+
+def test_bad_arguments_get_clear_errors(tmp_path):
+    result = _run(["--out", str(tmp_path / "x"), "--scenes", "0", "--frames", "1"], timeout=60)
+    assert result.returncode == 2
+    assert "--scenes must be at least 1" in result.stderr and "--frames must be at least 2" in result.stderr
+
+
+def test_ctrl_c_stops_the_renderer_and_leaves_consistent_files(tmp_path):
+    out = tmp_path / "data"
+    args = ["--out", str(out), "--scenes", "4", "--frames", "3", "--size", "48", "--samples", "2",
+            "--chunk-size", "1", "--test-fraction", "0", "--format", "re10k"]
+    process = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    index = out / "re10k" / "train" / "index.json"
+    deadline = time.monotonic() + 240
+    while not index.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert index.exists(), "no chunk was written in time"
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr[-2000:]
+    assert "cancelled" in stderr
+    mapping = re10k.read_index(out / "re10k" / "train")
+    chunks = sorted(p.name for p in (out / "re10k" / "train").glob("*.torch"))
+    assert 1 <= len(mapping) < 4 and sorted(set(mapping.values())) == chunks
+    for name in chunks:
+        re10k.read_chunk(out / "re10k" / "train" / name)  # every chunk complete
+    assert not list(out.rglob("*.tmp")) and not (out / ".renders").exists()
+    # No renderer left running: the child's staging folder is gone and nothing recreates it.
+    time.sleep(1.0)
+    assert not (out / ".renders").exists()
+
+
+# ----------------------------------------------------------------- camera paths (numpy only)
+
+
+def _assert_rigid(poses):
+    rot = poses[:, :3, :3]
+    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-9)
+
+
+def test_walkthrough_moves_forward_inside_the_room():
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([-3.0, -2.0, 0.0]), np.array([3.0, 2.0, 2.8])
+    for _ in range(10):
+        poses = camera_paths.walkthrough(rng, lo, hi, 24)
+        _assert_rigid(poses)
+        centres = poses[:, :3, 3]
+        assert np.all(centres >= lo) and np.all(centres <= hi)
+        assert 0.7 < np.linalg.norm(centres[-1] - centres[0]) < 2.7
+        # RE10K-like: small rotation between the ends, camera upright (image y points down).
+        rel = poses[0, :3, :3].T @ poses[-1, :3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))) < 45
+        assert np.all(poses[:, 2, 1] < -0.9)
+
+
+def test_orbit_looks_at_its_centre():
+    rng = np.random.default_rng(1)
+    centre = np.array([0.5, -0.2, 0.6])
+    poses = camera_paths.orbit(rng, centre, 4.0, 30, min_height=0.3)
+    _assert_rigid(poses)
+    to_centre = centre - poses[:, :3, 3]
+    cosines = np.einsum("ij,ij->i", to_centre / np.linalg.norm(to_centre, axis=1, keepdims=True), poses[:, :3, 2])
+    assert np.all(cosines > 0.98)
+    assert np.all(poses[:, 2, 3] >= 0.3)
+    azimuth = np.unwrap(np.arctan2(*(poses[:, :2, 3] - centre[:2]).T[::-1]))
+    assert np.degrees(abs(azimuth[-1] - azimuth[0])) > 50
+
+
+def test_intrinsics_match_field_of_view():
+    k = camera_paths.intrinsics_for_fov(224, 160, 90.0)
+    np.testing.assert_allclose(k, [[112, 0, 112], [0, 112, 80], [0, 0, 1]], atol=1e-9)
