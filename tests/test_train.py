@@ -151,3 +151,131 @@ def write_dataset(root: Path, scenes: int = 2, frames: int = 8, size: int = 56) 
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("train_data"))
+
+
+# -- real training runs -------------------------------------------------------------------
+
+@pytest.fixture()
+def one_thread():
+    """Two cores shared by many processes: one torch thread per run avoids OpenMP threads
+    spinning against each other (10x faster here), and gives bit-repeatable steps."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def settings(data: Path, out: Path, steps: int, **overrides):
+    from yonosplat.train.loop import TrainSettings
+
+    options = dict(out=str(out), data=[str(data)], steps=steps, preset="tiny", image_size=(56, 56),
+                   min_views=2, max_views=2, targets=2, lr=1e-3, warmup=3, log_every=1, save_every=0,
+                   dtype="fp32", seed=0)
+    options.update(overrides)
+    return TrainSettings(**options)
+
+
+def read_rows(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_path, one_thread):
+    import yonosplat
+    from safetensors.torch import load_file
+    from yonosplat.train.loop import train
+
+    run = tmp_path / "run"
+    # Ground-truth poses throughout (t_start = steps), no flips: a fixed problem to overfit.
+    result = train(settings(dataset_dir, run, 30, t_start=30, flip=0.0, val_every=15), progress=False)
+    assert result.final_step == 30
+    rows = [r for r in read_rows(run) if "loss" in r]
+    assert [r["step"] for r in rows] == list(range(1, 31))
+    assert {"loss_mse", "loss_opacity", "loss_intrinsics", "loss_pose", "lr", "p_gt", "seconds"} <= set(rows[0])
+    first = sum(r["loss"] for r in rows[:5]) / 5
+    last = sum(r["loss"] for r in rows[-5:]) / 5
+    assert last < 0.7 * first, (first, last)
+    assert sum(r["loss_mse"] for r in rows[-5:]) < sum(r["loss_mse"] for r in rows[:5])
+    assert (run / "val" / "step_000015.png").is_file() and (run / "val" / "step_000030.png").is_file()
+    assert (run / "loss.png").stat().st_size > 1000
+    recorded = json.loads((run / "settings.json").read_text())
+    assert recorded["lpips_used"] is False and recorded["lpips_skip_reason"]  # no VGG weights on this machine
+
+    model = yonosplat.load_model(str(run), device="cpu")  # the run folder is a checkpoint
+    saved = load_file(str(run / "model.safetensors"))
+    state = model.state_dict()
+    assert set(saved) == set(state)
+    assert all(torch.equal(state[k].cpu(), saved[k]) for k in saved)
+    assert model.cfg.name == "tiny" and model.info["trained"] is True and model.info["step"] == 30
+
+
+def test_resume_continues_exactly_where_an_uninterrupted_run_would_be(dataset_dir, tmp_path, one_thread):
+    from safetensors.torch import load_file
+    from yonosplat.train.loop import train
+
+    # Mix-forcing switches on at step 1 so the resumed generator state matters too.
+    common = dict(t_start=1, t_end=4, gt_final=0.3, max_views=3)
+    straight = tmp_path / "straight"
+    train(settings(dataset_dir, straight, 4, **common), progress=False)
+    split = tmp_path / "split"
+    first = train(settings(dataset_dir, split, 2, **common), progress=False)
+    assert first.final_step == 2
+    resumed = train(settings(dataset_dir, split, 4, resume=True, **common), progress=False)
+    assert (resumed.start_step, resumed.final_step) == (2, 4)
+
+    steps = [r["step"] for r in read_rows(split) if "loss" in r]
+    assert steps == [1, 2, 3, 4]
+    a, b = load_file(str(straight / "model.safetensors")), load_file(str(split / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    losses_a = [r["loss"] for r in read_rows(straight) if "loss" in r]
+    losses_b = [r["loss"] for r in read_rows(split) if "loss" in r]
+    assert losses_a == pytest.approx(losses_b, rel=1e-6)
+
+
+def test_bad_inputs_get_errors_that_name_them(dataset_dir, tmp_path):
+    from yonosplat.errors import CheckpointError, InputError
+    from yonosplat.train.loop import train
+
+    with pytest.raises(InputError, match="no dataset found"):
+        train(settings(tmp_path, tmp_path / "r1", 1), progress=False)
+    (tmp_path / "r2").mkdir()
+    with pytest.raises(CheckpointError, match="training_state.pt does not exist"):
+        train(settings(dataset_dir, tmp_path / "r2", 1, resume=True), progress=False)
+    with pytest.raises(ValueError, match="--min-views"):
+        train(settings(dataset_dir, tmp_path / "r3", 1, min_views=3, max_views=2), progress=False)
+
+
+# -- the command line and torchrun --------------------------------------------------------
+
+def command_env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return env
+
+
+def test_cli_help_lists_the_training_options():
+    done = subprocess.run([PYTHON, "-m", "yonosplat.cli", "train", "--help"], capture_output=True, text=True,
+                          env=command_env(), timeout=120)
+    assert done.returncode == 0, done.stderr
+    for option in ("--preset", "--data", "--steps", "--out", "--init", "--resume", "--backbone-lr-mult",
+                   "--t-start", "--gt-final", "--dtype", "--checkpointing", "--val-every"):
+        assert option in done.stdout
+
+
+def test_torchrun_two_processes_both_train(dataset_dir, tmp_path):
+    run = tmp_path / "ddp"
+    torchrun = Path(PYTHON).with_name("torchrun")
+    command = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "yonosplat.cli", "train",
+               "--preset", "tiny", "--data", str(dataset_dir), "--steps", "3", "--out", str(run),
+               "--image-size", "28", "--max-views", "2", "--targets", "2", "--log-every", "1", "--quiet"]
+    done = subprocess.run(command, capture_output=True, text=True, env=command_env(), timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    record = json.loads((run / "ddp.json").read_text())
+    assert record["world_size"] == 2 and record["backend"] == "gloo"
+    ranks = sorted(record["ranks"], key=lambda r: r["rank"])
+    assert [r["rank"] for r in ranks] == [0, 1]
+    assert [r["steps"] for r in ranks] == [3, 3]
+    # Sharding: at every step the two ranks read different global batches (two scenes, so
+    # at step 1 rank 0 has one scene and rank 1 the other).
+    assert ranks[0]["scene_keys"][0] != ranks[1]["scene_keys"][0]
+    # Averaged gradients keep the replicas identical.
+    assert ranks[0]["weight_checksum"] == pytest.approx(ranks[1]["weight_checksum"], rel=1e-9)
+    assert [r["step"] for r in read_rows(run) if "loss" in r] == [1, 2, 3]

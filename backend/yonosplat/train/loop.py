@@ -4,7 +4,7 @@
         batch of this rank -> mix-forcing decision -> forward/render/losses (objective.py)
         -> backward (DDP averages gradients) -> clip -> step -> log / validate / save
 
-Files (rank 0 only): RUN/model.safetensors + RUN/model.json, RUN/training_state.pt,
+Files (rank 0 only): RUN/model.safetensors + RUN/config.json, RUN/training_state.pt,
 RUN/metrics.jsonl, RUN/loss.png, RUN/val/step_XXXXXX.png, RUN/settings.json, RUN/ddp.json.
 """
 
@@ -29,7 +29,7 @@ from .objective import compute_step
 from .optim import build_optimizer, set_learning_rate, split_parameters
 from .run_files import MetricsLog, plot_losses, save_image_grid
 from .schedule import gt_pose_probability, lr_factor
-from .state import MODEL_NAME, load_training_state, restore_rng, save_training_state
+from .state import load_training_state, restore_rng, save_training_state
 
 
 @dataclass
@@ -131,53 +131,66 @@ def validate_settings(s: TrainSettings) -> None:
 # -- model set-up ------------------------------------------------------------------------
 
 def _build_model(s: TrainSettings, run_dir: Path, log: Callable[[str], None]):
-    """The network to train: resumed from RUN/, initialised from --init, or a fresh preset."""
+    """The network to train: resumed from RUN/, initialised from --init, or a fresh preset.
+    Returns (model, step recorded in the checkpoint or None)."""
+    from ..checkpoint import load_checkpoint
     from ..model.config import get_preset
     from ..model.network import YoNoSplat
 
     if s.resume:
-        model, _meta = _load_own_checkpoint(run_dir / MODEL_NAME, strict=True)
-        return model
+        if not (run_dir / "model.safetensors").is_file():
+            raise CheckpointError(f"--resume: {run_dir / 'model.safetensors'} does not exist; "
+                                  "the run has not saved a checkpoint yet (start without --resume)")
+        model, meta = load_checkpoint(run_dir)  # strict: a resumed run must match exactly
+        return model, meta.get("step")
     if s.init:
-        model = _load_init(s, log)
-        return model
-    return YoNoSplat(get_preset(s.preset))
-
-
-def _load_own_checkpoint(path: Path, strict: bool):
-    from .. import checkpoint
-
-    return checkpoint.load_checkpoint(path, strict=strict)
+        return _load_init(s, log), None
+    return YoNoSplat(get_preset(s.preset)), None
 
 
 def _load_init(s: TrainSettings, log: Callable[[str], None]):
-    """Weights from an official .ckpt or from our format. Missing/unexpected keys are allowed
-    here only (e.g. a preset that differs from the checkpoint's heads) and are reported."""
+    """Weights from an official .ckpt or from our format, loaded non-strictly (the only
+    place where that is allowed): missing, unexpected and mis-shaped tensors are reported.
+    The network is the --preset when given, else the checkpoint's own config (official
+    layout for .ckpt files)."""
     from .. import checkpoint
     from ..model.config import get_preset
     from ..model.network import YoNoSplat
 
     path = Path(s.init)
-    if not (path.exists() or path.with_suffix(".safetensors").exists()):
-        raise FileNotFoundError(f"--init {path}: no such checkpoint; pass an official .ckpt or our NAME.safetensors")
-    if path.suffix == ".ckpt":
-        cfg = get_preset(s.preset or "official")
-        model = YoNoSplat(cfg)
-        report = checkpoint.load_official_weights(model, path, strict=False)
+    if not path.exists():
+        raise FileNotFoundError(f"--init {path}: no such checkpoint; pass an official .ckpt, our "
+                                "NAME.safetensors (with NAME.json) or a run folder")
+    if path.suffix in {".ckpt", ".pt", ".pth"}:
+        # The lead's restricted unpickler: tensors and plain containers only, no code runs.
+        state = checkpoint.official_state_dict(checkpoint._load_pickle(path, False), path)
+        config = get_preset(s.preset or "official")
     else:
-        model, report = checkpoint.load_checkpoint(path, strict=False)
-    missing = list(getattr(report, "missing_keys", None) or (report or {}).get("missing", []) if isinstance(report, dict) else getattr(report, "missing_keys", []) or [])
-    unexpected = list(getattr(report, "unexpected_keys", None) or (report.get("unexpected", []) if isinstance(report, dict) else []) or [])
-    log(f"--init {path}: {len(missing)} missing and {len(unexpected)} unexpected tensors"
-        + (f" (missing e.g. {missing[:3]})" if missing else ""))
+        config, _meta = checkpoint.read_config(path)
+        tensors_path, _ = checkpoint._pair_paths(path)
+        state = checkpoint._load_safetensors(tensors_path)
+        config = get_preset(s.preset) if s.preset else config
+    model = YoNoSplat(config)
+    expected = model.state_dict()
+    misshaped = [k for k, v in state.items() if k in expected and v.shape != expected[k].shape]
+    report = model.load_state_dict({k: v for k, v in state.items() if k not in misshaped}, strict=False)
+    loaded = len(state) - len(misshaped) - len(report.unexpected_keys)
+    log(f"--init {path}: loaded {loaded} of {len(expected)} tensors; {len(report.missing_keys)} missing, "
+        f"{len(report.unexpected_keys)} unexpected, {len(misshaped)} of another shape"
+        + (f" (missing e.g. {report.missing_keys[:3]})" if report.missing_keys else "")
+        + (f" (mis-shaped e.g. {misshaped[:3]})" if misshaped else ""))
+    if loaded == 0:
+        raise CheckpointError(f"--init {path}: no tensor fits the '{config.name}' network; choose the matching --preset")
     return model
 
 
-def _save_model(model, run_dir: Path, step: int, s: TrainSettings, extra: dict) -> None:
-    from .. import checkpoint
+def _save_model(model, run_dir: Path, step: int, s: TrainSettings) -> None:
+    """RUN/model.safetensors + RUN/config.json: `yonosplat.load_model(RUN)` reads it."""
+    from ..checkpoint import save_checkpoint
 
-    meta = {"step": step, "trained_with": "yonosplat train", "data": s.data, **extra}
-    checkpoint.save_checkpoint(model, run_dir / MODEL_NAME, meta)
+    meta = {"name": f"{model.cfg.name} trained by yonosplat train ({Path(s.out).name}, step {step})",
+            "trained": True, "step": step, "data": [str(d) for d in s.data], "dtype": s.dtype}
+    save_checkpoint(model, run_dir, meta)
 
 
 def _lpips_for(s: TrainSettings, device: torch.device, log: Callable[[str], None]):
@@ -232,7 +245,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     ddp.barrier(ctx)
 
     torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
-    model = _build_model(s, run_dir, log).to(device)
+    model, checkpoint_step = _build_model(s, run_dir, log)
+    model = model.to(device)
     model.train()
     if s.checkpointing:
         if device.type != "cuda":
@@ -245,6 +259,10 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     if s.resume:
         state = load_training_state(run_dir)
         start_step = int(state["step"])
+        if checkpoint_step is not None and int(checkpoint_step) != start_step:
+            raise CheckpointError(
+                f"--resume: {run_dir} holds a model of step {checkpoint_step} but a training state of step "
+                f"{start_step} (a save was interrupted); delete the newer files or start a new run")
         optimizer.load_state_dict(state["optimizer"])
         restore_rng(state["rng"], generator)
         if start_step >= s.steps:
@@ -281,6 +299,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     window: dict[str, list[float]] = {}
     steps_done_here = 0
     examples_here = 0
+    keys_here: list[str] = []  # the scenes this rank trained on (first 100), for ddp.json
     skipped = 0
     run_start = time.perf_counter()
     window_start = run_start
@@ -314,6 +333,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             step += 1
             steps_done_here += 1
             examples_here += int(batch["context"]["image"].shape[0])
+            keys_here.extend(list(batch.get("key") or [])[: max(0, 100 - len(keys_here))])
 
             for key, value in {"loss": float(result.loss.detach()), **result.parts, "grad_norm": grad_norm,
                                "used_gt_poses": float(use_gt)}.items():
@@ -347,7 +367,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
         if bar is not None:
             bar.close()
 
-    _write_ddp_record(model, run_dir, ctx, device, steps_done_here, examples_here, start_step, step)
+    _write_ddp_record(model, run_dir, ctx, device, steps_done_here, examples_here, keys_here, start_step, step)
     return TrainResult(run_dir, start_step, step, last_row, time.perf_counter() - run_start)
 
 
@@ -392,27 +412,25 @@ def _save_all(model, optimizer, generator, run_dir, step, s, settings_record, me
     """Model first, then the state naming its step: a crash in between leaves a model that is
     newer than the state, which --resume detects through the step in the model's metadata."""
     if ctx.is_main:
-        _save_model(model, run_dir, step, s, {"preset": model.cfg.name})
+        _save_model(model, run_dir, step, s)
         save_training_state(run_dir, step, optimizer, generator, settings_record)
         plot_losses([r for r in metrics.rows if "loss" in r], run_dir / "loss.png")
     ddp.barrier(ctx)
 
 
-def _write_ddp_record(model, run_dir, ctx, device, steps_here, examples_here, start_step, final_step) -> None:
+def _write_ddp_record(model, run_dir, ctx, device, steps_here, examples_here, keys_here, start_step, final_step) -> None:
     """RUN/ddp.json: what each rank did (gathered to rank 0) and a checksum of each rank's
     weights -- equal checksums show that the ranks' gradients were averaged."""
-    checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
-    mine = torch.tensor([ctx.rank, steps_here, examples_here, checksum], dtype=torch.float64, device=device)
+    mine = {"rank": ctx.rank, "steps": steps_here, "examples": examples_here, "scene_keys": keys_here,
+            "weight_checksum": float(sum(p.detach().double().sum() for p in model.parameters()))}
     if ctx.enabled:
-        gathered = [torch.zeros_like(mine) for _ in range(ctx.world_size)]
-        torch.distributed.all_gather(gathered, mine)
+        gathered: list = [None] * ctx.world_size
+        torch.distributed.all_gather_object(gathered, mine)
     else:
         gathered = [mine]
     if ctx.is_main:
         record = {"world_size": ctx.world_size, "start_step": start_step, "final_step": final_step,
-                  "backend": torch.distributed.get_backend() if ctx.enabled else None,
-                  "ranks": [{"rank": int(g[0]), "steps": int(g[1]), "examples": int(g[2]), "weight_checksum": float(g[3])}
-                            for g in (t.cpu() for t in gathered)]}
+                  "backend": torch.distributed.get_backend() if ctx.enabled else None, "ranks": gathered}
         with atomic_write(run_dir / "ddp.json", "w") as handle:
             json.dump(record, handle, indent=2)
 

@@ -1,7 +1,7 @@
 """Resumable training state: RUN/training_state.pt beside the model checkpoint.
 
-The model weights go into RUN/model.safetensors + RUN/model.json (the project's checkpoint
-format, readable by ``yonosplat.load_model``). Everything else a resumed run needs -- the
+The model weights go into RUN/model.safetensors + RUN/config.json (the project's checkpoint
+format in its folder form, readable by ``yonosplat.load_model(RUN)``). Everything else a resumed run needs -- the
 optimizer moments, the step, the random generators -- goes into one torch file made of plain
 tensors, numbers, strings, lists and dicts only, so it loads with ``weights_only=True`` (no
 pickled code runs when a run folder from elsewhere is resumed).
@@ -19,7 +19,6 @@ from ..errors import CheckpointError
 from ..io.atomic import atomic_write
 
 STATE_FILE = "training_state.pt"
-MODEL_NAME = "model"  # RUN/model.safetensors + RUN/model.json
 
 
 def capture_rng(generator: torch.Generator) -> dict:
