@@ -379,3 +379,35 @@ def test_bundled_samples_are_loadable_with_matching_cameras():
         assert array.shape == (transforms["h"], transforms["w"], 3)
     total = sum(p.stat().st_size for p in samples.iterdir())
     assert total < 300_000
+
+
+def test_bundled_sample_cameras_agree_with_the_pictures():
+    """Floor pixels of one view, lifted onto the floor plane (z = 0) with the stored camera and
+    projected into the next view, land on the same colours; a 0.2 m error would not."""
+    samples = Path(io_images.__file__).resolve().parent.parent / "assets" / "samples" / "scene"
+    if not samples.is_dir():
+        pytest.skip("sample images not generated yet (tools/make_sample_images.py)")
+    transforms = json.loads((samples / "transforms.json").read_text())
+    width, height = transforms["w"], transforms["h"]
+    k = np.array([[transforms["fl_x"], 0, transforms["cx"]], [0, transforms["fl_y"], transforms["cy"]], [0, 0, 1]])
+    opengl_to_opencv = np.diag([1.0, -1.0, -1.0, 1.0])
+    cameras = [np.array(f["transform_matrix"]) @ opengl_to_opencv for f in transforms["frames"]]
+    pictures = [load_image(samples / f["file_path"]).astype(np.float64) for f in transforms["frames"]]
+
+    ys, xs = (np.mgrid[190:height, 0:width] + 0.5).reshape(2, -1)  # bottom rows: floor only
+    for a in range(len(cameras) - 1):
+        b = a + 1
+        rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(k).T @ cameras[a][:3, :3].T
+        origin = cameras[a][:3, 3]
+        floor = origin + (-origin[2] / rays[:, 2])[:, None] * rays
+        differences = []
+        for error in (0.0, 0.2):
+            w2c = np.linalg.inv(cameras[b])
+            uvw = (floor + [error, 0, 0]) @ w2c[:3, :3].T @ k.T + w2c[:3, 3] @ k.T
+            uv = uvw[:, :2] / uvw[:, 2:]
+            seen = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 170) & (uv[:, 1] < height)
+            assert seen.sum() > 2000
+            there = pictures[b][uv[seen, 1].astype(int), uv[seen, 0].astype(int)]
+            here = pictures[a][ys[seen].astype(int), xs[seen].astype(int)]
+            differences.append(np.abs(there - here).mean())
+        assert differences[0] < 8.0 and differences[0] < 0.6 * differences[1], (a, differences)
