@@ -42,7 +42,7 @@ def _pattern_node(nodes, rng: np.random.Generator, kind: str):
     """The texture node for ``kind`` with random settings; returns (node, scalar output socket)."""
     if kind == "noise":
         node = nodes.new("ShaderNodeTexNoise")
-        node.inputs["Scale"].default_value = rng.uniform(2, 12)
+        node.inputs["Scale"].default_value = rng.uniform(1, 6)
         node.inputs["Detail"].default_value = rng.uniform(1, 8)
         node.inputs["Roughness"].default_value = rng.uniform(0.4, 0.75)
         node.inputs["Distortion"].default_value = rng.uniform(0, 2)
@@ -50,25 +50,25 @@ def _pattern_node(nodes, rng: np.random.Generator, kind: str):
     if kind == "voronoi":
         node = nodes.new("ShaderNodeTexVoronoi")
         node.feature = str(rng.choice(["F1", "F2", "SMOOTH_F1", "DISTANCE_TO_EDGE"]))
-        node.inputs["Scale"].default_value = rng.uniform(2, 15)
+        node.inputs["Scale"].default_value = rng.uniform(1.5, 8)
         node.inputs["Randomness"].default_value = rng.uniform(0.5, 1.0)
         return node, node.outputs["Distance"]
     if kind == "wave":
         node = nodes.new("ShaderNodeTexWave")
         node.wave_type = str(rng.choice(["BANDS", "RINGS"]))
-        node.inputs["Scale"].default_value = rng.uniform(1, 8)
+        node.inputs["Scale"].default_value = rng.uniform(0.8, 5)
         node.inputs["Distortion"].default_value = rng.uniform(0, 12)
         node.inputs["Detail"].default_value = rng.uniform(0, 6)
         return node, node.outputs["Fac"]
     if kind == "checker":
         node = nodes.new("ShaderNodeTexChecker")
-        node.inputs["Scale"].default_value = rng.uniform(2, 14)
+        node.inputs["Scale"].default_value = rng.uniform(1.5, 8)
         node.inputs["Color1"].default_value = (1, 1, 1, 1)
         node.inputs["Color2"].default_value = (0, 0, 0, 1)
         return node, node.outputs["Fac"]
     if kind == "brick":
         node = nodes.new("ShaderNodeTexBrick")
-        node.inputs["Scale"].default_value = rng.uniform(1.5, 8)
+        node.inputs["Scale"].default_value = rng.uniform(1, 5)
         node.inputs["Mortar Size"].default_value = rng.uniform(0.005, 0.04)
         node.inputs["Color1"].default_value = (1, 1, 1, 1)
         node.inputs["Color2"].default_value = (0.6, 0.6, 0.6, 1)
@@ -77,7 +77,7 @@ def _pattern_node(nodes, rng: np.random.Generator, kind: str):
     if kind == "magic":
         node = nodes.new("ShaderNodeTexMagic")
         node.turbulence_depth = int(rng.integers(1, 5))
-        node.inputs["Scale"].default_value = rng.uniform(1, 6)
+        node.inputs["Scale"].default_value = rng.uniform(0.8, 4)
         node.inputs["Distortion"].default_value = rng.uniform(0.5, 3)
         return node, node.outputs["Fac"]
     raise ValueError(f"unknown pattern {kind!r}")
@@ -105,7 +105,9 @@ def random_material(rng: np.random.Generator, name: str, photos: list[str] | Non
 
     coords = nodes.new("ShaderNodeTexCoord")
     mapping = nodes.new("ShaderNodeMapping")
-    frequency = rng.uniform(0.3, 2.5)  # pattern repeats per metre (times the texture's own scale)
+    # Pattern repeats per metre (times the texture's own scale): a few per metre, so that a
+    # 224-pixel view of a wall 3 m away shows detail without aliasing into noise.
+    frequency = rng.uniform(0.2, 1.2)
     mapping.inputs["Scale"].default_value = (frequency,) * 3
     mapping.inputs["Location"].default_value = tuple(rng.uniform(-10, 10, 3))
     mapping.inputs["Rotation"].default_value = tuple(rng.uniform(0, np.pi, 3))
@@ -140,8 +142,10 @@ def random_material(rng: np.random.Generator, name: str, photos: list[str] | Non
         links.new(scalar_out, ramp.inputs["Fac"])
         links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
 
-    bsdf.inputs["Roughness"].default_value = rng.uniform(0.25, 1.0)
-    bsdf.inputs["Metallic"].default_value = rng.uniform(0.6, 1.0) if rng.random() < 0.1 else 0.0
+    # Mostly matte: sharp highlights of small lamps on bumpy surfaces sparkle at low sample
+    # counts, and view-dependent shine is hard for a view-independent-colour model to fit.
+    bsdf.inputs["Roughness"].default_value = rng.uniform(0.45, 1.0)
+    bsdf.inputs["Metallic"].default_value = rng.uniform(0.5, 0.9) if rng.random() < 0.07 else 0.0
     if rng.random() < 0.7:
         bump = nodes.new("ShaderNodeBump")
         bump.inputs["Strength"].default_value = rng.uniform(0.05, 0.4)

@@ -65,7 +65,11 @@ def configure_cycles(width: int, height: int, samples: int, denoise: bool, devic
     cycles.transparent_max_bounces = 2
     cycles.caustics_reflective = False
     cycles.caustics_refractive = False
-    cycles.sample_clamp_indirect = 10.0  # fireflies are worse than a little bias
+    # Fireflies survive the denoiser as white dots at these sample counts: clamp and blur
+    # glossy paths (a little bias is better than sparkles the network would try to fit).
+    cycles.sample_clamp_direct = 8.0
+    cycles.sample_clamp_indirect = 3.0
+    cycles.blur_glossy = 1.0
     scene.render.use_persistent_data = True
     scene.render.resolution_x, scene.render.resolution_y = width, height
     scene.render.resolution_percentage = 100

@@ -169,11 +169,11 @@ def build_room_scene(rng, n_frames, width, height, photos) -> SceneSpec:
     # Furniture stays clear of the camera path so no frame starts inside an object.
     _scatter_objects(rng, int(rng.integers(4, 12)), room_min + 0.2, room_max - np.array([0.2, 0.2, 0.6]),
                      c2w[:, :3, 3], photos, on_floor_z=0.0)
-    _world(rng, photos, strength=rng.uniform(0.3, 1.5))
+    _world(rng, photos, strength=rng.uniform(0.2, 1.0))
     for _ in range(int(rng.integers(1, 4))):
         where = room_min + rng.uniform(0.15, 0.85, 3) * (room_max - room_min)
         where[2] = room_max[2] - 0.2
-        _lamp(str(rng.choice(["POINT", "AREA"])), where, rng.uniform(150, 600), rng, size=rng.uniform(0.2, 1.0))
+        _lamp(str(rng.choice(["POINT", "AREA"])), where, rng.uniform(40, 250), rng, size=rng.uniform(0.2, 1.0))
     return _spec("room", path, c2w, width, height, rng)
 
 
@@ -203,5 +203,8 @@ def build_random_scene(rng: np.random.Generator, n_frames: int, width: int, heig
     clear_scene()
     photos = studio_photographs()
     if rng.random() < 0.6:
-        return build_room_scene(rng, n_frames, width, height, photos)
-    return build_objects_scene(rng, n_frames, width, height, photos)
+        spec = build_room_scene(rng, n_frames, width, height, photos)
+    else:
+        spec = build_objects_scene(rng, n_frames, width, height, photos)
+    bpy.context.scene.view_settings.exposure = rng.uniform(-0.6, 0.2)  # cameras expose differently
+    return spec

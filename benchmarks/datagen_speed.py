@@ -1,0 +1,91 @@
+"""Seconds per rendered frame of the synthetic data engine (yonosplat_addon/datagen).
+
+    .venv/bin/python benchmarks/datagen_speed.py [--scenes 4] [--frames 8] [--size 224] [--samples 4 8]
+
+Renders the same scenes (seed 0) once per sample count with the denoiser on, plus once
+with it off at the first sample count, in the generator's child process, exactly as
+`yonosplat make-data` runs it. Writes benchmarks/results/datagen_speed.json with the
+per-frame render time (camera moves only: the scene is built once), the per-scene
+set-up time, the machine's core count and its load average (the 2-core CI machine is
+shared, so a loaded machine gives slower figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results" / "datagen_speed.json"
+
+
+def run(scenes, frames, size, samples, denoise, out):
+    command = [sys.executable, "-m", "datagen", "--out", str(out), "--seed", "0", "--first", "0",
+               "--count", str(scenes), "--frames", str(frames), "--size", str(size), "--samples", str(samples),
+               "--device", "auto"]
+    if not denoise:
+        command.append("--no-denoise")
+    env = {**os.environ, "PYTHONPATH": str(REPO / "yonosplat_addon")}
+    load_before = os.getloadavg()[0]
+    started = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - started
+    if done.returncode != 0:
+        raise SystemExit(f"generator failed:\n{done.stderr[-3000:]}")
+    events = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    device = next(e["device"] for e in events if e["event"] == "start")
+    metas = [json.loads((out / f"synth_s0_{i:05d}" / "cameras.json").read_text()) for i in range(scenes)]
+    render = sum(m["render"]["render_seconds"] for m in metas)
+    build = sum(m["render"]["build_seconds"] for m in metas)
+    kinds = [f"{m['kind']}/{m['path']}" for m in metas]
+    shutil.rmtree(out)
+    return {
+        "samples": samples, "denoise": denoise, "device": device, "scenes": scenes, "frames_per_scene": frames,
+        "size": size, "kinds": kinds,
+        "seconds_per_frame_render": round(render / (scenes * frames), 3),
+        "seconds_per_scene_build": round(build / scenes, 3),
+        "seconds_per_frame_wall": round(wall / (scenes * frames), 3),
+        "wall_seconds_including_bpy_start": round(wall, 1),
+        "load_average_before": round(load_before, 2), "load_average_after": round(os.getloadavg()[0], 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=8)
+    parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--samples", type=int, nargs="+", default=[4, 8])
+    parser.add_argument("--output", default=str(RESULTS))
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = [(s, True) for s in args.samples] + [(args.samples[0], False)]
+        for samples, denoise in settings:
+            row = run(args.scenes, args.frames, args.size, samples, denoise, Path(tmp) / f"s{samples}{denoise}")
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    result = {
+        "benchmark": "datagen_speed", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "machine": {"cpu_cores": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                    "python": platform.python_version()},
+        "note": "render = Cycles time per frame with the scene already built; wall includes bpy start-up",
+        "rows": rows,
+    }
+    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    tmp_path = Path(args.output).with_suffix(".json.tmp")
+    tmp_path.write_text(json.dumps(result, indent=1))
+    os.replace(tmp_path, args.output)  # atomic, like every file the project writes
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
