@@ -1,0 +1,284 @@
+"""Photometric refinement through the differentiable renderer.
+
+* `align_target_poses`: pose-free evaluation. The Gaussians stay fixed; each target
+  camera gets an SE(3) correction (axis-angle + translation, applied in the camera's own
+  frame: c2w = c2w_init @ delta) fitted by Adam to the target image.
+* `post_optimize`: the optional test-time optimisation of the paper: context camera
+  corrections, Gaussian means and colours fitted to the context images.
+* `refine_reconstruction`: `post_optimize` for users, on a `Reconstruction`.
+
+Both loops report progress(stage, fraction) and stop with `Cancelled` when
+``cancel.is_set()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import Cancelled, InputError
+from ..geometry import invert_rigid, max_pairwise_distance
+
+SH_C0 = 0.28209479177387814
+Progress = Callable[[str, float], None]
+
+
+@dataclass
+class Splats:
+    """Gaussians as flat torch tensors, the renderer's layout."""
+
+    means: Tensor  # (N, 3)
+    quats: Tensor  # (N, 4) wxyz, world frame
+    scales: Tensor  # (N, 3)
+    opacities: Tensor  # (N,)
+    sh: Tensor  # (N, K, 3)
+
+    @classmethod
+    def from_any(cls, gaussians, device: str | torch.device | None = None) -> "Splats":
+        """Accept `Splats`, a `Reconstruction` (numpy) or the network's `Gaussians` (batch of one)."""
+        if isinstance(gaussians, Splats):
+            fields = [gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, gaussians.sh]
+        else:
+            fields = [gaussians.means, gaussians.rotations, gaussians.scales, gaussians.opacities, gaussians.sh]
+        tensors = [torch.as_tensor(np.asarray(f) if not isinstance(f, Tensor) else f) for f in fields]
+        if tensors[0].ndim == 3:  # batched network output
+            if tensors[0].shape[0] != 1:
+                raise InputError(f"refinement takes one scene at a time, got a batch of {tensors[0].shape[0]}")
+            tensors = [t[0] for t in tensors]
+        target = device if device is not None else tensors[0].device
+        tensors = [t.detach().to(target, torch.float32) for t in tensors]
+        return cls(*tensors)
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(self.sh.shape[1] ** 0.5)) - 1
+
+
+def render_splats(splats: Splats, c2w: Tensor, K: Tensor, width: int, height: int, means: Tensor | None = None,
+                  sh: Tensor | None = None, background: Tensor | None = None) -> Tensor:
+    """(C, H, W, 3) images of ``splats`` seen by c2w (C, 4, 4) cameras with pixel K (C, 3, 3).
+
+    ``means``/``sh`` override the stored ones (the tensors being optimised).
+    """
+    from ..render import rasterize
+
+    means = splats.means if means is None else means
+    sh = splats.sh if sh is None else sh
+    if sh.shape[1] == 1:  # base colour only: hand the renderer RGB, as the network defines it
+        colors, degree = (SH_C0 * sh[:, 0] + 0.5).clamp_min(0), None
+    else:
+        colors, degree = sh, splats.sh_degree
+    backgrounds = None if background is None else background.expand(c2w.shape[0], 3)
+    rendered, _, _ = rasterize(means, splats.quats, splats.scales, splats.opacities, colors, invert_rigid(c2w), K,
+                               int(width), int(height), sh_degree=degree, backgrounds=backgrounds)
+    return rendered
+
+
+def _skew(w: Tensor) -> Tensor:
+    zero = torch.zeros_like(w[..., 0])
+    return torch.stack([zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero],
+                       dim=-1).reshape(*w.shape[:-1], 3, 3)
+
+
+def pose_delta(axis_angle: Tensor, translation: Tensor) -> Tensor:
+    """(..., 4, 4) rigid transforms from (..., 3) axis-angle rotations and (..., 3) translations."""
+    out = torch.zeros(*axis_angle.shape[:-1], 4, 4, dtype=axis_angle.dtype, device=axis_angle.device)
+    out[..., :3, :3] = torch.linalg.matrix_exp(_skew(axis_angle))  # exact and smooth at zero
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1
+    return out
+
+
+def _images_tensor(images, device, what: str, count: int, width: int | None = None, height: int | None = None) -> Tensor:
+    tensor = torch.as_tensor(np.asarray(images) if not isinstance(images, Tensor) else images)
+    if tensor.ndim != 4 or tensor.shape[-1] != 3 or tensor.shape[0] != count:
+        raise InputError(f"{what}: expected {count} images shaped (H, W, 3), got an array of shape {tuple(tensor.shape)}")
+    if width is not None and (tensor.shape[2], tensor.shape[1]) != (width, height):
+        raise InputError(f"{what}: images are {tensor.shape[2]}x{tensor.shape[1]}, the cameras expect {width}x{height}")
+    if tensor.dtype == torch.uint8:
+        tensor = tensor.float() / 255.0
+    return tensor.to(device, torch.float32)
+
+
+def _check_cancel(cancel) -> None:
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("refinement cancelled")
+
+
+def _photometric_loss(rendered: Tensor, target: Tensor, lpips_model, lpips_weight: float) -> Tensor:
+    loss = (rendered - target).pow(2).mean()
+    if lpips_model is not None and lpips_weight > 0:
+        loss = loss + lpips_weight * lpips_model(rendered.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2)).mean()
+    return loss
+
+
+@dataclass
+class AlignResult:
+    c2w: Tensor  # (T, 4, 4) refined target poses
+    losses: list[float]  # loss before each step, then the final loss
+    seconds: float
+
+
+def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, lr: float = 0.005,
+                       lpips_weight: float = 0.0, lpips_model=None, final_lr_fraction: float = 1.0,
+                       background: Tensor | None = None, progress: Progress | None = None,
+                       cancel=None) -> AlignResult:
+    """Fit each target camera's pose to its image with the Gaussians held fixed.
+
+    target_c2w_init (T, 4, 4) OpenCV c2w in the Gaussians' frame; K (T, 3, 3) pixels of
+    ``images`` (T, H, W, 3), uint8 or float in [0, 1]. Adam on per-target axis-angle and
+    translation corrections, MSE (+ lpips_weight * LPIPS when a model is given).
+    The paper's protocol keeps the rate constant (``final_lr_fraction=1``); a smaller
+    fraction decays it exponentially, which settles closer to the optimum in few steps.
+    """
+    start = time.perf_counter()
+    splats = Splats.from_any(gaussians)
+    device = splats.means.device
+    c2w_init = torch.as_tensor(target_c2w_init, dtype=torch.float32).to(device)
+    intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
+    num_targets = c2w_init.shape[0]
+    target = _images_tensor(images, device, "target images", num_targets)
+    height, width = target.shape[1:3]
+
+    rotation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
+    translation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
+    optimizer = torch.optim.Adam([rotation, translation], lr=lr)
+    decay = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=final_lr_fraction ** (1 / max(steps, 1)))
+    losses = []
+    for step in range(steps + 1):
+        _check_cancel(cancel)
+        c2w = c2w_init @ pose_delta(rotation, translation)
+        rendered = render_splats(splats, c2w, intrinsics, width, height, background=background)
+        loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
+        losses.append(loss.detach().item())
+        if step == steps:  # the last pass only measures the final loss
+            break
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        decay.step()
+        if progress is not None:
+            progress("aligning target poses", (step + 1) / steps)
+    with torch.no_grad():
+        refined = c2w_init @ pose_delta(rotation, translation)
+    return AlignResult(refined.detach(), losses, time.perf_counter() - start)
+
+
+@dataclass
+class PostOptResult:
+    splats: Splats  # Gaussians with optimised means and colours
+    c2w: Tensor  # (V, 4, 4) optimised context poses
+    losses: list[float]
+    seconds: float
+
+
+def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: float = 0.005,
+                  lr_means: float = 1.6e-3, lr_colors: float = 2.5e-3, scene_scale: float = 1.0,
+                  fix_first_pose: bool = True, background: Tensor | None = None,
+                  progress: Progress | None = None, cancel=None) -> PostOptResult:
+    """Jointly refine context camera corrections, Gaussian means and SH colours.
+
+    The rates are the paper's, for scenes normalised to a unit camera baseline;
+    ``scene_scale`` multiplies the translation and mean rates for other units. View 0
+    stays fixed by default: it anchors the frame, which is otherwise free to drift.
+    """
+    start = time.perf_counter()
+    splats = Splats.from_any(gaussians)
+    device = splats.means.device
+    c2w_init = torch.as_tensor(context_c2w, dtype=torch.float32).to(device)
+    intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
+    num_views = c2w_init.shape[0]
+    target = _images_tensor(images, device, "context images", num_views)
+    height, width = target.shape[1:3]
+
+    means = splats.means.clone().requires_grad_(True)
+    sh = splats.sh.clone().requires_grad_(True)
+    rotation = torch.zeros(num_views, 3, device=device, requires_grad=True)
+    translation = torch.zeros(num_views, 3, device=device, requires_grad=True)
+    optimizer = torch.optim.Adam([
+        {"params": [rotation], "lr": lr_pose},
+        {"params": [translation], "lr": lr_pose * scene_scale},
+        {"params": [means], "lr": lr_means * scene_scale},
+        {"params": [sh], "lr": lr_colors},
+    ])
+    free = torch.ones(num_views, 1, device=device)
+    if fix_first_pose:
+        free[0] = 0
+    losses = []
+    for step in range(steps + 1):
+        _check_cancel(cancel)
+        c2w = c2w_init @ pose_delta(rotation * free, translation * free)
+        rendered = render_splats(splats, c2w, intrinsics, width, height, means=means, sh=sh, background=background)
+        loss = (rendered - target).pow(2).mean()
+        losses.append(loss.detach().item())
+        if step == steps:
+            break
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if progress is not None:
+            progress("post-optimising", (step + 1) / steps)
+    with torch.no_grad():
+        c2w = c2w_init @ pose_delta(rotation * free, translation * free)
+    refined = dataclasses.replace(splats, means=means.detach(), sh=sh.detach())
+    return PostOptResult(refined, c2w.detach(), losses, time.perf_counter() - start)
+
+
+def _mse_to_psnr(mse: float) -> float:
+    return float(-10 * np.log10(max(mse, 1e-10)))
+
+
+def refine_reconstruction(reconstruction, images=None, steps: int = 200, progress: Progress | None = None,
+                          cancel=None, device: str | torch.device = "cpu"):
+    """A copy of ``reconstruction`` with camera poses, Gaussian means and colours refined
+    against its input views (`post_optimize` with the paper's rates).
+
+    ``images``: (V, H, W, 3) views at the network's input size; by default the crops kept
+    in ``reconstruction.images``. The copy's ``info["refine"]`` records the steps, the
+    context PSNR before and after, and the time taken.
+    """
+    from ..reconstruction import Reconstruction
+
+    if not isinstance(reconstruction, Reconstruction):
+        raise InputError(f"refine_reconstruction needs a Reconstruction, got {type(reconstruction).__name__}")
+    if steps < 1:
+        raise InputError(f"refinement steps must be at least 1, got {steps}")
+    views = reconstruction.images if images is None else images
+    if views is None:
+        raise InputError("this reconstruction kept no input images; pass images= (the views at the network's input size)")
+    width, height = reconstruction.model_size
+    _images_tensor(views, "cpu", "refinement images", reconstruction.num_views, width, height)
+
+    c2w = torch.as_tensor(reconstruction.c2w, dtype=torch.float32)
+    # The paper's rates assume a unit camera baseline; a single view has none, so its
+    # scale is the typical distance of its Gaussians instead.
+    if reconstruction.num_views > 1:
+        scale = float(max_pairwise_distance(c2w))
+    else:
+        scale = float(np.median(np.linalg.norm(reconstruction.means - reconstruction.c2w[0, :3, 3], axis=1)))
+    scale = scale if np.isfinite(scale) and scale > 1e-6 else 1.0
+
+    result = post_optimize(Splats.from_any(reconstruction, device), c2w.to(device),
+                           torch.as_tensor(reconstruction.model_intrinsics), views, steps=steps, scene_scale=scale,
+                           progress=progress, cancel=cancel)
+    info = dict(reconstruction.info)
+    info["refine"] = {
+        "steps": steps,
+        "context_psnr_before": _mse_to_psnr(result.losses[0]),
+        "context_psnr_after": _mse_to_psnr(result.losses[-1]),
+        "seconds": result.seconds,
+    }
+    # Moving the centres keeps each Gaussian's shape; the cameras move with their corrections.
+    return dataclasses.replace(
+        reconstruction,
+        means=result.splats.means.cpu().numpy().astype(np.float32),
+        sh=result.splats.sh.cpu().numpy().astype(np.float32),
+        c2w=result.c2w.cpu().numpy().astype(np.float32),
+        info=info,
+    )
