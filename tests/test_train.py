@@ -238,7 +238,7 @@ def test_bad_inputs_get_errors_that_name_them(dataset_dir, tmp_path):
     with pytest.raises(InputError, match="no dataset found"):
         train(settings(tmp_path, tmp_path / "r1", 1), progress=False)
     (tmp_path / "r2").mkdir()
-    with pytest.raises(CheckpointError, match="training_state.pt does not exist"):
+    with pytest.raises(CheckpointError, match="--resume: .* does not exist"):
         train(settings(dataset_dir, tmp_path / "r2", 1, resume=True), progress=False)
     with pytest.raises(ValueError, match="--min-views"):
         train(settings(dataset_dir, tmp_path / "r3", 1, min_views=3, max_views=2), progress=False)

@@ -4,6 +4,7 @@ nerfstudio/DL3DV folders. Under `torchrun --nproc_per_node=N` it trains data-par
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -88,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         result = train(settings, progress=not args.quiet)
     except CheckpointError as exc:  # shown as a one-line error, like bad options
         raise UserError(str(exc)) from exc
+    if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
+        return 0
     row = result.last_row
     summary = f"loss {row['loss']:.4f}, psnr {row.get('psnr', float('nan')):.2f} dB" if row else "no new steps"
     print(f"trained steps {result.start_step}..{result.final_step} in {result.seconds:.1f} s ({summary}); run folder {result.run_dir}")

@@ -48,11 +48,15 @@ def nest(batch: dict) -> dict:
 
 
 def batches_from_folders(s, image_size: tuple[int, int], rank: int, world_size: int, start_step: int) -> Iterator[dict]:
-    """Endless batches for ``rank``, starting at ``start_step``."""
+    """Endless batches for ``rank``, starting at ``start_step``. The folders are checked
+    now (bad --data fails before any training starts); batches are read on demand."""
     dataset = ViewDataset(s.data, sampling_config(s, image_size), split="train")
     sampler = ViewCountBatchSampler(len(dataset), s.batch_size, s.min_views, s.max_views, seed=s.seed, shuffle=True)
+    return _endless(dataset, sampler, s.workers, rank, world_size, start_step * world_size + rank)
+
+
+def _endless(dataset, sampler, workers: int, rank: int, world_size: int, global_index: int) -> Iterator[dict]:
     per_epoch = len(sampler)
-    global_index = start_step * world_size + rank
     while True:
         epoch, offset = divmod(global_index, per_epoch)
         sampler.set_epoch(epoch)
@@ -60,7 +64,7 @@ def batches_from_folders(s, image_size: tuple[int, int], rank: int, world_size: 
         planned = list(sampler)
         # This rank's batches of the epoch: offset, offset + world_size, ...
         mine = planned[offset::world_size]
-        loader = DataLoader(dataset, batch_sampler=mine, collate_fn=collate, num_workers=s.workers)
+        loader = DataLoader(dataset, batch_sampler=mine, collate_fn=collate, num_workers=workers)
         for batch in loader:
             yield nest(batch)
             global_index += world_size

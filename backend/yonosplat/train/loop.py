@@ -244,6 +244,11 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
         run_dir.mkdir(parents=True, exist_ok=True)
     ddp.barrier(ctx)
 
+    if batches is None:  # bad --data fails before anything is built
+        from ..data.dataset import detect_layout
+
+        for folder in s.data:
+            detect_layout(folder, "train")
     torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
     model, checkpoint_step = _build_model(s, run_dir, log)
     model = model.to(device)
