@@ -209,3 +209,40 @@ def test_banded_rendering_equals_single_band(monkeypatch):
     banded = rasterize(*args, sh_degree=2)
     for a, b in zip(whole, banded):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------
+# Finite-difference gradient checks (float64, a handful of Gaussians).
+# ----------------------------------------------------------------------------------------
+
+def _tiny_scene():
+    means, quats, scales, opacities, sh = random_scene(6, 2, 11, dtype=torch.float64, spread=0.3, size=(0.15, 0.3))
+    opacities = 0.3 + 0.6 * torch.rand(6, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    viewmat = look_at_viewmat([0.2, -0.1, 0.3], [0, 0, 4.0], dtype=torch.float64)[None]
+    K = torch.tensor([[[14.0, 0, 6.0], [0, 15.0, 5.0], [0, 0, 1]]], dtype=torch.float64)
+    background = torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64)
+    return means, quats, scales, opacities, sh, viewmat, K, background
+
+
+@pytest.mark.parametrize("wrt", ["means", "covars", "scales", "quats", "opacities", "sh", "viewmat"])
+def test_gradients_match_finite_differences(wrt):
+    means, quats, scales, opacities, sh, viewmat, K, background = _tiny_scene()
+    covars = build_covariance(scales, quats)
+    inputs = {"means": means, "covars": covars, "scales": scales, "quats": quats, "opacities": opacities,
+              "sh": sh, "viewmat": viewmat}
+    target = inputs[wrt].clone().requires_grad_(True)
+
+    def render(x):
+        args = dict(inputs, **{wrt: x})
+        use_covars = wrt not in ("scales", "quats")
+        colours, alphas, depths = rasterize(
+            args["means"], args["quats"], args["scales"], args["opacities"], args["sh"], args["viewmat"], K, 12, 10,
+            sh_degree=2, covars=args["covars"] if use_covars else None, backgrounds=background)
+        return colours, alphas, depths
+
+    colours, alphas, _ = render(target)
+    assert float(alphas.max()) > 0.5  # the Gaussians are really in view
+    assert torch.autograd.gradcheck(render, (target,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+    # A gradient that is identically zero would pass trivially; make sure it is not.
+    grad, = torch.autograd.grad(colours.sum(), target)
+    assert float(grad.abs().max()) > 1e-4

@@ -1,7 +1,8 @@
 """Front-to-back alpha compositing of projected Gaussians, vectorised over pixels.
 
-Work is organised per *fragment*: one (Gaussian, pixel) pair inside the Gaussian's
-bounding box whose alpha reaches 1/255. Fragments are sorted by (pixel, depth), and the
+Work is organised per *fragment*: one (Gaussian, pixel) pair where the Gaussian's alpha
+reaches 1/255; each Gaussian's fragments are found row by row by solving its ellipse
+q <= 2 ln(255 o) for the pixel span, so no pixel outside it is evaluated. Fragments are sorted by (pixel, depth), and the
 transmittance in front of each fragment is a segmented cumulative product, computed as
 a cumulative sum of log(1 - alpha) in float64. This gives exactly the 3DGS rule
 
@@ -25,12 +26,12 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from .projection import ALPHA_MAX, ALPHA_MIN, pixel_extents
+from .projection import ALPHA_MAX, ALPHA_MIN
 
 TILE_SIZE = 16
 TRANSMITTANCE_MIN = 1e-4
-# Candidate (Gaussian, pixel) pairs per band; about 40 bytes each while a band runs.
-DEFAULT_BAND_BUDGET = 6_000_000
+# Fragments per band: about 150 bytes each while a band's backward graph is held.
+DEFAULT_BAND_BUDGET = 4_000_000
 
 
 def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
@@ -51,21 +52,21 @@ def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tens
     flat_features = torch.cat([flat_features, torch.ones_like(flat_features[:, :1])], dim=-1)
     total = flat_features.new_zeros(num_cams * height * width, feat_dim + 1)
     with torch.no_grad():
-        boxes = _pixel_boxes(means2d.detach(), cov2d.detach(), opacities.detach(), depths.detach(),
-                             visible, width, height)
-    if boxes is None:
+        spans = _row_spans(means2d.detach(), conics.detach(), cov2d.detach(), opacities.detach(),
+                           depths.detach(), visible, width, height)
+    if spans is None:
         return _unflatten(total + 0 * flat_features.sum(), num_cams, height, width)
 
-    bands = _plan_bands(boxes, num_cams * height, band_budget)
+    bands = _plan_bands(spans, num_cams * height, band_budget)
     needs_grad = any(t.requires_grad for t in (flat_means, flat_conics, opacities, flat_features))
     use_checkpoint = torch.is_grad_enabled() and needs_grad and len(bands) > 1
     for band_start, band_stop in bands:
-        band_boxes = boxes.clipped_to_rows(band_start, band_stop)
-        if band_boxes.count == 0:
+        band_spans = spans.in_rows(band_start, band_stop)
+        if band_spans.count == 0:
             continue
 
-        def run_band(m, c, o, f, _boxes=band_boxes):
-            return _composite_band(m, c, o, f, _boxes, num_gauss, width, height, total.shape[0])
+        def run_band(m, c, o, f, _spans=band_spans):
+            return _composite_band(m, c, o, f, _spans, num_gauss, width, height, total.shape[0])
 
         if use_checkpoint:
             total = total + checkpoint(run_band, flat_means, flat_conics, opacities, flat_features,
@@ -80,62 +81,66 @@ def _unflatten(total: Tensor, num_cams: int, height: int, width: int) -> tuple[T
     return image[..., :-1], image[..., -1]
 
 
-class _Boxes:
-    """Inclusive pixel bounding boxes of the Gaussians that can touch a pixel.
+class _Spans:
+    """Row spans of the Gaussians: for one Gaussian and one image row, the inclusive
+    pixel range [x0, x1] where its alpha reaches 1/255 (the ellipse q <= 2 ln(255 o)).
 
     Rows are global: camera c's row y is c * H + y, so all cameras share one row axis.
-    ``gauss`` are flat ids into the (C*N) projected arrays; ``rank`` orders the boxes by depth.
+    ``gauss`` are flat ids into the (C*N) projected arrays. Spans are listed nearest
+    Gaussian first, so fragments generated from them come out in depth order.
     """
 
-    def __init__(self, gauss, x0, x1, row0, row1, rank, num_ranks):
-        self.gauss, self.x0, self.x1, self.row0, self.row1, self.rank = gauss, x0, x1, row0, row1, rank
-        self.num_ranks = num_ranks
+    def __init__(self, gauss, row, x0, x1):
+        self.gauss, self.row, self.x0, self.x1 = gauss, row, x0, x1
 
     @property
     def count(self) -> int:
         return int(self.gauss.shape[0])
 
-    def clipped_to_rows(self, start: int, stop: int) -> "_Boxes":
-        inside = (self.row0 < stop) & (self.row1 >= start)
-        return _Boxes(self.gauss[inside], self.x0[inside], self.x1[inside], self.row0[inside].clamp_min(start),
-                      self.row1[inside].clamp_max(stop - 1), self.rank[inside], self.num_ranks)
+    def in_rows(self, start: int, stop: int) -> "_Spans":
+        inside = ((self.row >= start) & (self.row < stop)).nonzero()[:, 0]
+        return _Spans(self.gauss[inside], self.row[inside], self.x0[inside], self.x1[inside])
 
 
-def _pixel_boxes(means2d, cov2d, opacities, depths, visible, width, height) -> _Boxes | None:
-    ext_x, ext_y = pixel_extents(cov2d, opacities[None, :])
-    mx, my = means2d[..., 0], means2d[..., 1]
-    # Pixel j is covered when its centre j + 0.5 lies within [mx - ext, mx + ext].
-    x0 = torch.ceil(mx - ext_x - 0.5).clamp(0, width)
-    x1 = torch.floor(mx + ext_x - 0.5).clamp(-1, width - 1)
+def _row_spans(means2d, conics, cov2d, opacities, depths, visible, width, height) -> _Spans | None:
+    num_gauss = visible.shape[1]
+    q_max = (2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))).clamp_min(0.0).expand(visible.shape)
+    ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
+    my = means2d[..., 1]
+    # Rows whose pixel centre y + 0.5 lies within [my - ext_y, my + ext_y].
     y0 = torch.ceil(my - ext_y - 0.5).clamp(0, height)
     y1 = torch.floor(my + ext_y - 0.5).clamp(-1, height - 1)
-    keep = visible & (ext_x > 0) & (ext_y > 0) & torch.isfinite(mx) & torch.isfinite(my)
-    keep = keep & (x0 <= x1) & (y0 <= y1)
+    keep = visible & (q_max > 0) & torch.isfinite(means2d).all(-1) & (y0 <= y1)
+    keep = keep & (means2d[..., 0] + torch.sqrt(q_max * cov2d[..., 0].clamp_min(0)) > 0)
+    keep = keep & (means2d[..., 0] - torch.sqrt(q_max * cov2d[..., 0].clamp_min(0)) < width)
     gauss = keep.reshape(-1).nonzero()[:, 0]
     if gauss.numel() == 0:
         return None
-    row_offset = (gauss // visible.shape[1]) * height
-    rank = torch.empty_like(gauss)
-    rank[torch.argsort(depths.reshape(-1)[gauss])] = torch.arange(gauss.shape[0], device=gauss.device)
-    return _Boxes(
-        gauss,
-        x0.reshape(-1)[gauss].long(),
-        x1.reshape(-1)[gauss].long(),
-        y0.reshape(-1)[gauss].long() + row_offset,
-        y1.reshape(-1)[gauss].long() + row_offset,
-        rank,
-        int(gauss.shape[0]),
-    )
+    gauss = gauss[torch.argsort(depths.reshape(-1)[gauss], stable=True)]
+    y0 = y0.reshape(-1)[gauss].long()
+    counts = y1.reshape(-1)[gauss].long() - y0 + 1
+    owner = torch.repeat_interleave(gauss, counts)
+    first = torch.repeat_interleave(counts.cumsum(0) - counts, counts)
+    y = y0.repeat_interleave(counts) + torch.arange(owner.shape[0], device=owner.device) - first
+    # Solve a dx^2 + 2 b dx dy + c dy^2 <= q_max for dx on this row.
+    a, b, c = conics.reshape(-1, 3)[owner].unbind(-1)
+    mx, my = means2d.reshape(-1, 2)[owner].unbind(-1)
+    dy = y.to(mx.dtype) + 0.5 - my
+    disc = (a * q_max.reshape(-1)[owner] - dy * dy * (a * c - b * b)).clamp_min(0)
+    centre = mx - b * dy / a
+    half = torch.sqrt(disc) / a
+    x0 = torch.ceil(centre - half - 0.5).clamp(0, width).long()
+    x1 = torch.floor(centre + half - 0.5).clamp(-1, width - 1).long()
+    nonempty = (x0 <= x1).nonzero()[:, 0]
+    row = y + (owner // num_gauss) * height
+    return _Spans(owner[nonempty], row[nonempty], x0[nonempty], x1[nonempty])
 
 
-def _plan_bands(boxes: _Boxes, num_rows: int, budget: int) -> list[tuple[int, int]]:
+def _plan_bands(spans: _Spans, num_rows: int, budget: int) -> list[tuple[int, int]]:
     """Split the stacked image rows into bands of whole tile rows, each holding at most
-    ``budget`` candidate fragments (a single tile row may exceed it)."""
-    widths = boxes.x1 - boxes.x0 + 1
-    per_row = torch.zeros(num_rows + 1, dtype=torch.int64, device=widths.device)
-    per_row.index_add_(0, boxes.row0, widths)
-    per_row.index_add_(0, boxes.row1 + 1, -widths)
-    per_row = per_row.cumsum(0)[:num_rows]
+    ``budget`` fragments (a single tile row may exceed it)."""
+    per_row = torch.zeros(num_rows, dtype=torch.int64, device=spans.row.device)
+    per_row.index_add_(0, spans.row, spans.x1 - spans.x0 + 1)
     padded = torch.nn.functional.pad(per_row, (0, (-num_rows) % TILE_SIZE))
     per_tile_row = padded.reshape(-1, TILE_SIZE).sum(1).tolist()
     bands, start, acc = [], 0, 0
@@ -148,25 +153,28 @@ def _plan_bands(boxes: _Boxes, num_rows: int, budget: int) -> list[tuple[int, in
     return bands
 
 
-def _composite_band(means, conics, opacities, features, boxes: _Boxes, num_gauss, width, height, num_pixels):
+def _composite_band(means, conics, opacities, features, spans: _Spans, num_gauss, width, height, num_pixels):
     with torch.no_grad():
-        owner, frag_x, frag_row = _enumerate_fragments(boxes)
-        frag_gauss = boxes.gauss[owner]
-        frag_y = frag_row % height
-        alpha = _alpha(means, conics, opacities, frag_gauss, frag_x, frag_y, num_gauss)
-        kept = (alpha >= ALPHA_MIN).nonzero()[:, 0]
-        owner, frag_gauss, frag_x, frag_y, frag_row = owner[kept], frag_gauss[kept], frag_x[kept], frag_y[kept], frag_row[kept]
+        widths = spans.x1 - spans.x0 + 1
+        owner = torch.repeat_interleave(torch.arange(spans.count, device=widths.device), widths)
+        first = torch.repeat_interleave(widths.cumsum(0) - widths, widths)
+        frag_x = spans.x0[owner] + torch.arange(owner.shape[0], device=owner.device) - first
+        frag_row = spans.row[owner]
+        frag_gauss = spans.gauss[owner]
         pixel = frag_row * width + frag_x
-        # Sort by pixel, nearest Gaussian first.
-        # Ranks run over all boxes, not just this band's: the key multiplier is the total.
-        order = torch.argsort(pixel * boxes.num_ranks + boxes.rank[owner])
-        frag_gauss, frag_x, frag_y, pixel = frag_gauss[order], frag_x[order], frag_y[order], pixel[order]
-        first = torch.ones_like(pixel, dtype=torch.bool)
-        first[1:] = pixel[1:] != pixel[:-1]
+        # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
+        key = pixel.int() if num_pixels < 2**31 else pixel
+        order = torch.sort(key, stable=True).indices
+        frag_gauss, frag_x, pixel = frag_gauss[order], frag_x[order], pixel[order]
+        frag_y = (pixel // width) % height
+        is_first = torch.ones_like(pixel, dtype=torch.bool)
+        is_first[1:] = pixel[1:] != pixel[:-1]
         positions = torch.arange(pixel.shape[0], device=pixel.device)
-        segment_start = torch.where(first, positions, torch.zeros_like(positions)).cummax(0).values
+        segment_start = torch.where(is_first, positions, torch.zeros_like(positions)).cummax(0).values
 
     alpha = _alpha(means, conics, opacities, frag_gauss, frag_x, frag_y, num_gauss)
+    # Rounding at span ends may admit a fragment a hair under 1/255: skip it, as 3DGS does.
+    alpha = alpha * (alpha.detach() >= ALPHA_MIN)
     log_keep = torch.log1p(-alpha).double()
     before = log_keep.cumsum(0) - log_keep  # sum of log(1 - alpha) of everything earlier
     trans_before = torch.exp(before - before[segment_start]).to(alpha.dtype)
@@ -175,17 +183,6 @@ def _composite_band(means, conics, opacities, features, boxes: _Boxes, num_gauss
     weight = alpha * trans_before * contributes
     values = weight[:, None] * features[frag_gauss]
     return values.new_zeros(num_pixels, values.shape[1]).index_add(0, pixel, values)
-
-
-def _enumerate_fragments(boxes: _Boxes):
-    """Every (box, pixel) pair: box index, x and global row."""
-    widths = boxes.x1 - boxes.x0 + 1
-    counts = widths * (boxes.row1 - boxes.row0 + 1)
-    owner = torch.repeat_interleave(torch.arange(boxes.count, device=counts.device), counts)
-    starts = counts.cumsum(0) - counts
-    local = torch.arange(owner.shape[0], device=owner.device) - starts[owner]
-    w = widths[owner]
-    return owner, boxes.x0[owner] + local % w, boxes.row0[owner] + local // w
 
 
 def _alpha(means, conics, opacities, frag_gauss, frag_x, frag_y, num_gauss):
