@@ -181,15 +181,18 @@ def load_checkpoint(path: str | Path, trust: bool = False, preset: str = "offici
         raise CheckpointError(f"{path}: no such checkpoint file or folder")
     if path.suffix in {".ckpt", ".pt", ".pth"}:
         state = official_state_dict(_load_pickle(path, trust), path)
-        model = YoNoSplat(get_preset(preset))
+        config = get_preset(preset)
         meta = {"name": f"official YoNoSplat ({path.name})", "trained": True, "source": str(path)}
     else:
         tensors_path, _ = _pair_paths(path)
         config, meta = read_config(path)
         state = _load_safetensors(tensors_path)
-        model = YoNoSplat(config)
         meta = {"name": meta.get("name", tensors_path.stem), "trained": meta.get("trained", True), **meta,
                 "source": str(tensors_path)}
+    # Built on the meta device: no time or memory spent on a random initialisation that
+    # the checkpoint's tensors replace anyway.
+    with torch.device("meta"):
+        model = YoNoSplat(config)
     check_state_dict(model, state, str(path))
-    model.load_state_dict(state, strict=True)
+    model.load_state_dict(state, strict=True, assign=True)
     return model, meta

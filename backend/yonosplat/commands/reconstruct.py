@@ -1,0 +1,113 @@
+"""`yonosplat reconstruct`: images, folders or a video -> gaussians.ply + cameras + report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.atomic import atomic_write
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reconstruct", help="images -> 3D Gaussians and cameras",
+        description="Reconstruct a Gaussian scene from images, folders of images or a video. Writes "
+                    "gaussians.ply, transforms.json (nerfstudio), colmap/ (COLMAP text), preview.png and report.json.")
+    p.add_argument("inputs", nargs="+", help="image files, folders of images, or a video")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--views", type=int, default=None, help="use this many evenly spaced images / video frames")
+    p.add_argument("--cameras", type=Path, default=None,
+                   help="transforms.json (nerfstudio convention) with known poses and intrinsics; frames are matched "
+                        "to the inputs by file name")
+    p.add_argument("--pose-free", action="store_true", help="ignore the poses in --cameras (predict them)")
+    p.add_argument("--no-intrinsics", action="store_true", help="ignore the intrinsics in --cameras (predict focal)")
+    add_model_arguments(p)
+    p.add_argument("--prune", type=float, default=0.005, help="drop Gaussians below this opacity (default 0.005)")
+    p.add_argument("--refine", type=int, default=0, metavar="STEPS",
+                   help="post-optimise context poses, means and colours for STEPS Adam steps (paper: 200)")
+    p.set_defaults(func=run)
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the bundled model)")
+    p.add_argument("--preset", default=None, help="with no checkpoint: an untrained network of this size (tests)")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="allow full unpickling of a .ckpt file (runs code from it: only for files you trust)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"], help="network precision (bf16: autocast)")
+
+
+def match_cameras(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(c2w, K) of each input, looked up by file name in a transforms.json."""
+    from ..io.cameras import read_transforms
+
+    frames = read_transforms(transforms_path)
+    by_name: dict[str, object] = {}
+    for frame in frames:
+        by_name.setdefault(Path(frame.file_path).name, frame)
+        by_name.setdefault(Path(frame.file_path).stem, frame)
+    chosen, unmatched = [], []
+    for name in names:
+        frame = by_name.get(Path(name).name) or by_name.get(Path(name).stem)
+        (chosen if frame is not None else unmatched).append(frame if frame is not None else name)
+    if unmatched:
+        raise InputError(f"{transforms_path}: no frame matches {len(unmatched)} input(s): {', '.join(unmatched[:5])}; "
+                         "frames are matched by file name (file_path in transforms.json)")
+    return np.stack([f.c2w for f in chosen]), np.stack([f.K for f in chosen])
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import api
+    from ..io.images import collect_inputs, load_images
+    from ._progress import progress_bar
+
+    sources = collect_inputs(args.inputs, views=args.views)
+    images, names = load_images(sources)
+    intrinsics = c2w = None
+    if args.cameras is not None:
+        c2w, intrinsics = match_cameras(args.cameras, names)
+        if args.pose_free:
+            c2w = None
+        if args.no_intrinsics:
+            intrinsics = None
+    t_load = time.perf_counter()
+    model = api.load_model(args.checkpoint, device=args.device, preset=args.preset,
+                           trust_checkpoint=args.trust_checkpoint)
+    load_seconds = time.perf_counter() - t_load
+    if not model.info.get("trained", False):
+        print(f"warning: the model '{model.info['name']}' is untrained; its output is not a real reconstruction")
+    with progress_bar("reconstruct") as update:
+        scene = api.reconstruct(model, images, intrinsics=intrinsics, c2w=c2w, prune_threshold=args.prune,
+                                dtype=args.dtype, progress=update, names=names)
+    if args.refine > 0:
+        from ..evaluation.refine import refine_reconstruction
+
+        with progress_bar("refine") as update:
+            scene = refine_reconstruction(scene, steps=args.refine, progress=update)
+    write_outputs(scene, args.out, load_seconds)
+    print(f"{scene.num_gaussians} Gaussians from {scene.num_views} views -> {args.out}")
+    return 0
+
+
+def write_outputs(scene, out: Path, model_load_seconds: float | None = None) -> None:
+    """gaussians.ply, transforms.json + colmap/, preview.png and report.json in `out`."""
+    from ..io.cameras import write_camera_files
+    from ..io.ply import write_ply
+    from ..render import render_preview
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_ply(out / "gaussians.ply", scene)
+    write_camera_files(out, scene, scene.sources)
+    render_preview(scene, out / "preview.png")
+    report = dict(scene.info)
+    if model_load_seconds is not None:
+        report.setdefault("timings", {})["model_load_s"] = model_load_seconds
+    report.update({"inputs": scene.sources, "poses_given": scene.poses_given,
+                   "intrinsics_given": scene.intrinsics_given, "sh_degree": scene.sh_degree})
+    with atomic_write(out / "report.json", "w") as handle:
+        json.dump(report, handle, indent=2)
