@@ -157,7 +157,7 @@ def bench_fidelity(folder: Path) -> dict:
     out = folder / "fidelity"
     out.mkdir()
     _, seconds = timed(reference.scenario_fidelity, out)
-    means, covs, scene, colours, w2c, K = reference._fidelity_reference(out)
+    means, covs, scene, colours, w2c, K, _ = reference._fidelity_reference(out)
     expected = reference.reference_render(means, covs, scene["opacities"], colours, w2c, K,
                                           reference.WIDTH, reference.HEIGHT)
     rendered = reference._read_png(out / "cycles.png")

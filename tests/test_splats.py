@@ -33,7 +33,8 @@ def random_gaussians(count: int, seed: int, sh_bands: int = 1, spread=(1.2, 0.9,
         "scales": rng.uniform(*sizes, (count, 3)).astype(np.float32),
         "rotations": quats.astype(np.float32),
         "opacities": rng.uniform(0.3, 1.0, count).astype(np.float32),
-        "sh": (rng.normal(size=(count, sh_bands, 3)) * 0.8).astype(np.float32),
+        "sh": (rng.normal(size=(count, sh_bands, 3)) * np.r_[0.8, np.full(sh_bands - 1, 0.3)][:, None]
+               ).astype(np.float32),
     }
 
 
@@ -74,6 +75,23 @@ def reference_render(means, covs, opacities, colours, w2c, K, width, height, dil
     transmittance = np.cumprod(np.concatenate([np.ones((len(pixels), 1)), 1 - alpha[:, :-1]], 1), 1)
     image = (transmittance * alpha) @ colours
     return image.reshape(height, width, 3)
+
+
+def sh_colours(sh, directions):
+    """max(0, SH + 0.5) of (N,K,3) coefficients towards unit directions (N,3), degree <= 3,
+    in the 3DGS basis (written from the real SH formulas)."""
+    x, y, z = np.asarray(directions, dtype=np.float64).T
+    xx, yy, zz = x * x, y * y, z * z
+    basis = [np.full_like(x, 0.28209479177387814),
+             -0.4886025119029199 * y, 0.4886025119029199 * z, -0.4886025119029199 * x,
+             1.0925484305920792 * x * y, -1.0925484305920792 * y * z, 0.31539156525252005 * (2 * zz - xx - yy),
+             -1.0925484305920792 * x * z, 0.5462742152960396 * (xx - yy),
+             -0.5900435899266435 * y * (3 * xx - yy), 2.890611442640554 * x * y * z,
+             -0.4570457994644658 * y * (4 * zz - xx - yy), 0.3731763325901154 * z * (2 * zz - 3 * xx - 3 * yy),
+             -0.4570457994644658 * x * (4 * zz - xx - yy), 1.445305721320277 * z * (xx - yy),
+             -0.5900435899266435 * x * (xx - 3 * yy)]
+    basis = np.stack(basis[: sh.shape[1]], -1)
+    return np.clip(np.einsum("nk,nkc->nc", basis, sh) + 0.5, 0, None)
 
 
 def psnr(a, b):
@@ -218,7 +236,7 @@ def scenario_fidelity(folder: Path):
 
     scene = bpy.context.scene
     camera = _add_camera(bpy, scene)
-    data = random_gaussians(300, seed=3, sizes=FIDELITY_SIZES)
+    data = random_gaussians(300, seed=3, sh_bands=16, sizes=FIDELITY_SIZES)  # SH degree 3
     # Built with the default preview density: the render must still draw every splat.
     obj = build_splat_object("fidelity", scene.collection, **data)
     placement = _rotation_4x4(0.3, (0.0, 0.0, 1.0))
@@ -346,14 +364,18 @@ def _fidelity_reference(folder):
     linear = placement[:3, :3]
     means = scene["means"] @ linear.T + placement[:3, 3]
     covs = linear @ covariances(scene["scales"], scene["rotations"]) @ linear.T
-    colours = np.clip(SH_C0 * scene["sh"][:, 0] + 0.5, 0, None)
+    # The SH turn with the object: evaluate them towards the camera in object space.
+    camera_in_object = np.linalg.inv(placement) @ scene["camera_to_world"][:, 3]
+    directions = scene["means"] - camera_in_object[:3]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    colours = sh_colours(scene["sh"], directions)
     c2w = scene["camera_to_world"] @ np.diag([1.0, -1.0, -1.0, 1.0])  # Blender camera -> OpenCV axes
     w2c = np.linalg.inv(c2w)
     focal = scene["lens"] * WIDTH / scene["sensor_width"]
     size = max(WIDTH, HEIGHT)
     K = np.array([[focal, 0, WIDTH / 2 - scene["shift"][0] * size],
                   [0, focal, HEIGHT / 2 + scene["shift"][1] * size], [0, 0, 1]])
-    return means, covs, scene, colours, w2c, K
+    return means, covs, scene, colours, w2c, K, directions
 
 
 def _read_png(path):
@@ -368,30 +390,37 @@ def fidelity(tmp_path_factory):
 
 
 def test_cycles_render_matches_brute_force_splatting(fidelity):
-    means, covs, scene, colours, w2c, K = _fidelity_reference(fidelity)
+    means, covs, scene, colours, w2c, K, _ = _fidelity_reference(fidelity)
     expected = reference_render(means, covs, scene["opacities"], colours, w2c, K, WIDTH, HEIGHT)
     rendered = _read_png(fidelity / "cycles.png")
     assert rendered.shape == (HEIGHT, WIDTH, 3)
     assert expected.mean() > 0.05  # the splats really are in view
     assert psnr(rendered, expected) >= 30.0
+    # The higher SH bands really shade: the base colour alone would not match.
+    base_only = reference_render(means, covs, scene["opacities"], np.clip(SH_C0 * scene["sh"][:, 0] + 0.5, 0, None),
+                                 w2c, K, WIDTH, HEIGHT)
+    assert psnr(rendered, base_only) < 28.0
 
 
 def test_cycles_render_matches_backend_rasterizer(fidelity):
     torch = pytest.importorskip("torch")
     render = pytest.importorskip("yonosplat.render")
-    if not hasattr(render, "rasterize"):
-        pytest.skip("yonosplat.render.rasterize is not there yet")
-    means, _, scene, _, w2c, K = _fidelity_reference(fidelity)
-    placement = scene["placement"]
+    sh = pytest.importorskip("yonosplat.render.sh")
+    means, _, scene, _, w2c, K, directions = _fidelity_reference(fidelity)
     from scipy.spatial.transform import Rotation
 
-    turn = Rotation.from_matrix(placement[:3, :3]).as_quat()[[3, 0, 1, 2]]
+    turn = Rotation.from_matrix(scene["placement"][:3, :3]).as_quat()[[3, 0, 1, 2]]
     world_quats = _quat_multiply(turn[None], scene["rotations"].astype(np.float64))
-    as_tensor = lambda array: torch.as_tensor(np.asarray(array), dtype=torch.float32)  # noqa: E731
-    colours, _, _ = render.rasterize(as_tensor(means), as_tensor(world_quats), as_tensor(scene["scales"]),
-                                     as_tensor(scene["opacities"]), as_tensor(scene["sh"]), as_tensor(w2c[None]),
-                                     as_tensor(K[None]), WIDTH, HEIGHT, sh_degree=0)
-    expected = colours[0].detach().numpy().astype(np.float64)
+
+    def tensor(array):
+        return torch.as_tensor(np.asarray(array), dtype=torch.float32)
+
+    # The backend's own SH evaluation, towards the camera in object space (the SH turn with the object).
+    colours = sh.evaluate_sh(tensor(scene["sh"]), tensor(directions), 3)
+    image, _, _ = render.rasterize(tensor(means), tensor(world_quats), tensor(scene["scales"]),
+                                   tensor(scene["opacities"]), colours, tensor(w2c[None]), tensor(K[None]),
+                                   WIDTH, HEIGHT)
+    expected = image[0].numpy().astype(np.float64)
     assert psnr(_read_png(fidelity / "cycles.png"), expected) >= 30.0
 
 

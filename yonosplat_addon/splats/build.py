@@ -60,6 +60,7 @@ def add_splat_modifier(obj: bpy.types.Object, preview_density: float = 0.2) -> b
     modifier = obj.modifiers.new(names.MODIFIER_NAME, "NODES")
     modifier.node_group = node_group
     modifier[input_identifier(node_group, "Preview Density")] = float(preview_density)
+    modifier[input_identifier(node_group, "SH Degree")] = int(obj.get(names.SH_DEGREE_PROPERTY, 0))
     if obj.data.materials.get(material.name) is None:
         obj.data.materials.append(material)  # so the material shows in the object's slots
     scene = bpy.context.scene

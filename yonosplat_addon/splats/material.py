@@ -2,8 +2,8 @@
 Gaussian falloff alpha = min(0.99, opacity * exp(-r^2 / 2)), as the 3DGS rasterizer does.
 
 r^2 comes from the quad's `splat_uv` (sigma units, set by the node tree); opacity and
-the SH DC colour come from the instance (the point the quad was instanced on).
-Only the view-independent band is shaded: higher SH bands are kept for export.
+`splat_color` (SH evaluated towards the active camera by the node tree) come from the
+instance, i.e. the point the quad was instanced on.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def _build(tree: bpy.types.NodeTree) -> None:
     g = NodeGraph(tree)
     uv = g.node("ShaderNodeAttribute", attribute_type="GEOMETRY", attribute_name=names.SPLAT_UV).outputs["Vector"]
     opacity = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.OPACITY).outputs["Fac"]
-    sh_dc = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SH_DC).outputs["Vector"]
+    colour = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SPLAT_COLOR).outputs["Vector"]
 
     u, v, _ = g.separate_xyz(uv)
     radius_sq = g.add(g.mul(u, u), g.mul(v, v))
@@ -47,11 +47,7 @@ def _build(tree: bpy.types.NodeTree) -> None:
     visible = g.math("GREATER_THAN", alpha, MIN_ALPHA - 1e-7)
     alpha = g.mul(alpha, visible)
 
-    colour = g.vector_math("MULTIPLY_ADD", sh_dc, (names.SH_C0,) * 3)
-    g.feed(colour.node.inputs[2], (0.5, 0.5, 0.5))
-    colour = g.vector_math("MAXIMUM", colour, (0.0, 0.0, 0.0))
-
-    emission = g.node("ShaderNodeEmission", {"Color": _as_colour(g, colour), "Strength": 1.0})
+    emission = g.node("ShaderNodeEmission", {"Color": colour, "Strength": 1.0})
     transparent = g.node("ShaderNodeBsdfTransparent", {"Color": (1.0, 1.0, 1.0, 1.0)})
     mix = g.node("ShaderNodeMixShader", {"Fac": alpha})
     g.links.new(transparent.outputs[0], mix.inputs[1])
@@ -59,7 +55,3 @@ def _build(tree: bpy.types.NodeTree) -> None:
     output = g.node("ShaderNodeOutputMaterial")
     g.links.new(mix.outputs[0], output.inputs["Surface"])
 
-
-def _as_colour(g: NodeGraph, vector):
-    x, y, z = g.separate_xyz(vector)
-    return g.node("ShaderNodeCombineColor", {"Red": x, "Green": y, "Blue": z}).outputs[0]

@@ -17,16 +17,23 @@ SH_REST_PREFIX = "sh_rest_"  # sh_rest_0 .. sh_rest_{K-2}: FLOAT_VECTOR, SH coef
 
 # Attribute of the instanced quad: its corner position in units of the Gaussian's sigma.
 SPLAT_UV = "splat_uv"
+# Instance attribute written by the node tree: the 3DGS colour seen from the active camera.
+SPLAT_COLOR = "splat_color"
 
 MODIFIER_NAME = "YoNoSplat Splats"
 NODE_GROUP_NAME = "YoNoSplat Splats"
 MATERIAL_NAME = "YoNoSplat Splat"
 # Bumped whenever the node tree or the material changes, so that an old one saved in a
 # .blend file is rebuilt instead of silently reused.
-SHADING_VERSION = 1
+SHADING_VERSION = 2
 VERSION_PROPERTY = "yonosplat_shading_version"
 
+# Real spherical harmonics normalisation constants (3DGS sign convention: -y, +z, -x ...).
 SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 
 
 def sh_rest_name(k: int) -> str:

@@ -19,6 +19,9 @@ Inputs of the modifier:
   when the scene has no camera, each Gaussian is drawn as a flat ellipse across its two
   largest axes (view-independent, a rough look for orbiting around in the viewport).
 - Dilation (px^2), Extent (sigma), Seed, Near Clip.
+- SH Degree: how many SH bands the colour uses (set from the data; 0 = base colour).
+  The colour is evaluated per splat towards the active camera in object space, so the
+  SH turn with the object.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ INPUTS = (
     ("Extent", "NodeSocketFloat", 3.0, 0.5, 10.0),
     ("Seed", "NodeSocketInt", 0, None, None),
     ("Near Clip", "NodeSocketFloat", 0.01, 0.0, 1e6),
+    ("SH Degree", "NodeSocketInt", 0, 0, 3),
 )
 
 
@@ -93,6 +97,7 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
         "Scale": (1.0, 1.0, 1.0)}).outputs[0]
     world_to_camera = g.node("FunctionNodeInvertMatrix", {"Matrix": camera_to_world}).outputs["Matrix"]
     object_to_camera = _matmul(g, world_to_camera, object_to_world)
+    world_to_object = g.node("FunctionNodeInvertMatrix", {"Matrix": object_to_world}).outputs["Matrix"]
 
     # Focal lengths in pixels from the camera's own projection matrix, which already
     # accounts for sensor fit and aspect: P[0][0] = 2 fx / W, P[1][1] = 2 fy / H.
@@ -100,6 +105,9 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     projection_parts = g.node("FunctionNodeSeparateMatrix", {"Matrix": projection}).outputs
     fx = g.mul(projection_parts[0], g.mul(param["Resolution X"], 0.5))
     fy = g.mul(projection_parts[5], g.mul(param["Resolution Y"], 0.5))
+    # With no active camera Blender reports a focal length of 0.
+    has_camera = g.node("FunctionNodeCompare", {"A": g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs[
+        "Focal Length"], "B": 0.0}, data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
 
     # The Gaussian's mean in the camera frame (Blender camera: x right, y up, looking down -z).
     position = g.node("GeometryNodeInputPosition").outputs[0]
@@ -147,12 +155,9 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     for column, values in enumerate(columns):
         for row, value in enumerate(values):
             g.feed(quad_in_camera.inputs[column * 4 + row], value)
-    world_to_object = g.node("FunctionNodeInvertMatrix", {"Matrix": object_to_world}).outputs["Matrix"]
     quad_in_object = _matmul(g, world_to_object, _matmul(g, camera_to_world, quad_in_camera.outputs[0]))
 
     oriented = _oriented_quad(g, gaussian_axes, scale, position)
-    has_camera = g.node("FunctionNodeCompare", {"A": g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs[
-        "Focal Length"], "B": 0.0}, data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
     facing = g.node("FunctionNodeBooleanMath", {0: param["Face Camera"], 1: has_camera}, operation="AND").outputs[0]
     quad_transform = g.node("GeometryNodeSwitch", {"Switch": facing, "False": oriented, "True": quad_in_object},
                             input_type="MATRIX").outputs[0]
@@ -182,15 +187,69 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
                   data_type="FLOAT_VECTOR", domain="POINT")
     quad = g.node("GeometryNodeSetMaterial", {"Geometry": quad.outputs[0], "Material": material})
 
-    # Higher SH bands are only needed for export: keep them out of the instances.
-    slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": param["Geometry"],
-                                                  "Name": names.SH_REST_PREFIX + "*"})
-    slim.inputs["Pattern Mode"].default_value = "Wildcard"
-    instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Selection": selected,
-                                                        "Instance": quad.outputs[0]})
+    # The colour seen from the camera, stored on the points so that the instances inherit
+    # it; then the SH bands go, so they are not copied onto a million instances.
+    camera_in_object = g.node("FunctionNodeTransformPoint", {"Vector": camera_parts.outputs["Translation"],
+                                                             "Transform": world_to_object}).outputs[0]
+    view_direction = g.vector_math("NORMALIZE", g.vector_math("SUBTRACT", position, camera_in_object))
+    colour = _sh_colour(g, view_direction, param["SH Degree"], has_camera)
+    # Dropping the unselected points first means the colour is only evaluated for splats drawn.
+    unselected = g.node("FunctionNodeBooleanMath", {0: selected}, operation="NOT").outputs[0]
+    kept = g.node("GeometryNodeDeleteGeometry", {"Geometry": param["Geometry"], "Selection": unselected},
+                  domain="POINT", mode="ALL")
+    coloured = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": kept.outputs[0], "Name": names.SPLAT_COLOR,
+                                                          "Value": colour}, data_type="FLOAT_VECTOR", domain="POINT")
+    slim = coloured
+    for pattern in (names.SH_REST_PREFIX + "*", names.SH_DC):
+        slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": slim.outputs[0], "Name": pattern})
+        slim.inputs["Pattern Mode"].default_value = "Wildcard"
+    instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Instance": quad.outputs[0]})
     placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
                                                          "Transform": quad_transform})
     g.links.new(placed.outputs[0], group_out.inputs[0])
+
+
+def _sh_colour(g: NodeGraph, direction, degree, has_camera):
+    """3DGS colour max(0, sum_k basis_k(direction) * sh_k + 0.5), bands up to ``degree``.
+
+    Without a camera there is no view direction: the base colour only. A missing
+    sh_rest attribute reads as zero, so a lower-degree object is still right.
+    """
+    x, y, z = g.separate_xyz(direction)
+    xx, yy, zz = g.mul(x, x), g.mul(y, y), g.mul(z, z)
+    c2, c3 = names.SH_C2, names.SH_C3
+    bands = [
+        [g.mul(y, -names.SH_C1), g.mul(z, names.SH_C1), g.mul(x, -names.SH_C1)],
+        [g.mul(g.mul(x, y), c2[0]), g.mul(g.mul(y, z), c2[1]),
+         g.mul(g.sub(g.sub(g.mul(zz, 2.0), xx), yy), c2[2]), g.mul(g.mul(x, z), c2[3]), g.mul(g.sub(xx, yy), c2[4])],
+        [g.mul(g.mul(y, g.sub(g.mul(xx, 3.0), yy)), c3[0]), g.mul(g.mul(g.mul(x, y), z), c3[1]),
+         g.mul(g.mul(y, g.sub(g.sub(g.mul(zz, 4.0), xx), yy)), c3[2]),
+         g.mul(g.mul(z, g.sub(g.sub(g.mul(zz, 2.0), g.mul(xx, 3.0)), g.mul(yy, 3.0))), c3[3]),
+         g.mul(g.mul(x, g.sub(g.sub(g.mul(zz, 4.0), xx), yy)), c3[4]), g.mul(g.mul(z, g.sub(xx, yy)), c3[5]),
+         g.mul(g.mul(x, g.sub(xx, g.mul(yy, 3.0))), c3[6])],
+    ]
+    total = g.vector_math("MULTIPLY_ADD", _named_attribute(g, names.SH_DC, "FLOAT_VECTOR"), (names.SH_C0,) * 3)
+    g.feed(total.node.inputs[2], (0.5, 0.5, 0.5))
+    by_degree = [total]
+    coefficient = 0
+    for band in bands:
+        for basis in band:
+            term = _named_attribute(g, names.sh_rest_name(coefficient), "FLOAT_VECTOR")
+            total = g.vector_math("MULTIPLY_ADD", term, g.combine_xyz(basis, basis, basis))
+            g.feed(total.node.inputs[2], by_degree[-1] if coefficient == 0 else previous)
+            previous = total
+            coefficient += 1
+        by_degree.append(total)
+    # Only the chosen degree's field is evaluated: the switch index is a single value.
+    chosen = g.node("GeometryNodeIndexSwitch", data_type="VECTOR")
+    while len(chosen.index_switch_items) < 4:
+        chosen.index_switch_items.new()
+    g.feed(chosen.inputs["Index"], degree)
+    for item, field in enumerate(by_degree):
+        g.feed(chosen.inputs[f"Item_{item}"], field)
+    view_dependent = g.node("GeometryNodeSwitch", {"Switch": has_camera, "False": by_degree[0],
+                                                   "True": chosen.outputs[0]}, input_type="VECTOR").outputs[0]
+    return g.vector_math("MAXIMUM", view_dependent, (0.0, 0.0, 0.0))
 
 
 def _oriented_quad(g: NodeGraph, gaussian_axes, scale, position):
