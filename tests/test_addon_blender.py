@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 import traceback
 from pathlib import Path
 
@@ -93,10 +94,12 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
 
     def scenario(name):
         def wrap(fn):
+            started = time.perf_counter()
             try:
                 results[name] = {"ok": True, **(fn() or {})}
             except BaseException as exc:  # recorded and reported by the pytest side
                 results[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+            results[name]["seconds"] = round(time.perf_counter() - started, 2)
             with open(out / "results.json", "w") as handle:
                 json.dump(results, handle, indent=1, default=str)
             return fn
@@ -125,7 +128,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
     camera_convert = import_module(addon.__name__ + ".camera_convert")
     prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
     images = out / "images"
-    scene_a = _write_images(images / "scene_a", 3, seed=1)
+    scene_a = _write_images(images / "scene_a", 2, seed=1)
     scene = bpy.context.scene
 
     @scenario("offline_buttons")

@@ -83,6 +83,7 @@ def save_blend(path: str) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".yonosplat-", suffix=".blend", dir=folder)
     os.close(fd)
+    os.unlink(tmp)  # an existing file would make Blender keep a .blend1 backup of it
     try:
         bpy.ops.wm.save_as_mainfile(filepath=tmp, copy=True, check_existing=False, compress=False)
         os.replace(tmp, path)

@@ -45,7 +45,15 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    request = runner.ReconstructionRequest(inputs=[str(inputs)], checkpoint=checkpoint, preset=preset, device=device)
+    # The samples come with their true cameras: use their intrinsics (calibrated mode) and
+    # let the model find the poses, the add-on's most common use.
+    known = []
+    if (inputs / "transforms.json").is_file():
+        from .camera_files import read_known_cameras
+
+        known = read_known_cameras(str(inputs / "transforms.json"))
+    request = runner.ReconstructionRequest(inputs=[str(inputs)], known_cameras=known, use_known_intrinsics=bool(known),
+                                           checkpoint=checkpoint, preset=preset, device=device)
     outcome = jobs.ReconstructionJob(request).run_sync()
     collection = scene_builder.build_result(scene, outcome, "scene", z_up=True, preview_density=0.2)
     camera = next(o for o in collection.objects if o.type == "CAMERA")

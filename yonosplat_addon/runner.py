@@ -125,7 +125,7 @@ def _run_in_process(request, progress, cancel) -> ReconstructionOutcome:
     _raise_if_cancelled(cancel)
     recon = yonosplat.reconstruct(
         model, arrays, intrinsics=K, c2w=c2w, prune_threshold=request.prune_threshold,
-        progress=progress, cancel=cancel,
+        progress=progress, cancel=cancel, names=names,
     )
     recon.sources = list(names)
     return ReconstructionOutcome(recon, names, paths, arrays)

@@ -98,7 +98,11 @@ def build_result(
 def _add_camera(collection, recon, view: int, outcome, world: np.ndarray) -> bpy.types.Object:
     view_name = outcome.names[view] if view < len(outcome.names) else f"view {view}"
     width, height = (int(v) for v in recon.image_sizes[view])
-    settings = camera_convert.intrinsics_to_blender(recon.intrinsics[view], width, height)
+    try:
+        settings = camera_convert.intrinsics_to_blender(recon.intrinsics[view], width, height)
+    except ValueError as exc:
+        raise ValueError(f"the model returned unusable intrinsics for {view_name} ({exc}); "
+                         "give known intrinsics (selected cameras or --cameras) or use a trained model") from exc
     cam = bpy.data.cameras.new(view_name)
     apply_camera_settings(cam, settings)
     obj = bpy.data.objects.new(view_name, cam)
