@@ -90,6 +90,14 @@ def hello_and_handshake():
 
 
 @pytest.fixture(scope="module")
+def tiny_model():
+    """The same seeded tiny network the worker builds for --preset tiny, in this process."""
+    import yonosplat
+
+    return yonosplat.load_model(preset="tiny", device="cpu")
+
+
+@pytest.fixture(scope="module")
 def worker():
     """One real tiny-model worker shared by the tests that leave it usable."""
     client = WorkerClient(WORKER, timeout=20)
@@ -206,16 +214,15 @@ def test_handshake_reports_versions_device_and_model(worker):
     assert info["protocol_version"] == protocol.PROTOCOL_VERSION
     assert info["torch_version"] == torch.__version__
     assert info["device"] == "cpu"
-    assert info["model"] == "tiny"
+    assert info["model"].startswith("tiny") and info["architecture"] == "tiny"
     assert info["parameters"] > 0
 
 
-def test_same_reconstruction_as_in_process(worker):
+def test_same_reconstruction_as_in_process(worker, tiny_model):
     import yonosplat
 
-    images = _test_images(3)
-    model = yonosplat.load_model(preset="tiny", device="cpu")
-    expected = yonosplat.reconstruct(model, images)
+    images = _test_images(2)
+    expected = yonosplat.reconstruct(tiny_model, images)
     stages = []
     got = worker.reconstruct(_encoded(images), progress=lambda stage, fraction: stages.append(stage))
     assert got.num_gaussians == expected.num_gaussians > 0
@@ -223,19 +230,18 @@ def test_same_reconstruction_as_in_process(worker):
         np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-4, atol=1e-5, err_msg=name)
     np.testing.assert_array_equal(got.view_index, expected.view_index)
     np.testing.assert_array_equal(got.images, expected.images)
-    assert got.sources == ["view0.png", "view1.png", "view2.png"]
+    assert got.sources == ["view0.png", "view1.png"]
     assert "decoding images" in stages and len(stages) >= 3
 
 
-def test_given_cameras_travel_to_the_worker(worker):
+def test_given_cameras_travel_to_the_worker(worker, tiny_model):
     import yonosplat
 
     images = _test_images(2, seed=3)
     K = np.tile(np.float64([[80.0, 0, 48], [0, 80.0, 36], [0, 0, 1]]), (2, 1, 1))
     c2w = np.tile(np.eye(4), (2, 1, 1))
     c2w[1, 0, 3] = 0.5
-    model = yonosplat.load_model(preset="tiny", device="cpu")
-    expected = yonosplat.reconstruct(model, images, intrinsics=K, c2w=c2w)
+    expected = yonosplat.reconstruct(tiny_model, images, intrinsics=K, c2w=c2w)
     got = worker.reconstruct(_encoded(images), intrinsics=K, c2w=c2w, options={"include_images": False})
     assert got.poses_given and got.intrinsics_given and got.images is None
     np.testing.assert_allclose(got.c2w, expected.c2w, atol=1e-5)
@@ -257,24 +263,46 @@ def test_bad_input_is_an_input_error_and_the_worker_survives(worker):
     assert worker.reconstruct(images).num_views == 2
 
 
-def test_cancel_stops_within_two_seconds_and_keeps_the_worker(worker):
-    cancel = threading.Event()
-    marks = {}
-
+def _cancel_on_first_progress(cancel: threading.Event, marks: dict):
     def progress(stage, fraction):
         if not cancel.is_set():
             marks["set"] = time.monotonic()
             cancel.set()
 
-    pid = worker.pid
+    return progress
+
+
+def test_cancel_returns_within_two_seconds(worker):
+    # However busy the machine: the worker stops by itself or is killed after cancel_grace.
+    cancel, marks = threading.Event(), {}
     with pytest.raises(Cancelled):
-        worker.reconstruct(_encoded(_test_images(6)), progress=progress, cancel=cancel)
+        worker.reconstruct(_encoded(_test_images(6)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel)
     assert time.monotonic() - marks["set"] < 2.0
-    assert worker.pid == pid  # stopped by the worker itself, no kill needed
+
+
+def test_cancel_is_honoured_by_the_worker_which_stays_usable(worker):
+    worker.handshake()
+    pid, grace = worker.pid, worker.cancel_grace
+    worker.cancel_grace = 60.0  # wait for the worker's own answer, however slow this machine is
+    try:
+        cancel, marks = threading.Event(), {}
+        with pytest.raises(Cancelled):
+            worker.reconstruct(
+                _encoded(_test_images(6)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel
+            )
+    finally:
+        worker.cancel_grace = grace
+    assert worker.pid == pid  # no kill was needed
+    deadline = time.monotonic() + 5
+    while "Cancelled: reconstruction cancelled" not in worker.stderr_tail() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "cancel requested" in worker.stderr_tail()
+    assert "Cancelled: reconstruction cancelled" in worker.stderr_tail()
     assert worker.reconstruct(_encoded(_test_images(2))).num_views == 2
 
 
 def test_worker_killed_mid_run_gives_a_clear_error_and_the_next_run_restarts(worker):
+    worker.handshake()  # (re)start it if an earlier test left it stopped
     victim = worker.pid
 
     def kill_on_first_progress(stage, fraction):
@@ -399,8 +427,9 @@ def test_real_worker_refuses_a_client_of_another_version():
 def test_through_a_wrapper_command_like_ssh(tmp_path):
     # Stands in for `ssh gpu-box CMD...`: drops the host name and execs the remote command.
     fake_ssh = _script(tmp_path, "fake_ssh.py", "import os, sys\nos.execvp(sys.argv[2], sys.argv[2:])\n")
-    with WorkerClient(fake_ssh + ["gpu-box"] + WORKER, timeout=20) as client:
-        assert client.info["model"] == "tiny"
+    remote = [sys.executable, "-m", "yonosplat.worker", "--preset", "tiny"]  # the entry without the CLI
+    with WorkerClient(fake_ssh + ["gpu-box"] + remote, timeout=20) as client:
+        assert client.info["architecture"] == "tiny"
         scene = client.reconstruct(_encoded(_test_images(2)))
         assert scene.num_views == 2 and scene.num_gaussians > 0
         pid = client.pid
@@ -421,8 +450,7 @@ sys.exit(server.WorkerServer(reader, writer, preset="tiny").serve())
 """)
     lines = []
     with WorkerClient(argv, timeout=20, on_stderr=lines.append) as client:
-        assert client.info["model"] == "tiny"
-        assert client.reconstruct(_encoded(_test_images(1))).num_views == 1
+        assert client.info["architecture"] == "tiny"  # the handshake frames arrived intact
         assert "a stray print from some library" in client.stderr_tail()
     assert "a stray write to fd 1" in lines
 

@@ -443,9 +443,8 @@ class WorkerClient:
         local_type = _REMOTE_ERROR_TYPES.get(error_type)
         if error_type == "ProtocolVersionError":
             exc: Exception = ProtocolVersionError(
-                message.get("theirs"), message.get("ours"), who=f"the worker `{self.command}`"
+                message.get("worker_protocol_version"), protocol.PROTOCOL_VERSION, who=f"the worker `{self.command}`"
             )
-            exc.args = (f"{exc} (reported by the worker: {text})",)
         elif local_type is not None:
             exc = local_type(text)
         else:

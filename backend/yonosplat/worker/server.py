@@ -110,7 +110,9 @@ class WorkerServer:
             try:
                 message = protocol.read_message(self._reader)
             except ProtocolVersionError as exc:
-                self._send_error(None, exc, fatal=True)
+                refusal = ProtocolVersionError(exc.theirs, exc.ours, who="the client")
+                self._log(f"stopping: {refusal}")
+                self._send_error(None, refusal, fatal=True)
                 return 3
             except ProtocolError as exc:
                 self._log(f"stopping: {exc}")
@@ -230,21 +232,20 @@ class WorkerServer:
 
         parameter = next(iter(model.parameters()), None)
         device = parameter.device if parameter is not None else torch.device("cpu")
-        config = getattr(model, "cfg", None) or getattr(model, "config", None)
+        config = getattr(model, "cfg", None)
+        model_info = getattr(model, "info", None) or {}
         info = {
             "protocol_version": protocol.PROTOCOL_VERSION,
             "yonosplat_version": __version__,
             "torch_version": torch.__version__,
             "device": str(device),
             "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor(),
-            "model": getattr(config, "name", type(model).__name__),
+            "model": model_info.get("name") or getattr(config, "name", type(model).__name__),
+            "model_trained": bool(model_info.get("trained", False)),
+            "architecture": getattr(config, "name", None),
             "checkpoint": self.checkpoint,
-            "preset": self.preset,
             "parameters": int(sum(p.numel() for p in model.parameters())),
         }
-        model_info = getattr(model, "info", None)
-        if isinstance(model_info, dict):
-            info["model_info"] = model_info
         return info
 
     def _reconstruct(self, message: Message, job: _Job) -> Message:
@@ -280,9 +281,9 @@ class WorkerServer:
             c2w=message.arrays.get("c2w"),
             progress=progress,
             cancel=job.cancel,
+            names=[str(name) for name in names],
             **passed,
         )
-        scene.sources = [str(name) for name in names]
         scene.info["worker_host"] = socket.gethostname()
         if job.cancel.is_set():
             raise Cancelled("reconstruction cancelled")
