@@ -23,6 +23,7 @@ from .geometry import check_rigid, normalize_poses
 from .io.images import load_images, prepare_views
 from .model import YoNoSplat, get_preset, to_world
 from .reconstruction import Reconstruction
+from .weights import find_official
 
 DEFAULT_MODEL = Path(__file__).parent / "weights" / "default.safetensors"
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
@@ -64,7 +65,8 @@ def load_model(
     """Load a network ready for `reconstruct`.
 
     checkpoint: a path (our .safetensors + .json, a folder, or an official .ckpt), or
-        None for the model bundled with the package.
+        None: the official re10k weights if downloaded (`yonosplat download-weights`),
+        else the small model bundled with the package.
     preset: with no checkpoint, a freshly initialised (seeded, untrained) network of that
         size -- for tests; with an official .ckpt, the layout to build (default official).
     trust_checkpoint: allow full unpickling of .ckpt files (runs code from the file).
@@ -78,6 +80,8 @@ def load_model(
             torch.manual_seed(0)
             model = YoNoSplat(get_preset(preset))
         info = {"name": f"{preset} (untrained, random weights)", "trained": False, "source": None}
+    elif find_official() is not None:  # downloaded with `yonosplat download-weights`
+        model, info = load_checkpoint(find_official())
     elif DEFAULT_MODEL.is_file():
         model, info = load_checkpoint(DEFAULT_MODEL)
     else:

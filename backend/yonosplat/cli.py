@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "train",
     "worker",
     "make_data",
+    "evaluate",
 ]
 
 
@@ -28,7 +29,8 @@ class UserError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="yonosplat", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="yonosplat", description="YoNoSplat: feedforward 3D Gaussian splatting from posed or unposed images.")
     parser.add_argument("--version", action="version", version=f"yonosplat {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
