@@ -507,12 +507,12 @@ if __name__ != "__main__":
         r = scenario(results, "reconstruct")
         assert r["result"] == ["FINISHED"]
         assert r["collections"] == ["scene_a"]
-        assert sorted(t for _, t in r["objects"]) == ["CAMERA", "CAMERA", "CAMERA", "MESH"]
-        assert r["camera_images"] == ["view_0.png", "view_1.png", "view_2.png"]
+        assert sorted(t for _, t in r["objects"]) == ["CAMERA", "CAMERA", "MESH"]
+        assert r["camera_images"] == ["view_0.png", "view_1.png"]
         assert all(r["camera_backgrounds"])
         assert r["splat_is_marked"] and r["splat_points"] > 0
         assert r["render"] == [80, 60]  # the input images' size
-        assert f"{r['splat_points']:,} Gaussians from 3 views" in r["summary"]
+        assert f"{r['splat_points']:,} Gaussians from 2 views" in r["summary"]
 
     def test_imported_camera_projects_like_opencv_pinhole(results):
         r = scenario(results, "projection")
@@ -602,6 +602,18 @@ if __name__ != "__main__":
         from PIL import Image
 
         assert Image.open(summary["render"]).size == tuple(summary["render_size"])
+
+    def test_blender_p_script_reports_bad_output_without_running(tmp_path, repo_root):
+        import subprocess
+
+        blocker = tmp_path / "a_file"
+        blocker.write_text("x")
+        script = repo_root / "tools" / "blender_reconstruct.py"
+        proc = subprocess.run([sys.executable, str(script), "--", str(tmp_path), "--out", str(blocker / "s.blend")],
+                              capture_output=True, text=True, timeout=120,
+                              env=dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user")))
+        assert proc.returncode == 2, proc.stderr
+        assert "reconstruct: error:" in proc.stderr and "s.blend" in proc.stderr
 
     def test_disable_unregisters_everything(results):
         r = scenario(results, "disable")

@@ -70,7 +70,10 @@ def _check_writable(path: str) -> str:
     if not path.lower().endswith(".blend"):
         raise ValueError(f"--out {path} must end in .blend")
     folder = os.path.dirname(path)
-    os.makedirs(folder, exist_ok=True)
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"cannot write {path}: cannot create its folder ({exc.strerror}); choose another --out") from exc
     if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
         raise PermissionError(f"cannot write {path}: the folder or file is read-only; choose another --out")
     return path
