@@ -23,6 +23,7 @@ REQUIREMENTS = [
     "opencv-python-headless<4.12",
     "pillow",
     "scikit-image",
+    "huggingface_hub",  # for Download Official Weights
 ]
 
 

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import threading
 from types import SimpleNamespace
 
 import bpy
@@ -161,10 +162,19 @@ class YONOSPLAT_OT_test_connection(bpy.types.Operator):
 
 
 class YONOSPLAT_OT_download_weights(bpy.types.Operator):
-    """Download the official YoNoSplat weights (CC BY-NC 4.0, non-commercial) with the backend's downloader"""
+    """Download the official YoNoSplat weights (CC BY-NC 4.0: non-commercial use only) with the backend's downloader"""
 
     bl_idname = "yonosplat.download_weights"
     bl_label = "Download Official Weights"
+
+    model: EnumProperty(name="Model", items=[
+        ("re10k", "RealEstate10K", "Trained on RealEstate10K (indoor and outdoor walkthroughs)"),
+        ("dl3dv", "DL3DV", "Trained on DL3DV (varied scenes)"),
+    ], default="re10k")
+
+    _timer = None
+    _thread = None
+    _state: dict = {}
 
     @classmethod
     def poll(cls, context):
@@ -179,20 +189,43 @@ class YONOSPLAT_OT_download_weights(bpy.types.Operator):
             return {"CANCELLED"}
         backend_path.ensure_backend_importable()
         try:
-            from yonosplat import weights
+            from yonosplat.weights import download_official
         except ImportError as exc:
             self.report({"ERROR"}, f"this backend has no weight downloader ({exc}); use 'yonosplat download-weights'")
             return {"CANCELLED"}
-        download = getattr(weights, "download_official", None)
-        if download is None:
-            self.report({"ERROR"}, "this backend has no yonosplat.weights.download_official; use 'yonosplat download-weights'")
+        self._state = {"stage": "starting", "path": None, "error": None}
+
+        def work():
+            try:
+                self._state["path"] = download_official(
+                    self.model, progress=lambda stage, fraction: self._state.update(stage=stage))
+            except Exception as exc:  # reported on the main thread
+                self._state["error"] = exc
+
+        self._thread = threading.Thread(target=work, name="yonosplat-download", daemon=True)
+        self._thread.start()
+        if bpy.app.background or context.window is None:
+            self._thread.join()
+            return self._finish()
+        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        context.workspace.status_text_set(f"YoNoSplat: {self._state['stage']}")
+        if self._thread.is_alive():
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        context.workspace.status_text_set(None)
+        return self._finish()
+
+    def _finish(self):
+        if self._state["error"] is not None:
+            self.report({"ERROR"}, f"download failed: {self._state['error']}")
             return {"CANCELLED"}
-        try:
-            path = download()
-        except Exception as exc:
-            self.report({"ERROR"}, f"download failed: {exc}")
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"official weights saved to {path}")
+        self.report({"INFO"}, f"official weights saved to {self._state['path']}; the Default model now uses them")
         return {"FINISHED"}
 
 

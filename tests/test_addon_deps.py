@@ -1,0 +1,61 @@
+"""The dependency installer behind Preferences > Install Dependencies (no network: real
+pip installs a local package offline into a target folder)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy
+
+from yonosplat_addon import backend_path, deps_install
+
+
+def test_pip_command_pins_cpu_torch_and_blenders_numpy(tmp_path):
+    argv = deps_install.pip_command(str(tmp_path / "site"))
+    assert argv[:4] == [sys.executable, "-m", "pip", "install"]
+    assert argv[argv.index("--target") + 1] == str(tmp_path / "site")
+    assert argv[argv.index("--extra-index-url") + 1] == "https://download.pytorch.org/whl/cpu"
+    for requirement in ("torch==2.13.0", "safetensors", "tqdm", "opencv-python-headless<4.12", "pillow",
+                        "scikit-image", f"numpy=={numpy.__version__}"):
+        assert requirement in argv
+
+
+def test_pip_install_runs_in_a_subprocess_with_progress_and_outcome(tmp_path):
+    package = tmp_path / "pkg"
+    (package / "yonosplat_probe").mkdir(parents=True)
+    (package / "yonosplat_probe" / "__init__.py").write_text("VALUE = 42\n")
+    (package / "pyproject.toml").write_text(
+        '[build-system]\nrequires = ["setuptools"]\nbuild-backend = "setuptools.build_meta"\n'
+        '[project]\nname = "yonosplat-probe"\nversion = "1.0"\n'
+        '[tool.setuptools]\npackages = ["yonosplat_probe"]\n'
+    )
+    target = tmp_path / "site"
+    argv = [sys.executable, "-m", "pip", "install", "--no-index", "--no-build-isolation",
+            "--disable-pip-version-check", "--target", str(target), str(package)]
+    job = deps_install.PipInstall(argv).start()
+    assert job.done.wait(300)
+    assert job.returncode == 0, "\n".join(job.lines)
+    assert job.status == "finished" and job.outcome().startswith("dependencies installed")
+    assert any(line.startswith("Successfully installed") for line in job.lines)
+    probe = subprocess.run([sys.executable, "-c", "import yonosplat_probe; print(yonosplat_probe.VALUE)"],
+                           capture_output=True, text=True, env={"PYTHONPATH": str(target)})
+    assert probe.stdout.strip() == "42"
+
+
+def test_failing_pip_gives_a_clear_outcome(tmp_path):
+    argv = [sys.executable, "-m", "pip", "install", "--no-index", "--target", str(tmp_path / "t"),
+            "no-such-package-yonosplat"]
+    assert deps_install.run_blocking(argv) != 0
+    job = deps_install.PipInstall(argv, bootstrap_pip=False).start()
+    job.done.wait(120)
+    assert job.status.startswith("failed (exit code")
+    assert job.outcome().startswith("pip failed (exit code") and "no-such-package-yonosplat" in job.outcome().lower()
+
+
+def test_missing_modules_are_found_without_importing_them(repo_root):
+    assert backend_path.missing_modules() == []  # the project's .venv has everything
+    code = ("import sys; from yonosplat_addon import backend_path; backend_path.missing_modules(); "
+            "print('torch' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(repo_root))
+    assert result.stdout.strip() == "False", result.stderr
