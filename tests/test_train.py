@@ -208,27 +208,42 @@ def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_pa
     assert model.cfg.name == "tiny" and model.info["trained"] is True and model.info["step"] == 30
 
 
-def test_resume_continues_exactly_where_an_uninterrupted_run_would_be(dataset_dir, tmp_path, one_thread):
+class CancelAfter:
+    """A cancel flag (like threading.Event) that becomes set after ``checks`` look-ups; the
+    loop looks once before each step."""
+
+    def __init__(self, checks: int):
+        self.left = checks
+
+    def is_set(self) -> bool:
+        self.left -= 1
+        return self.left < 0
+
+
+def test_a_cancelled_run_resumes_exactly_where_an_uninterrupted_run_would_be(dataset_dir, tmp_path, one_thread):
     from safetensors.torch import load_file
+    from yonosplat.errors import Cancelled
     from yonosplat.train.loop import train
 
-    # Mix-forcing switches on at step 1 so the resumed generator state matters too.
-    common = dict(t_start=1, t_end=4, gt_final=0.3, max_views=3)
+    # Mix-forcing: ground-truth poses at step 1, predicted poses from step 2 on, so the
+    # predicted-frame branch runs and the resumed generator state matters.
+    common = dict(t_start=0, t_end=1, gt_final=0.0, max_views=3)
     straight = tmp_path / "straight"
     train(settings(dataset_dir, straight, 4, **common), progress=False)
     split = tmp_path / "split"
-    first = train(settings(dataset_dir, split, 2, **common), progress=False)
-    assert first.final_step == 2
+    with pytest.raises(Cancelled):
+        train(settings(dataset_dir, split, 4, **common), progress=False, cancel=CancelAfter(2))
+    assert torch.load(split / "training_state.pt", weights_only=True)["step"] == 2
     resumed = train(settings(dataset_dir, split, 4, resume=True, **common), progress=False)
     assert (resumed.start_step, resumed.final_step) == (2, 4)
 
-    steps = [r["step"] for r in read_rows(split) if "loss" in r]
-    assert steps == [1, 2, 3, 4]
+    rows_a = [r for r in read_rows(straight) if "loss" in r]
+    rows_b = [r for r in read_rows(split) if "loss" in r]
+    assert [r["step"] for r in rows_b] == [1, 2, 3, 4]
+    assert [r["used_gt_poses"] for r in rows_b] == [1.0, 0.0, 0.0, 0.0]
+    assert [r["loss"] for r in rows_a] == pytest.approx([r["loss"] for r in rows_b], rel=1e-6)
     a, b = load_file(str(straight / "model.safetensors")), load_file(str(split / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    losses_a = [r["loss"] for r in read_rows(straight) if "loss" in r]
-    losses_b = [r["loss"] for r in read_rows(split) if "loss" in r]
-    assert losses_a == pytest.approx(losses_b, rel=1e-6)
 
 
 def test_bad_inputs_get_errors_that_name_them(dataset_dir, tmp_path):
