@@ -22,6 +22,11 @@ Inputs of the modifier:
 - SH Degree: how many SH bands the colour uses (set from the data; 0 = base colour).
   The colour is evaluated per splat towards the active camera in object space, so the
   SH turn with the object.
+
+The work is split into small nested groups (camera quad, oriented quad, one per SH
+band): Blender re-checks a whole node tree after every node or link added from
+Python, so one big tree takes seconds to build where several small ones take a
+fraction of that.
 """
 
 from __future__ import annotations
@@ -55,34 +60,38 @@ def input_identifier(node_group: bpy.types.NodeTree, name: str) -> str:
 
 
 def get_or_build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
-    """Reuse the file's splat node group if it is current, else build it."""
-    existing = bpy.data.node_groups.get(names.NODE_GROUP_NAME)
+    """Reuse the file's splat node group if it is current, else build it (and its parts)."""
+    return _group(names.NODE_GROUP_NAME, [("Geometry", "NodeSocketGeometry")] + [i[:2] for i in INPUTS],
+                  [("Geometry", "NodeSocketGeometry")], lambda g, param, out: _build_main(g, param, out, material),
+                  defaults={name: (default, low, high) for name, _, default, low, high in INPUTS})
+
+
+def _group(name: str, inputs, outputs, build, defaults=None) -> bpy.types.NodeTree:
+    """A node group called ``name`` of the current shading version, built once per file."""
+    existing = bpy.data.node_groups.get(name)
     if existing is not None and existing.get(names.VERSION_PROPERTY) == names.SHADING_VERSION:
         return existing
-    tree = bpy.data.node_groups.new(names.NODE_GROUP_NAME, "GeometryNodeTree")
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     tree[names.VERSION_PROPERTY] = names.SHADING_VERSION
-    _build(tree, material)
+    for socket_name, socket_type in outputs:
+        tree.interface.new_socket(socket_name, in_out="OUTPUT", socket_type=socket_type)
+    for socket_name, socket_type in inputs:
+        socket = tree.interface.new_socket(socket_name, in_out="INPUT", socket_type=socket_type)
+        default, low, high = (defaults or {}).get(socket_name, (None, None, None))
+        if default is not None:
+            socket.default_value = default
+        if low is not None:
+            socket.min_value, socket.max_value = low, high
+    g = NodeGraph(tree)
+    build(g, g.node("NodeGroupInput").outputs, g.node("NodeGroupOutput").inputs)
     return tree
 
 
-def _declare_interface(tree: bpy.types.NodeTree) -> None:
-    tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
-    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
-    for name, socket_type, default, low, high in INPUTS:
-        socket = tree.interface.new_socket(name, in_out="INPUT", socket_type=socket_type)
-        socket.default_value = default
-        if low is not None:
-            socket.min_value = low
-            socket.max_value = high
+def _call(g: NodeGraph, group: bpy.types.NodeTree, inputs: dict) -> bpy.types.Node:
+    return g.node("GeometryNodeGroup", inputs, node_tree=group)
 
 
-def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
-    _declare_interface(tree)
-    g = NodeGraph(tree)
-    group_in = g.node("NodeGroupInput")
-    group_out = g.node("NodeGroupOutput")
-    param = group_in.outputs
-
+def _build_main(g: NodeGraph, param, out, material) -> None:
     # Spaces. The mesh lives in object space; the projection needs the camera's frame
     # with unit axes (Blender ignores a camera object's scale when rendering).
     self_info = g.node("GeometryNodeObjectInfo", {"Object": g.node("GeometryNodeSelfObject").outputs[0]},
@@ -92,22 +101,90 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     camera_info = g.node("GeometryNodeObjectInfo", {"Object": camera}, transform_space="ORIGINAL")
     camera_parts = g.node("FunctionNodeSeparateTransform", {"Transform": camera_info.outputs["Transform"]})
     camera_to_world = g.node("FunctionNodeCombineTransform", {
-        "Translation": camera_parts.outputs["Translation"],
-        "Rotation": camera_parts.outputs["Rotation"],
+        "Translation": camera_parts.outputs["Translation"], "Rotation": camera_parts.outputs["Rotation"],
         "Scale": (1.0, 1.0, 1.0)}).outputs[0]
-    world_to_camera = g.node("FunctionNodeInvertMatrix", {"Matrix": camera_to_world}).outputs["Matrix"]
-    object_to_camera = _matmul(g, world_to_camera, object_to_world)
     world_to_object = g.node("FunctionNodeInvertMatrix", {"Matrix": object_to_world}).outputs["Matrix"]
 
     # Focal lengths in pixels from the camera's own projection matrix, which already
     # accounts for sensor fit and aspect: P[0][0] = 2 fx / W, P[1][1] = 2 fy / H.
-    projection = g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs["Projection Matrix"]
-    projection_parts = g.node("FunctionNodeSeparateMatrix", {"Matrix": projection}).outputs
-    fx = g.mul(projection_parts[0], g.mul(param["Resolution X"], 0.5))
-    fy = g.mul(projection_parts[5], g.mul(param["Resolution Y"], 0.5))
+    lens = g.node("GeometryNodeCameraInfo", {"Camera": camera})
+    projection = g.node("FunctionNodeSeparateMatrix", {"Matrix": lens.outputs["Projection Matrix"]}).outputs
+    fx = g.mul(projection[0], g.mul(param["Resolution X"], 0.5))
+    fy = g.mul(projection[5], g.mul(param["Resolution Y"], 0.5))
     # With no active camera Blender reports a focal length of 0.
-    has_camera = g.node("FunctionNodeCompare", {"A": g.node("GeometryNodeCameraInfo", {"Camera": camera}).outputs[
-        "Focal Length"], "B": 0.0}, data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+    has_camera = g.node("FunctionNodeCompare", {"A": lens.outputs["Focal Length"], "B": 0.0},
+                        data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+
+    camera_quad = _call(g, _camera_quad_group(), {
+        "Object To World": object_to_world, "World To Object": world_to_object, "Camera To World": camera_to_world,
+        "Focal X": fx, "Focal Y": fy, "Dilation": param["Dilation"]})
+    oriented = _call(g, _oriented_quad_group(), {})
+    facing = g.node("FunctionNodeBooleanMath", {0: param["Face Camera"], 1: has_camera}, operation="AND").outputs[0]
+    quad_transform = g.node("GeometryNodeSwitch", {"Switch": facing, "False": oriented.outputs["Transform"],
+                                                   "True": camera_quad.outputs["Transform"]},
+                            input_type="MATRIX").outputs[0]
+
+    # Which points become splats: in front of the camera (when facing it), and in the
+    # viewport (or when asked) a stable random subset of Preview Density.
+    random_keep = g.node("FunctionNodeRandomValue", data_type="BOOLEAN")
+    g.feed(random_keep.inputs["Probability"], param["Preview Density"])
+    g.feed(random_keep.inputs["ID"], g.node("GeometryNodeInputIndex").outputs[0])
+    g.feed(random_keep.inputs["Seed"], param["Seed"])
+    previewing = g.node("FunctionNodeBooleanMath", {0: g.node("GeometryNodeIsViewport").outputs[0],
+                                                    1: param["Preview In Render"]}, operation="OR").outputs[0]
+    density_keep = g.node("GeometryNodeSwitch", {"Switch": previewing, "False": True,
+                                                 "True": random_keep.outputs[3]}, input_type="BOOLEAN").outputs[0]
+    in_front = g.node("FunctionNodeCompare", {"A": camera_quad.outputs["Depth"], "B": param["Near Clip"]},
+                      data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+    not_facing = g.node("FunctionNodeBooleanMath", {0: facing}, operation="NOT").outputs[0]
+    drawable = g.node("FunctionNodeBooleanMath", {0: in_front, 1: not_facing}, operation="OR").outputs[0]
+    selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: drawable}, operation="AND").outputs[0]
+    unselected = g.node("FunctionNodeBooleanMath", {0: selected}, operation="NOT").outputs[0]
+
+    # The quad: corners at (+-Extent, +-Extent), which are also its sigma coordinates.
+    extent_twice = g.mul(param["Extent"], 2.0)
+    grid = g.node("GeometryNodeMeshGrid", {"Size X": extent_twice, "Size Y": extent_twice,
+                                           "Vertices X": 2, "Vertices Y": 2})
+    quad = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": grid.outputs["Mesh"], "Name": names.SPLAT_UV,
+                                                      "Value": g.node("GeometryNodeInputPosition").outputs[0]},
+                  data_type="FLOAT_VECTOR", domain="POINT")
+    quad = g.node("GeometryNodeSetMaterial", {"Geometry": quad.outputs[0], "Material": material})
+
+    # Dropping the unselected points first means the colour is only evaluated for splats
+    # drawn. It is stored on the points so that the instances inherit it; then the SH
+    # bands go, so they are not copied onto a million instances.
+    camera_in_object = g.node("FunctionNodeTransformPoint", {"Vector": camera_parts.outputs["Translation"],
+                                                             "Transform": world_to_object}).outputs[0]
+    position = g.node("GeometryNodeInputPosition").outputs[0]
+    view_direction = g.vector_math("NORMALIZE", g.vector_math("SUBTRACT", position, camera_in_object))
+    colour = _sh_colour(g, view_direction, param["SH Degree"], has_camera)
+    kept = g.node("GeometryNodeDeleteGeometry", {"Geometry": param["Geometry"], "Selection": unselected},
+                  domain="POINT", mode="ALL")
+    coloured = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": kept.outputs[0], "Name": names.SPLAT_COLOR,
+                                                          "Value": colour}, data_type="FLOAT_VECTOR", domain="POINT")
+    slim = coloured
+    for pattern in (names.SH_REST_PREFIX + "*", names.SH_DC):
+        slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": slim.outputs[0], "Name": pattern})
+        slim.inputs["Pattern Mode"].default_value = "Wildcard"
+    instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Instance": quad.outputs[0]})
+    placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
+                                                         "Transform": quad_transform})
+    g.links.new(placed.outputs[0], out["Geometry"])
+
+
+def _camera_quad_group() -> bpy.types.NodeTree:
+    """Per Gaussian: the object-space transform of its camera-facing quad, and its depth."""
+    matrix, value = "NodeSocketMatrix", "NodeSocketFloat"
+    return _group("YoNoSplat Camera Quad",
+                  [("Object To World", matrix), ("World To Object", matrix), ("Camera To World", matrix),
+                   ("Focal X", value), ("Focal Y", value), ("Dilation", value)],
+                  [("Transform", matrix), ("Depth", value)], _build_camera_quad)
+
+
+def _build_camera_quad(g: NodeGraph, param, out) -> None:
+    world_to_camera = g.node("FunctionNodeInvertMatrix", {"Matrix": param["Camera To World"]}).outputs["Matrix"]
+    object_to_camera = _matmul(g, world_to_camera, param["Object To World"])
+    fx, fy = param["Focal X"], param["Focal Y"]
 
     # The Gaussian's mean in the camera frame (Blender camera: x right, y up, looking down -z).
     position = g.node("GeometryNodeInputPosition").outputs[0]
@@ -116,12 +193,11 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     depth = g.mul(z, -1.0)
 
     # M = object_to_camera * R * S, so the camera-frame covariance is M M^T.
-    scale = _named_attribute(g, names.SCALE, "FLOAT_VECTOR")
-    rotation = _named_attribute(g, names.ROTATION, "QUATERNION")
     gaussian_axes = g.node("FunctionNodeCombineTransform", {
-        "Translation": (0.0, 0.0, 0.0), "Rotation": rotation, "Scale": scale}).outputs[0]
-    axes_in_camera = _matmul(g, object_to_camera, gaussian_axes)
-    axes_transposed = g.node("FunctionNodeTransposeMatrix", {"Matrix": axes_in_camera}).outputs[0]
+        "Translation": (0.0, 0.0, 0.0), "Rotation": _named_attribute(g, names.ROTATION, "QUATERNION"),
+        "Scale": _named_attribute(g, names.SCALE, "FLOAT_VECTOR")}).outputs[0]
+    axes_transposed = g.node("FunctionNodeTransposeMatrix",
+                             {"Matrix": _matmul(g, object_to_camera, gaussian_axes)}).outputs[0]
 
     # Rows of the projection Jacobian J (pixels per unit): the image x = fx X / D, y = fy Y / D.
     inv_depth = g.div(1.0, depth)
@@ -155,58 +231,34 @@ def _build(tree: bpy.types.NodeTree, material: bpy.types.Material) -> None:
     for column, values in enumerate(columns):
         for row, value in enumerate(values):
             g.feed(quad_in_camera.inputs[column * 4 + row], value)
-    quad_in_object = _matmul(g, world_to_object, _matmul(g, camera_to_world, quad_in_camera.outputs[0]))
+    quad_in_world = _matmul(g, param["Camera To World"], quad_in_camera.outputs[0])
+    g.links.new(_matmul(g, param["World To Object"], quad_in_world), out["Transform"])
+    g.links.new(depth, out["Depth"])
 
-    oriented = _oriented_quad(g, gaussian_axes, scale, position)
-    facing = g.node("FunctionNodeBooleanMath", {0: param["Face Camera"], 1: has_camera}, operation="AND").outputs[0]
-    quad_transform = g.node("GeometryNodeSwitch", {"Switch": facing, "False": oriented, "True": quad_in_object},
-                            input_type="MATRIX").outputs[0]
 
-    # Which points become splats: in front of the camera (when facing it), and in the
-    # viewport (or when asked) a stable random subset of Preview Density.
-    random_keep = g.node("FunctionNodeRandomValue", data_type="BOOLEAN")
-    g.feed(random_keep.inputs["Probability"], param["Preview Density"])
-    g.feed(random_keep.inputs["ID"], g.node("GeometryNodeInputIndex").outputs[0])
-    g.feed(random_keep.inputs["Seed"], param["Seed"])
-    previewing = g.node("FunctionNodeBooleanMath", {0: g.node("GeometryNodeIsViewport").outputs[0],
-                                                    1: param["Preview In Render"]}, operation="OR").outputs[0]
-    density_keep = g.node("GeometryNodeSwitch", {"Switch": previewing, "False": True,
-                                                 "True": random_keep.outputs[3]}, input_type="BOOLEAN").outputs[0]
-    in_front = g.node("FunctionNodeCompare", {"A": depth, "B": param["Near Clip"]},
-                      data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
-    not_facing = g.node("FunctionNodeBooleanMath", {0: facing}, operation="NOT").outputs[0]
-    drawable = g.node("FunctionNodeBooleanMath", {0: in_front, 1: not_facing}, operation="OR").outputs[0]
-    selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: drawable}, operation="AND").outputs[0]
+def _oriented_quad_group() -> bpy.types.NodeTree:
+    return _group("YoNoSplat Oriented Quad", [], [("Transform", "NodeSocketMatrix")], _build_oriented_quad)
 
-    # The quad: corners at (+-Extent, +-Extent), which are also its sigma coordinates.
-    extent_twice = g.mul(param["Extent"], 2.0)
-    grid = g.node("GeometryNodeMeshGrid", {"Size X": extent_twice, "Size Y": extent_twice,
-                                           "Vertices X": 2, "Vertices Y": 2})
-    quad = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": grid.outputs["Mesh"], "Name": names.SPLAT_UV,
-                                                      "Value": g.node("GeometryNodeInputPosition").outputs[0]},
-                  data_type="FLOAT_VECTOR", domain="POINT")
-    quad = g.node("GeometryNodeSetMaterial", {"Geometry": quad.outputs[0], "Material": material})
 
-    # The colour seen from the camera, stored on the points so that the instances inherit
-    # it; then the SH bands go, so they are not copied onto a million instances.
-    camera_in_object = g.node("FunctionNodeTransformPoint", {"Vector": camera_parts.outputs["Translation"],
-                                                             "Transform": world_to_object}).outputs[0]
-    view_direction = g.vector_math("NORMALIZE", g.vector_math("SUBTRACT", position, camera_in_object))
-    colour = _sh_colour(g, view_direction, param["SH Degree"], has_camera)
-    # Dropping the unselected points first means the colour is only evaluated for splats drawn.
-    unselected = g.node("FunctionNodeBooleanMath", {0: selected}, operation="NOT").outputs[0]
-    kept = g.node("GeometryNodeDeleteGeometry", {"Geometry": param["Geometry"], "Selection": unselected},
-                  domain="POINT", mode="ALL")
-    coloured = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": kept.outputs[0], "Name": names.SPLAT_COLOR,
-                                                          "Value": colour}, data_type="FLOAT_VECTOR", domain="POINT")
-    slim = coloured
-    for pattern in (names.SH_REST_PREFIX + "*", names.SH_DC):
-        slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": slim.outputs[0], "Name": pattern})
-        slim.inputs["Pattern Mode"].default_value = "Wildcard"
-    instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Instance": quad.outputs[0]})
-    placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
-                                                         "Transform": quad_transform})
-    g.links.new(placed.outputs[0], group_out.inputs[0])
+def _build_oriented_quad(g: NodeGraph, param, out) -> None:
+    """Object-space quad transform spanning the Gaussian's two largest axes (in sigma units)."""
+    scale = _named_attribute(g, names.SCALE, "FLOAT_VECTOR")
+    gaussian_axes = g.node("FunctionNodeCombineTransform", {
+        "Translation": (0.0, 0.0, 0.0), "Rotation": _named_attribute(g, names.ROTATION, "QUATERNION"),
+        "Scale": scale}).outputs[0]
+    sx, sy, sz = g.separate_xyz(scale)
+    x_smallest = g.mul(g.math("LESS_THAN", sx, g.add(sy, 1e-12)), g.math("LESS_THAN", sx, g.add(sz, 1e-12)))
+    y_over_z = g.math("GREATER_THAN", sy, sz)
+    smallest = g.mul(g.sub(1.0, x_smallest), g.add(1.0, y_over_z))  # 0 (x), 1 (y) or 2 (z)
+    axes = [g.node("FunctionNodeTransformDirection", {"Direction": direction, "Transform": gaussian_axes}).outputs[0]
+            for direction in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+    first = _pick(g, smallest, (axes[1], axes[0], axes[0]))
+    second = _pick(g, smallest, (axes[2], axes[2], axes[1]))
+    # A thin but non-zero normal keeps the transform invertible even for flat Gaussians.
+    normal = g.vector_math("SCALE", g.vector_math("NORMALIZE", g.vector_math("CROSS_PRODUCT", first, second)))
+    g.feed(normal.node.inputs["Scale"], g.mul(g.vector_math("LENGTH", first), 0.01))
+    position = g.node("GeometryNodeInputPosition").outputs[0]
+    g.links.new(_matrix_from_columns(g, (first, second, normal, position)), out["Transform"])
 
 
 def _sh_colour(g: NodeGraph, direction, degree, has_camera):
@@ -215,31 +267,11 @@ def _sh_colour(g: NodeGraph, direction, degree, has_camera):
     Without a camera there is no view direction: the base colour only. A missing
     sh_rest attribute reads as zero, so a lower-degree object is still right.
     """
-    x, y, z = g.separate_xyz(direction)
-    xx, yy, zz = g.mul(x, x), g.mul(y, y), g.mul(z, z)
-    c2, c3 = names.SH_C2, names.SH_C3
-    bands = [
-        [g.mul(y, -names.SH_C1), g.mul(z, names.SH_C1), g.mul(x, -names.SH_C1)],
-        [g.mul(g.mul(x, y), c2[0]), g.mul(g.mul(y, z), c2[1]),
-         g.mul(g.sub(g.sub(g.mul(zz, 2.0), xx), yy), c2[2]), g.mul(g.mul(x, z), c2[3]), g.mul(g.sub(xx, yy), c2[4])],
-        [g.mul(g.mul(y, g.sub(g.mul(xx, 3.0), yy)), c3[0]), g.mul(g.mul(g.mul(x, y), z), c3[1]),
-         g.mul(g.mul(y, g.sub(g.sub(g.mul(zz, 4.0), xx), yy)), c3[2]),
-         g.mul(g.mul(z, g.sub(g.sub(g.mul(zz, 2.0), g.mul(xx, 3.0)), g.mul(yy, 3.0))), c3[3]),
-         g.mul(g.mul(x, g.sub(g.sub(g.mul(zz, 4.0), xx), yy)), c3[4]), g.mul(g.mul(z, g.sub(xx, yy)), c3[5]),
-         g.mul(g.mul(x, g.sub(xx, g.mul(yy, 3.0))), c3[6])],
-    ]
     total = g.vector_math("MULTIPLY_ADD", _named_attribute(g, names.SH_DC, "FLOAT_VECTOR"), (names.SH_C0,) * 3)
     g.feed(total.node.inputs[2], (0.5, 0.5, 0.5))
     by_degree = [total]
-    coefficient = 0
-    for band in bands:
-        for basis in band:
-            term = _named_attribute(g, names.sh_rest_name(coefficient), "FLOAT_VECTOR")
-            total = g.vector_math("MULTIPLY_ADD", term, g.combine_xyz(basis, basis, basis))
-            g.feed(total.node.inputs[2], by_degree[-1] if coefficient == 0 else previous)
-            previous = total
-            coefficient += 1
-        by_degree.append(total)
+    for band in (1, 2, 3):
+        by_degree.append(_call(g, _sh_band_group(band), {"Direction": direction, "Colour": by_degree[-1]}).outputs[0])
     # Only the chosen degree's field is evaluated: the switch index is a single value.
     chosen = g.node("GeometryNodeIndexSwitch", data_type="VECTOR")
     while len(chosen.index_switch_items) < 4:
@@ -252,20 +284,37 @@ def _sh_colour(g: NodeGraph, direction, degree, has_camera):
     return g.vector_math("MAXIMUM", view_dependent, (0.0, 0.0, 0.0))
 
 
-def _oriented_quad(g: NodeGraph, gaussian_axes, scale, position):
-    """Object-space quad transform spanning the Gaussian's two largest axes (in sigma units)."""
-    sx, sy, sz = g.separate_xyz(scale)
-    x_smallest = g.mul(g.math("LESS_THAN", sx, g.add(sy, 1e-12)), g.math("LESS_THAN", sx, g.add(sz, 1e-12)))
-    y_over_z = g.math("GREATER_THAN", sy, sz)
-    smallest = g.mul(g.sub(1.0, x_smallest), g.add(1.0, y_over_z))  # 0 (x), 1 (y) or 2 (z)
-    axes = [g.node("FunctionNodeTransformDirection", {"Direction": direction, "Transform": gaussian_axes}).outputs[0]
-            for direction in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
-    first = _pick(g, smallest, (axes[1], axes[0], axes[0]))
-    second = _pick(g, smallest, (axes[2], axes[2], axes[1]))
-    # A thin but non-zero normal keeps the transform invertible even for flat Gaussians.
-    normal = g.vector_math("SCALE", g.vector_math("NORMALIZE", g.vector_math("CROSS_PRODUCT", first, second)))
-    g.feed(normal.node.inputs["Scale"], g.mul(g.vector_math("LENGTH", first), 0.01))
-    return _matrix_from_columns(g, (first, second, normal, position))
+def _sh_band_group(band: int) -> bpy.types.NodeTree:
+    """Colour + the terms of one SH band (1, 2 or 3) towards a unit direction."""
+    vector = "NodeSocketVector"
+    return _group(f"YoNoSplat SH Band {band}", [("Direction", vector), ("Colour", vector)], [("Colour", vector)],
+                  lambda g, param, out: _build_sh_band(g, param, out, band))
+
+
+def _build_sh_band(g: NodeGraph, param, out, band: int) -> None:
+    x, y, z = g.separate_xyz(param["Direction"])
+    xx, yy, zz = g.mul(x, x), g.mul(y, y), g.mul(z, z)
+    c1, c2, c3 = names.SH_C1, names.SH_C2, names.SH_C3
+    if band == 1:
+        basis = [g.mul(y, -c1), g.mul(z, c1), g.mul(x, -c1)]
+    elif band == 2:
+        basis = [g.mul(g.mul(x, y), c2[0]), g.mul(g.mul(y, z), c2[1]),
+                 g.mul(g.sub(g.sub(g.mul(zz, 2.0), xx), yy), c2[2]), g.mul(g.mul(x, z), c2[3]),
+                 g.mul(g.sub(xx, yy), c2[4])]
+    else:
+        four_zz_minus = g.sub(g.sub(g.mul(zz, 4.0), xx), yy)
+        basis = [g.mul(g.mul(y, g.sub(g.mul(xx, 3.0), yy)), c3[0]), g.mul(g.mul(g.mul(x, y), z), c3[1]),
+                 g.mul(g.mul(y, four_zz_minus), c3[2]),
+                 g.mul(g.mul(z, g.sub(g.sub(g.mul(zz, 2.0), g.mul(xx, 3.0)), g.mul(yy, 3.0))), c3[3]),
+                 g.mul(g.mul(x, four_zz_minus), c3[4]), g.mul(g.mul(z, g.sub(xx, yy)), c3[5]),
+                 g.mul(g.mul(x, g.sub(xx, g.mul(yy, 3.0))), c3[6])]
+    first = band * band - 1  # index of the band's first coefficient among sh_rest_*
+    total = param["Colour"]
+    for offset, value in enumerate(basis):
+        term = g.vector_math("SCALE", _named_attribute(g, names.sh_rest_name(first + offset), "FLOAT_VECTOR"))
+        g.feed(term.node.inputs["Scale"], value)
+        total = g.vector_math("ADD", total, term)
+    g.links.new(total, out["Colour"])
 
 
 def _pick(g: NodeGraph, index, vectors):
