@@ -1,0 +1,354 @@
+"""Gaussian splat PLY files in the standard 3DGS layout (graphdeco-inria), numpy only.
+
+Layout written (all float32, binary little endian):
+    x y z  nx ny nz  f_dc_0..2  f_rest_0..(3*(K-1)-1)  opacity  scale_0..2  rot_0..3
+with opacity stored as a logit, scales as natural logs, rot as a unit wxyz quaternion
+of the Gaussian's *world-frame* orientation, f_rest channel-major (index c*(K-1)+k),
+normals zero. Viewers (SuperSplat, gsplat, nerfstudio, the 3DGS SIBR viewer) read it.
+
+The reader also takes ASCII and big-endian files, header comments, extra properties
+(returned in ``GaussianCloud.extra``) and any property order.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .atomic import atomic_write
+from .rotations import covariance_to_scale_rotation, quat_to_matrix
+
+SH_C0 = 0.28209479177387814
+_REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
+_HEADER_LIMIT = 1 << 20  # no real header is anywhere near 1 MiB
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+# Properties this module interprets; everything else in a vertex goes to ``extra``.
+_NORMALS = ("nx", "ny", "nz")
+
+
+@dataclass
+class GaussianCloud:
+    """Gaussians read from a PLY, with activations applied."""
+
+    means: np.ndarray  # (N, 3) float32
+    scales: np.ndarray  # (N, 3) float32 standard deviations (exp of the stored logs)
+    rotations: np.ndarray  # (N, 4) float32 unit wxyz, world frame
+    opacities: np.ndarray  # (N,) float32 in [0, 1] (sigmoid of the stored logits)
+    sh: np.ndarray  # (N, K, 3) float32
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # other vertex properties, by name
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(np.sqrt(self.sh.shape[1]))) - 1
+
+    @property
+    def colors(self) -> np.ndarray:
+        """(N, 3) base colour in [0, 1] (the view-independent SH band)."""
+        return np.clip(SH_C0 * self.sh[:, 0] + 0.5, 0.0, 1.0).astype(np.float32)
+
+    def covariances(self) -> np.ndarray:
+        """(N, 3, 3) float32 world covariances R diag(s^2) R^T."""
+        rs = quat_to_matrix(self.rotations) * self.scales.astype(np.float64)[:, None, :]
+        return (rs @ np.swapaxes(rs, -1, -2)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------
+
+def write_ply(path: str | os.PathLike, data=None, *, means=None, scales=None, rotations=None, covariances=None,
+              opacities=None, sh=None, extra: dict[str, np.ndarray] | None = None) -> Path:
+    """Write Gaussians as a binary 3DGS PLY (atomically) and return the path.
+
+    ``data`` may be a `Reconstruction` (rotations and scales are then recomputed from its
+    world covariances) or a `GaussianCloud`; otherwise pass arrays: means (N,3),
+    opacities (N,) in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and either
+    covariances (N,3,3) or scales (N,3) + rotations (N,4) wxyz in the world frame.
+    """
+    if data is not None:
+        if isinstance(data, GaussianCloud):
+            means, scales, rotations, opacities, sh = data.means, data.scales, data.rotations, data.opacities, data.sh
+            extra = dict(data.extra) if extra is None else extra
+        elif hasattr(data, "covariances") and hasattr(data, "view_index"):  # a Reconstruction
+            means, covariances, opacities, sh = data.means, data.covariances, data.opacities, data.sh
+        else:
+            raise InputError(f"write_ply({path}): expected a Reconstruction or GaussianCloud, got {type(data).__name__}")
+    table = _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra or {})
+    header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (3DGS layout, world-frame rotations)",
+              f"element vertex {len(table)}"]
+    for name in table.dtype.names:
+        header.append(f"property {_type_name(table.dtype[name])} {name}")
+    header.append("end_header")
+    with atomic_write(path, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(table.tobytes())
+    return Path(path)
+
+
+def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra) -> np.ndarray:
+    def fail(msg: str):
+        raise InputError(f"write_ply({path}): {msg}")
+
+    if means is None or opacities is None or sh is None:
+        fail("means, opacities and sh are required")
+    means = np.asarray(means, dtype=np.float32)
+    if means.ndim != 2 or means.shape[1] != 3:
+        fail(f"means must be (N, 3), got {means.shape}")
+    n = means.shape[0]
+    opacities = np.asarray(opacities, dtype=np.float64).reshape(-1)
+    sh = np.asarray(sh, dtype=np.float32)
+    if sh.ndim == 2 and sh.shape == (n, 3):  # plain colours in [0, 1]
+        sh = ((sh - 0.5) / SH_C0)[:, None, :]
+    if sh.ndim != 3 or sh.shape[0] != n or sh.shape[2] != 3 or sh.shape[1] not in (1, 4, 9, 16):
+        fail(f"sh must be (N, K, 3) with K in 1, 4, 9, 16, got {sh.shape}")
+    if opacities.shape != (n,):
+        fail(f"opacities must be ({n},), got {opacities.shape}")
+    if covariances is not None:
+        covariances = np.asarray(covariances, dtype=np.float64)
+        if covariances.shape != (n, 3, 3):
+            fail(f"covariances must be ({n}, 3, 3), got {covariances.shape}")
+        if not np.isfinite(covariances).all():
+            fail("covariances contain NaN or infinite values")
+        scales, rotations = covariance_to_scale_rotation(covariances)
+    elif scales is None or rotations is None:
+        fail("pass covariances, or both scales and rotations")
+    scales = np.asarray(scales, dtype=np.float64)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    if scales.shape != (n, 3) or rotations.shape != (n, 4):
+        fail(f"scales must be ({n}, 3) and rotations ({n}, 4), got {scales.shape} and {rotations.shape}")
+    for name, arr in (("means", means), ("scales", scales), ("rotations", rotations), ("opacities", opacities),
+                      ("sh", sh)):
+        if not np.isfinite(arr).all():
+            fail(f"{name} contains NaN or infinite values")
+    rotations = _unit_quaternions(rotations)
+    # Clamp so that fully transparent/opaque and zero-size Gaussians stay finite on disk.
+    eps = 1e-7
+    clipped = np.clip(opacities, eps, 1 - eps)
+    logits = np.log(clipped) - np.log1p(-clipped)
+    log_scales = np.log(np.maximum(scales, 1e-30))
+
+    num_rest = 3 * (sh.shape[1] - 1)
+    names = ["x", "y", "z", *_NORMALS, "f_dc_0", "f_dc_1", "f_dc_2", *(f"f_rest_{i}" for i in range(num_rest)),
+             "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    matrix = np.empty((n, len(names)), dtype="<f4")
+    matrix[:, 0:3] = means
+    matrix[:, 3:6] = 0.0
+    matrix[:, 6:9] = sh[:, 0, :]
+    matrix[:, 9:9 + num_rest] = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, num_rest)  # channel-major
+    col = 9 + num_rest
+    matrix[:, col] = logits
+    matrix[:, col + 1:col + 4] = log_scales
+    matrix[:, col + 4:col + 8] = rotations
+    dtype = np.dtype([(name, "<f4") for name in names])
+    table = matrix.view(dtype).reshape(n)
+    if not extra:
+        return table
+    extra_columns = []
+    for name, values in extra.items():
+        values = np.asarray(values)
+        if name in names or not name.isidentifier() or values.shape != (n,) or values.dtype.kind not in "iuf":
+            fail(f"extra property {name!r} must be a new name with ({n},) numbers, got {values.shape} {values.dtype}")
+        extra_columns.append((name, values))
+    full = np.empty(n, dtype=np.dtype(dtype.descr + [(name, v.dtype.newbyteorder("<")) for name, v in extra_columns]))
+    for name in names:
+        full[name] = table[name]
+    for name, values in extra_columns:
+        full[name] = values
+    return full
+
+
+def _unit_quaternions(quats: np.ndarray) -> np.ndarray:
+    """Normalise quaternions; ones already unit to float32 precision are left untouched so
+    that write -> read -> write round trips are bit exact. Zero quaternions become identity."""
+    norm = np.linalg.norm(quats, axis=1, keepdims=True)
+    needs = np.abs(norm - 1) > 1e-6
+    out = np.where(needs, quats / np.where(norm > 0, norm, 1), quats)
+    return np.where(norm > 0, out, np.array([1.0, 0.0, 0.0, 0.0]))
+
+
+def _type_name(dtype: np.dtype) -> str:
+    names = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+             "f4": "float", "f8": "double"}
+    key = f"{dtype.kind}{dtype.itemsize}"
+    if key not in names:
+        raise InputError(f"PLY cannot store values of type {dtype}")
+    return names[key]
+
+
+# ----------------------------------------------------------------------------------------
+# Reading
+# ----------------------------------------------------------------------------------------
+
+def read_ply(path: str | os.PathLike) -> GaussianCloud:
+    """Read a 3DGS Gaussian PLY (binary little/big endian or ASCII).
+
+    Raises InputError naming the file when it is not a PLY, is truncated, or lacks the
+    Gaussian properties (x y z f_dc_0..2 opacity scale_0..2 rot_0..3).
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file; pass the path of a Gaussian splat .ply") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder; pass the path of a Gaussian splat .ply") from None
+    fmt, elements, body_start = _parse_header(path, raw)
+    vertex = _read_vertex_element(path, raw, fmt, elements, body_start)
+    return _to_cloud(path, vertex)
+
+
+def _parse_header(path: Path, raw: bytes):
+    if not raw.startswith(b"ply"):
+        raise InputError(f"{path}: not a PLY file (it does not start with 'ply'); pass a Gaussian splat .ply")
+    end = raw.find(b"end_header", 0, _HEADER_LIMIT)
+    if end < 0:
+        raise InputError(f"{path}: PLY header has no 'end_header' (file truncated or corrupt)")
+    newline = raw.find(b"\n", end)
+    body_start = len(raw) if newline < 0 else newline + 1
+    lines = raw[:end].decode("latin-1").replace("\r", "").split("\n")
+    fmt, elements = None, []  # elements: [name, count, [(prop, type) or (prop, ("list", count_t, item_t))]]
+    for number, line in enumerate(lines[1:], start=2):
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append([words[1], int(words[2]), []])
+            elif words[0] == "property" and words[1] == "list":
+                elements[-1][2].append((words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
+            elif words[0] == "property":
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            else:
+                raise ValueError(line)
+        except (IndexError, KeyError, ValueError):
+            raise InputError(f"{path}: PLY header line {number} is malformed: {line.strip()!r}") from None
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{path}: unsupported PLY format {fmt!r} (expected ascii or binary_little/big_endian)")
+    return fmt, elements, body_start
+
+
+def _read_vertex_element(path: Path, raw: bytes, fmt: str, elements, body_start: int) -> np.ndarray:
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise InputError(f"{path}: PLY has no 'vertex' element, so it holds no Gaussians")
+    if fmt == "ascii":
+        return _read_ascii_vertices(path, raw[body_start:], elements)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = body_start
+    for name, count, props in elements:
+        if any(isinstance(t, tuple) for _, t in props):
+            if name == "vertex":
+                raise InputError(f"{path}: vertex element has list properties; not a Gaussian splat PLY")
+            raise InputError(f"{path}: element {name!r} before the vertices has list properties (unsupported)")
+        dtype = np.dtype([(p, order + t) for p, t in props])
+        size = dtype.itemsize * count
+        if name == "vertex":
+            if len(raw) - offset < size:
+                raise InputError(f"{path}: file is truncated: the header promises {count} vertices "
+                                 f"({size} bytes) but only {len(raw) - offset} bytes follow")
+            return np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
+        offset += size
+    raise AssertionError("unreachable")
+
+
+def _read_ascii_vertices(path: Path, body: bytes, elements) -> np.ndarray:
+    lines = body.decode("latin-1").splitlines()
+    skip = 0
+    for name, count, props in elements:
+        if name == "vertex":
+            if any(isinstance(t, tuple) for _, t in props):
+                raise InputError(f"{path}: vertex element has list properties; not a Gaussian splat PLY")
+            rows = lines[skip: skip + count]
+            try:
+                values = np.array(" ".join(rows).split(), dtype=np.float64)
+            except ValueError:
+                raise InputError(f"{path}: ASCII vertex data contains a non-number") from None
+            if len(rows) < count or values.size != count * len(props):
+                raise InputError(f"{path}: file is truncated or malformed: expected {count} vertex lines of "
+                                 f"{len(props)} numbers")
+            table = np.empty(count, dtype=[(p, t) for p, t in props])
+            matrix = values.reshape(count, len(props))
+            for i, (p, _) in enumerate(props):
+                table[p] = matrix[:, i]
+            return table
+        skip += count
+    raise AssertionError("unreachable")
+
+
+def _column_reader(vertex: np.ndarray):
+    """A function giving (N, len(props)) arrays of the named properties.
+
+    When every property is a native float32 (files written by 3DGS tools and by us) the
+    records are viewed as one float32 matrix and columns are sliced out of it; otherwise
+    each property is read from the structured array.
+    """
+    dtype = vertex.dtype
+    homogeneous = all(dtype[p] == np.dtype("=f4") for p in dtype.names) and dtype.itemsize == 4 * len(dtype.names)
+    if homogeneous:
+        matrix = vertex.view(np.float32).reshape(len(vertex), len(dtype.names))
+        index = {p: i for i, p in enumerate(dtype.names)}
+
+        def stack(props, out_dtype=np.float64):
+            cols = [index[p] for p in props]
+            start = cols[0]
+            if cols == list(range(start, start + len(cols))):  # contiguous block: one slice
+                return matrix[:, start:start + len(cols)].astype(out_dtype)
+            return matrix[:, cols].astype(out_dtype)
+
+        return stack
+
+    def stack(props, out_dtype=np.float64):
+        return np.stack([vertex[p].astype(out_dtype) for p in props], axis=1)
+
+    return stack
+
+
+def _to_cloud(path: Path, vertex: np.ndarray) -> GaussianCloud:
+    names = set(vertex.dtype.names)
+    required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+                "rot_0", "rot_1", "rot_2", "rot_3"]
+    missing = [p for p in required if p not in names]
+    if missing:
+        raise InputError(f"{path}: not a Gaussian splat PLY: missing vertex properties {', '.join(missing)} "
+                         "(a point cloud or mesh PLY cannot be used; export Gaussians in the 3DGS layout)")
+    rest_names = sorted((p for p in names if p.startswith("f_rest_")), key=lambda p: int(p[7:]) if p[7:].isdigit() else -1)
+    if len(rest_names) not in _REST_COUNTS or rest_names != [f"f_rest_{i}" for i in range(len(rest_names))]:
+        raise InputError(f"{path}: {len(rest_names)} f_rest properties; 3DGS files have 0, 9, 24 or 45 "
+                         "(SH degree 0 to 3) numbered from f_rest_0")
+
+    stack = _column_reader(vertex)
+
+    n = len(vertex)
+    degree = _REST_COUNTS[len(rest_names)]
+    rest_per_channel = (degree + 1) ** 2 - 1
+    sh = np.empty((n, rest_per_channel + 1, 3), dtype=np.float32)
+    sh[:, 0, :] = stack(["f_dc_0", "f_dc_1", "f_dc_2"], np.float32)
+    if rest_per_channel:
+        sh[:, 1:, :] = stack(rest_names, np.float32).reshape(n, 3, rest_per_channel).transpose(0, 2, 1)
+    rot = _unit_quaternions(stack(["rot_0", "rot_1", "rot_2", "rot_3"]))
+    logits = vertex["opacity"].astype(np.float64)
+    known = set(required) | set(rest_names) | set(_NORMALS)
+    extra = {p: np.array(vertex[p]) for p in vertex.dtype.names if p not in known}
+    return GaussianCloud(
+        means=stack(["x", "y", "z"], np.float32),
+        scales=np.exp(stack(["scale_0", "scale_1", "scale_2"])).astype(np.float32),
+        rotations=rot.astype(np.float32),
+        opacities=(1.0 / (1.0 + np.exp(-logits))).astype(np.float32),
+        sh=sh,
+        extra=extra,
+    )
