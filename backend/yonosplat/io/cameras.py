@@ -1,0 +1,326 @@
+"""Camera files: nerfstudio ``transforms.json`` and COLMAP text models (numpy only).
+
+Inside the project cameras are OpenCV camera-to-world matrices (x right, y down,
+z forward) and pixel intrinsics K. nerfstudio stores camera-to-world in OpenGL axes
+(y up, z backward): c2w_gl = c2w_cv @ diag(1, -1, -1, 1), and the same matrix converts
+back. COLMAP stores world-to-camera: a quaternion qvec (w, x, y, z) and tvec.
+
+`write_camera_files` lays a reconstruction's cameras out as
+
+    OUT/transforms.json            nerfstudio / gsplat / Blender importers
+    OUT/colmap/sparse/0/cameras.txt, images.txt, points3D.txt
+
+(the ``sparse/0`` folder is where COLMAP-based trainers such as 3DGS and gsplat's
+``simple_trainer`` look; point them at ``OUT/colmap`` with the images in ``OUT/colmap/images``
+or pass the image folder explicitly).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .atomic import atomic_write
+from .rotations import matrix_to_quat, quat_to_matrix
+
+OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+RIGID_TOLERANCE = 1e-3
+
+
+@dataclass
+class CameraFrame:
+    """One camera read from a file."""
+
+    file_path: str  # image path as written in the file
+    c2w: np.ndarray  # (4, 4) float64 camera-to-world, OpenCV axes
+    K: np.ndarray  # (3, 3) float64 intrinsics in pixels
+    width: int
+    height: int
+    image_path: Path | None = None  # file_path resolved against the camera file's folder
+
+
+# ----------------------------------------------------------------------------------------
+# nerfstudio transforms.json
+# ----------------------------------------------------------------------------------------
+
+def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
+    """Read a nerfstudio/instant-ngp ``transforms.json``.
+
+    Intrinsics (fl_x, fl_y, cx, cy, w, h) may sit at the top level or per frame (a frame's
+    own values win); ``camera_angle_x`` is accepted when fl_x is absent. Raises InputError
+    naming the file and frame for missing intrinsics or non-finite / non-rigid matrices.
+    """
+    path = Path(path)
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file; pass a nerfstudio transforms.json") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc}); pass a nerfstudio transforms.json") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
+        raise InputError(f"{path}: no 'frames' list; a transforms.json needs frames with file_path and "
+                         "transform_matrix")
+    frames = []
+    for index, frame in enumerate(meta["frames"]):
+        where = f"{path}, frame {index}"
+        if not isinstance(frame, dict) or "transform_matrix" not in frame or "file_path" not in frame:
+            raise InputError(f"{where}: needs 'file_path' and 'transform_matrix'")
+        where = f"{path}, frame {index} ({frame['file_path']})"
+        K, width, height = _frame_intrinsics(where, frame, meta)
+        try:
+            matrix = np.asarray(frame["transform_matrix"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: transform_matrix is not a matrix of numbers") from None
+        if matrix.shape == (3, 4):
+            matrix = np.vstack([matrix, [0.0, 0.0, 0.0, 1.0]])
+        if matrix.shape != (4, 4):
+            raise InputError(f"{where}: transform_matrix must be 4x4 (or 3x4), got shape {matrix.shape}")
+        check_rigid(matrix, where)
+        frames.append(CameraFrame(
+            file_path=str(frame["file_path"]),
+            c2w=matrix @ OPENCV_TO_OPENGL,
+            K=K,
+            width=width,
+            height=height,
+            image_path=(path.parent / str(frame["file_path"])),
+        ))
+    return frames
+
+
+def _frame_intrinsics(where: str, frame: dict, meta: dict) -> tuple[np.ndarray, int, int]:
+    def get(key):
+        value = frame.get(key, meta.get(key))
+        if value is None:
+            return None
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: {key} must be a number, got {value!r}") from None
+        if not math.isfinite(value):
+            raise InputError(f"{where}: {key} is not finite")
+        return value
+
+    w, h = get("w"), get("h")
+    if w is None or h is None or w <= 0 or h <= 0:
+        raise InputError(f"{where}: image size missing; give positive 'w' and 'h' (pixels) at the top level or per frame")
+    fx = get("fl_x")
+    if fx is None and get("camera_angle_x") is not None:
+        fx = 0.5 * w / math.tan(0.5 * get("camera_angle_x"))
+    fy = get("fl_y")
+    if fy is None and get("camera_angle_y") is not None:
+        fy = 0.5 * h / math.tan(0.5 * get("camera_angle_y"))
+    if fx is None:
+        raise InputError(f"{where}: focal length missing; give 'fl_x' (pixels) or 'camera_angle_x'")
+    fy = fx if fy is None else fy
+    if fx <= 0 or fy <= 0:
+        raise InputError(f"{where}: focal lengths must be positive, got fl_x={fx}, fl_y={fy}")
+    cx = get("cx")
+    cy = get("cy")
+    K = np.array([[fx, 0.0, w / 2 if cx is None else cx], [0.0, fy, h / 2 if cy is None else cy], [0.0, 0.0, 1.0]])
+    return K, int(round(w)), int(round(h))
+
+
+def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, sizes: np.ndarray,
+                     file_paths: list[str], extra: dict | None = None) -> Path:
+    """Write a nerfstudio ``transforms.json`` (atomically).
+
+    c2w (V,4,4) OpenCV camera-to-world; Ks (V,3,3) pixels; sizes (V,2) (width, height);
+    file_paths as they should appear (relative to the json's folder). Shared intrinsics go
+    to the top level, otherwise each frame carries its own.
+    """
+    c2w, Ks, sizes = _check_cameras(path, c2w, Ks, sizes, file_paths)
+    intr = [_intrinsics_dict(K, size) for K, size in zip(Ks, sizes)]
+    shared = all(d == intr[0] for d in intr)
+    meta: dict = {"camera_model": "PINHOLE"}
+    if shared:
+        meta.update(intr[0])
+    frames = []
+    for i, name in enumerate(file_paths):
+        frame = {"file_path": str(name), "transform_matrix": (c2w[i] @ OPENCV_TO_OPENGL).tolist()}
+        if not shared:
+            frame.update(intr[i])
+        frames.append(frame)
+    meta["frames"] = frames
+    if extra:
+        meta.update(extra)
+    with atomic_write(path, "w") as handle:
+        json.dump(meta, handle, indent=2)
+    return Path(path)
+
+
+def _intrinsics_dict(K: np.ndarray, size: np.ndarray) -> dict:
+    return {"fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+            "w": int(size[0]), "h": int(size[1])}
+
+
+# ----------------------------------------------------------------------------------------
+# COLMAP text
+# ----------------------------------------------------------------------------------------
+
+def write_colmap_text(folder: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, sizes: np.ndarray,
+                      image_names: list[str], points: np.ndarray | None = None,
+                      colors: np.ndarray | None = None) -> Path:
+    """Write cameras.txt (one PINHOLE camera per image), images.txt and points3D.txt.
+
+    points (P,3) world positions with colors (P,3) in [0,1] (e.g. Gaussian centres and
+    base colours); points3D.txt is written empty when points is None.
+    """
+    folder = Path(folder)
+    c2w, Ks, sizes = _check_cameras(folder, c2w, Ks, sizes, image_names)
+    cam_lines = ["# Camera list with one line of data per camera:",
+                 "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]", f"# Number of cameras: {len(Ks)}"]
+    img_lines = ["# Image list with two lines of data per image:",
+                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+                 "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(Ks)}"]
+    w2c = np.linalg.inv(c2w)
+    qvecs = matrix_to_quat(w2c[:, :3, :3])
+    for i, name in enumerate(image_names):
+        if any(ch.isspace() for ch in str(name)):
+            raise InputError(f"{folder}: COLMAP image names cannot contain spaces: {name!r}")
+        K, (w, h) = Ks[i], sizes[i]
+        cam_lines.append(f"{i + 1} PINHOLE {int(w)} {int(h)} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}")
+        q, t = qvecs[i], w2c[i, :3, 3]
+        img_lines.append(f"{i + 1} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r} {t[0]!r} {t[1]!r} {t[2]!r} {i + 1} {name}")
+        img_lines.append("")
+    with atomic_write(folder / "cameras.txt", "w") as handle:
+        handle.write("\n".join(cam_lines) + "\n")
+    with atomic_write(folder / "images.txt", "w") as handle:
+        handle.write("\n".join(img_lines) + "\n")
+    _write_points3d(folder / "points3D.txt", points, colors)
+    return folder
+
+
+def _write_points3d(path: Path, points, colors) -> None:
+    header = "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n"
+    if points is None:
+        with atomic_write(path, "w") as handle:
+            handle.write(header + "# Number of points: 0\n")
+        return
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    colors = np.zeros_like(points) if colors is None else np.asarray(colors, dtype=np.float64).reshape(-1, 3)
+    if colors.shape != points.shape:
+        raise InputError(f"{path}: colors must match points, got {colors.shape} and {points.shape}")
+    rgb = np.clip(np.round(colors * 255), 0, 255).astype(np.int64)
+    ids = np.arange(1, len(points) + 1)
+    table = np.concatenate([ids[:, None].astype(np.float64), points, rgb.astype(np.float64),
+                            np.zeros((len(points), 1))], axis=1)
+    buffer = io.StringIO()
+    buffer.write(header + f"# Number of points: {len(points)}\n")
+    np.savetxt(buffer, table, fmt=["%d", "%.7g", "%.7g", "%.7g", "%d", "%d", "%d", "%.1f"])
+    with atomic_write(path, "w") as handle:
+        handle.write(buffer.getvalue())
+
+
+def read_colmap_text(folder: str | os.PathLike) -> list[CameraFrame]:
+    """Read cameras.txt + images.txt (PINHOLE, SIMPLE_PINHOLE, or the pinhole part of
+    SIMPLE_RADIAL/RADIAL/OPENCV, whose distortion is ignored) into frames sorted by name."""
+    folder = Path(folder)
+    cameras = {}
+    for number, words in _data_lines(folder / "cameras.txt"):
+        try:
+            cam_id, model, w, h = int(words[0]), words[1], int(words[2]), int(words[3])
+            params = [float(v) for v in words[4:]]
+        except (IndexError, ValueError):
+            raise InputError(f"{folder / 'cameras.txt'} line {number}: malformed camera line") from None
+        if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") and len(params) >= 4:
+            fx, fy, cx, cy = params[:4]
+        elif model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") and len(params) >= 3:
+            fx, cx, cy = params[:3]
+            fy = fx
+        else:
+            raise InputError(f"{folder / 'cameras.txt'} line {number}: camera model {model} with {len(params)} "
+                             "parameters is not supported; undistort the images to PINHOLE first "
+                             "(colmap image_undistorter)")
+        cameras[cam_id] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), w, h)
+    frames = []
+    lines = list(_data_lines(folder / "images.txt", keep_empty=True))
+    for number, words in lines[0::2]:  # every image has a pose line and a 2D-points line
+        where = f"{folder / 'images.txt'} line {number}"
+        try:
+            q = np.array([float(v) for v in words[1:5]])
+            t = np.array([float(v) for v in words[5:8]])
+            cam_id, name = int(words[8]), " ".join(words[9:])
+        except (IndexError, ValueError):
+            raise InputError(f"{where}: malformed image line") from None
+        if cam_id not in cameras:
+            raise InputError(f"{where}: camera {cam_id} is not in cameras.txt")
+        if not (np.isfinite(q).all() and np.isfinite(t).all()) or np.linalg.norm(q) < 1e-8:
+            raise InputError(f"{where} ({name}): pose has a zero or non-finite quaternion / translation")
+        w2c = np.eye(4)
+        w2c[:3, :3] = quat_to_matrix(q)
+        w2c[:3, 3] = t
+        K, w, h = cameras[cam_id]
+        frames.append(CameraFrame(name, np.linalg.inv(w2c), K.copy(), w, h, folder.parent.parent / "images" / name))
+    return sorted(frames, key=lambda f: f.file_path)
+
+
+def _data_lines(path: Path, keep_empty: bool = False):
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file; a COLMAP text model needs cameras.txt and images.txt") from None
+    for number, line in enumerate(text.splitlines(), start=1):
+        if line.startswith("#"):
+            continue
+        if not line.strip() and not keep_empty:
+            continue
+        yield number, line.split()
+
+
+# ----------------------------------------------------------------------------------------
+# Both, for a reconstruction
+# ----------------------------------------------------------------------------------------
+
+def write_camera_files(out_dir: str | os.PathLike, reconstruction, image_names: list[str]) -> dict[str, Path]:
+    """Write ``transforms.json`` and ``colmap/sparse/0/*.txt`` for a `Reconstruction`.
+
+    Cameras are the reconstruction's c2w with the intrinsics and sizes of the original
+    images; points3D holds the Gaussian centres with their base colours. image_names
+    are the file names the frames refer to (relative to ``out_dir`` for transforms.json).
+    """
+    out_dir = Path(out_dir)
+    rec = reconstruction
+    transforms = write_transforms(out_dir / "transforms.json", rec.c2w, rec.intrinsics, rec.image_sizes, image_names)
+    colmap = write_colmap_text(out_dir / "colmap" / "sparse" / "0", rec.c2w, rec.intrinsics, rec.image_sizes,
+                               [Path(str(n)).name for n in image_names], rec.means, rec.colors)
+    return {"transforms": transforms, "colmap": colmap}
+
+
+# ----------------------------------------------------------------------------------------
+# Checks
+# ----------------------------------------------------------------------------------------
+
+def check_rigid(matrix: np.ndarray, where: str, tol: float = RIGID_TOLERANCE) -> None:
+    """Raise InputError unless ``matrix`` is a finite 4x4 rotation + translation."""
+    if not np.isfinite(matrix).all():
+        raise InputError(f"{where}: camera matrix contains NaN or infinite values")
+    rot = matrix[:3, :3]
+    ortho = np.abs(rot @ rot.T - np.eye(3)).max()
+    det = np.linalg.det(rot)
+    bottom = np.abs(matrix[3] - [0, 0, 0, 1]).max()
+    if ortho > tol or abs(det - 1) > tol or bottom > tol:
+        raise InputError(f"{where}: camera matrix is not a rigid transform (orthogonality error {ortho:.3g}, "
+                         f"determinant {det:.4f}, last row {matrix[3].tolist()}); give camera-to-world matrices "
+                         "with a pure rotation, no scale, shear or mirroring")
+
+
+def _check_cameras(where, c2w, Ks, sizes, names):
+    c2w = np.asarray(c2w, dtype=np.float64)
+    Ks = np.asarray(Ks, dtype=np.float64)
+    sizes = np.asarray(sizes)
+    v = len(names)
+    if c2w.shape != (v, 4, 4) or Ks.shape != (v, 3, 3) or sizes.shape != (v, 2):
+        raise InputError(f"{where}: need c2w ({v},4,4), Ks ({v},3,3) and sizes ({v},2) for {v} image names; got "
+                         f"{c2w.shape}, {Ks.shape}, {sizes.shape}")
+    for i in range(v):
+        check_rigid(c2w[i], f"{where}, camera {i} ({names[i]})")
+    if not np.isfinite(Ks).all():
+        raise InputError(f"{where}: intrinsics contain NaN or infinite values")
+    return c2w, Ks, sizes
