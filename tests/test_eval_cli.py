@@ -135,16 +135,43 @@ def test_given_poses_predicted_intrinsics_post_opt_vggt(dataset, tmp_path):
     assert not (out / "scene_a").exists()  # no --save-images
 
 
-def test_bad_index_is_reported_with_the_scene(dataset, tmp_path):
+def test_bad_index_is_reported_with_the_scene(dataset, tmp_path, capsys, monkeypatch):
+    from yonosplat.cli import main
+
     root, _, checkpoint = dataset
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
     bad_index = re10k.write_eval_index(tmp_path / "bad.json", {"scene_a": {"context": [0, 40], "target": [1]}})
-    done = _run_eval(tmp_path, "--data", str(root), "--index", str(bad_index), "--out", str(tmp_path / "o"),
-                     "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "0")
-    assert done.returncode == 2
-    assert "scene_a" in done.stderr and "40" in done.stderr
-    missing = _run_eval(tmp_path, "--data", str(root), "--index", str(tmp_path / "none.json"),
-                        "--out", str(tmp_path / "o"), "--checkpoint", str(checkpoint))
-    assert missing.returncode == 2 and "none.json" in missing.stderr
+    code = main(["eval", "--data", str(root), "--index", str(bad_index), "--out", str(tmp_path / "o"),
+                 "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "0"])
+    message = capsys.readouterr().err
+    assert code == 2 and "scene_a" in message and "40" in message
+    assert main(["eval", "--data", str(root), "--index", str(tmp_path / "none.json"), "--out", str(tmp_path / "o"),
+                 "--checkpoint", str(checkpoint)]) == 2
+    assert "none.json" in capsys.readouterr().err
+    elsewhere = re10k.write_eval_index(tmp_path / "other.json", {"scene_z": {"context": [0, 1], "target": [2]}})
+    assert main(["eval", "--data", str(root), "--index", str(elsewhere), "--out", str(tmp_path / "o"),
+                 "--checkpoint", str(checkpoint)]) == 2
+    assert "none of the 1 scenes" in capsys.readouterr().err
+
+
+def test_target_start_poses_follow_the_predicted_frame_and_scale():
+    from scipy.spatial.transform import Rotation
+
+    from yonosplat.evaluation.runner import _target_start_poses
+
+    rng = np.random.default_rng(3)
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, :3, :3] = Rotation.random(4, random_state=3).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(4, 3)) * 5
+    context, targets = poses[:2], poses[2:]
+    baseline = np.linalg.norm(context[1, :3, 3] - context[0, :3, 3])
+    # A perfect prediction in view 0's frame at half the ground-truth baseline.
+    predicted = np.linalg.inv(context[0]) @ context
+    predicted[:, :3, 3] *= 0.5 / baseline
+    start = _target_start_poses(context, targets, predicted)
+    expected = np.linalg.inv(context[0]) @ targets
+    expected[:, :3, 3] *= 0.5 / baseline
+    np.testing.assert_allclose(start, expected, atol=1e-9)
 
 
 def test_table_combines_runs_by_view_count():
