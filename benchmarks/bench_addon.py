@@ -71,7 +71,7 @@ def write_ply(path: Path, arrays: dict) -> str:
     except ImportError:
         project_writer = None
     if project_writer is not None:
-        project_writer(path, arrays)
+        project_writer(path, **arrays)
         return "yonosplat.io.ply.write_ply"
     count, k = arrays["sh"].shape[:2]
     opacity = np.clip(arrays["opacities"], 1e-6, 1 - 1e-6)
@@ -89,6 +89,18 @@ def write_ply(path: Path, arrays: dict) -> str:
         handle.write(header.encode("ascii"))
         handle.write(table.tobytes())
     return "numpy writer in bench_addon.py (yonosplat.io.ply not available)"
+
+
+REPEATS = 3
+
+
+def median(values) -> float:
+    return float(np.median(values))
+
+
+def reevaluate(obj) -> int:
+    obj.update_tag()
+    return evaluate(obj)
 
 
 def evaluate(obj) -> int:
@@ -115,38 +127,59 @@ def bench_million(count: int, folder: Path) -> dict:
     data = random_gaussians(count)
     results = {"count": count}
 
-    obj, results["build_s"] = timed(build_splat_object, "bench", scene.collection, **data)
+    # The first build in a file also creates the node groups and the material.
+    first, results["build_first_s"] = timed(build_splat_object, "bench", scene.collection, **data)
+    repeats = []
+    for _ in range(REPEATS):
+        obj, seconds = timed(build_splat_object, "bench", scene.collection, **data)
+        repeats.append(seconds)
+        bpy.data.objects.remove(obj)
+    results["build_s"] = median(repeats)
+    obj = first
     modifier = obj.modifiers[0]
     density_key = input_identifier(modifier.node_group, "Preview Density")
     results["preview_density"] = modifier[density_key]
 
     shown, results["preview_first_eval_s"] = timed(evaluate, obj)
     results["preview_instances"] = shown
-    obj.update_tag()
-    _, results["preview_repeat_eval_s"] = timed(evaluate, obj)
+    results["preview_repeat_eval_s"] = median([timed(reevaluate, obj)[1] for _ in range(REPEATS)])
     modifier[density_key] = 1.0
-    obj.update_tag()
-    results["full_instances"], results["full_eval_s"] = timed(evaluate, obj)
+    results["full_instances"], results["full_eval_s"] = timed(reevaluate, obj)
     modifier[density_key] = 0.2
-    obj.update_tag()
-    evaluate(obj)
+    reevaluate(obj)
 
     arrays, results["export_arrays_s"] = timed(splat_object_to_arrays, obj)
+    results["export_arrays_s"] = median([timed(splat_object_to_arrays, obj)[1] for _ in range(REPEATS)])
     obj.matrix_world = mathutils.Matrix.Rotation(0.5, 4, "Z") @ mathutils.Matrix.Scale(1.3, 4)
     _, results["export_arrays_similarity_s"] = timed(splat_object_to_arrays, obj)
     obj.matrix_world = mathutils.Matrix.Diagonal((1.0, 2.0, 0.5, 1.0))
     _, results["export_arrays_nonuniform_s"] = timed(splat_object_to_arrays, obj)
     ply_path = folder / "bench.ply"
     results["ply_writer"], results["export_ply_write_s"] = timed(write_ply, ply_path, arrays)
+    results["export_ply_write_s"] = median([timed(write_ply, ply_path, arrays)[1] for _ in range(REPEATS)])
     results["export_total_s"] = results["export_arrays_s"] + results["export_ply_write_s"]
     results["ply_bytes"] = ply_path.stat().st_size
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    _, results["blender_ply_import_s"] = timed(bpy.ops.wm.ply_import, filepath=str(ply_path))
+    imports = []
+    for _ in range(REPEATS):
+        _, seconds = timed(bpy.ops.wm.ply_import, filepath=str(ply_path))
+        imports.append(seconds)
+    results["blender_ply_import_s"] = median(imports)
     imported = bpy.context.selected_objects[0]
     results["blender_ply_import_vertices"] = len(imported.data.vertices)
     results["blender_ply_import_attributes"] = sorted(a.name for a in imported.data.attributes
                                                       if not a.name.startswith("."))
+    try:
+        from yonosplat.io.ply import read_ply
+    except ImportError:
+        read_ply = None
+    if read_ply is not None:  # the same file through the project's reader into a splat object
+        def import_as_splats():
+            cloud = read_ply(ply_path)
+            return build_splat_object("imported", bpy.context.scene.collection, cloud.means, cloud.scales,
+                                      cloud.rotations, cloud.opacities, cloud.sh)
+        results["splat_import_s"] = median([timed(import_as_splats)[1] for _ in range(REPEATS)])
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return results
 
@@ -173,20 +206,27 @@ def bench_fidelity(folder: Path) -> dict:
 def markdown(results: dict) -> str:
     m, f = results["million"], results["fidelity"]
     rows = [
-        ("Build object + modifier (build_splat_object)", m["build_s"], "< 1.5 s"),
+        ("Build object + modifier, first in the file (also creates node groups + material)",
+         m["build_first_s"], "< 1.5 s"),
+        ("Build object + modifier, later builds (median of 3)", m["build_s"], "< 1.5 s"),
         (f"Preview eval, density {m['preview_density']:.2f}, first ({m['preview_instances']} instances)",
          m["preview_first_eval_s"], "< 1 s"),
-        ("Preview eval, repeated", m["preview_repeat_eval_s"], "< 1 s"),
+        ("Preview eval, repeated (median of 3)", m["preview_repeat_eval_s"], "< 1 s"),
         (f"Full eval, density 1 ({m['full_instances']} instances)", m["full_eval_s"], ""),
-        ("Export arrays, identity matrix", m["export_arrays_s"], ""),
+        ("Export arrays, identity matrix (median of 3)", m["export_arrays_s"], ""),
         ("Export arrays, rotation + uniform scale", m["export_arrays_similarity_s"], ""),
         ("Export arrays, non-uniform scale (covariance re-decomposed)", m["export_arrays_nonuniform_s"], ""),
-        (f"Write PLY ({m['ply_writer']})", m["export_ply_write_s"], ""),
+        (f"Write PLY, median of 3 ({m['ply_writer']})", m["export_ply_write_s"], ""),
         ("Export total (arrays + PLY)", m["export_total_s"], "< 1.5 s"),
-        ("Blender's own PLY import (bpy.ops.wm.ply_import), same file", m["blender_ply_import_s"], ""),
+        ("Blender's own PLY import (bpy.ops.wm.ply_import), same file, median of 3", m["blender_ply_import_s"], ""),
     ]
+    if "splat_import_s" in m:
+        rows.append(("Same file as a splat object (yonosplat.io.ply.read_ply + build_splat_object), median of 3",
+                     m["splat_import_s"], ""))
     lines = [f"# Splat object benchmark ({m['count']:,} Gaussians)", "",
-             f"Machine: {results['machine']}. Run: `{results['command']}` at {results['when']}.", "",
+             f"Machine: {results['machine']}. Run: `{results['command']}` at {results['when']}; "
+             f"load average before/after: {results['load_before']} / {results['load_after']} "
+             "(a shared machine: other work inflates these times).", "",
              "| step | seconds | target |", "|---|---:|---|"]
     lines += [f"| {name} | {seconds:.3f} | {target} |" for name, seconds, target in rows]
     lines += ["", f"Blender's importer made a point mesh of {m['blender_ply_import_vertices']:,} vertices "
@@ -209,9 +249,11 @@ def main() -> int:
                        f"bpy {bpy.app.version_string}, Python {platform.python_version()}",
             "command": f"python benchmarks/bench_addon.py --count {args.count}",
             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "load_before": [round(x, 2) for x in os.getloadavg()],
             "million": bench_million(args.count, Path(scratch)),
             "fidelity": bench_fidelity(Path(scratch)),
         }
+        results["load_after"] = [round(x, 2) for x in os.getloadavg()]
     RESULTS.mkdir(parents=True, exist_ok=True)
     with atomic_write(RESULTS / "addon.json", "w") as handle:
         json.dump(results, handle, indent=2)

@@ -63,8 +63,8 @@ def apply_matrix(arrays: dict, matrix: np.ndarray) -> dict:
     means = arrays["means"].astype(np.float64) @ linear.T + matrix[:3, 3]
     similarity = _similarity_factor(linear)
     if similarity is not None:
-        rotation_quat = matrix_to_quat(linear / similarity)[None]
-        rotations = quat_multiply(rotation_quat, arrays["rotations"].astype(np.float64))
+        turn = quat_left_matrix(matrix_to_quat(linear / similarity))
+        rotations = arrays["rotations"].astype(np.float64) @ turn.T  # turn * q for every q, one BLAS call
         scales = arrays["scales"].astype(np.float64) * similarity
     else:
         scales, rotations = _transform_covariances(arrays["scales"], arrays["rotations"], linear)
@@ -193,16 +193,10 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b (rotate by b, then by a)."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], -1)
+def quat_left_matrix(q: np.ndarray) -> np.ndarray:
+    """The 4x4 matrix L with L @ p = q * p (Hamilton product, wxyz) for any quaternion p."""
+    w, x, y, z = q
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
 
 
 def _read(mesh, name: str, field: str, count: int, width: int) -> np.ndarray:
