@@ -269,7 +269,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
     @scenario("scene_cameras_mismatch")
     def _():
         cams = []
-        for name in ("other_a", "other_b"):
+        for name in ("other_a", "other_b", "other_c"):
             cam = bpy.data.objects.new(name, bpy.data.cameras.new(name))
             scene.collection.objects.link(cam)
             cams.append(cam)
@@ -328,7 +328,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         from yonosplat.io.ply import read_ply, write_ply
 
         g = _random_gaussians(500, seed=4)
-        write_ply(out / "in.ply", g)
+        write_ply(out / "in.ply", **g)
         result_import = bpy.ops.yonosplat.import_ply(filepath=str(out / "in.ply"))
         obj = bpy.context.view_layer.objects.active
         result_export = bpy.ops.yonosplat.export_ply(filepath=str(out / "out.ply"))
@@ -359,6 +359,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         plain = out / "plain.ply"
         plain.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
                          "property float z\nend_header\n0 0 0\n")
+        bpy.ops.yonosplat.import_ply(filepath=str(out / "in.ply"))  # a splat object to export
         before = _data_snapshot()
         try:
             bpy.ops.yonosplat.import_ply(filepath=str(plain))
@@ -447,8 +448,10 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         import io
 
         blend = out / "batch" / "scene.blend"
+        objects_before = set(bpy.data.objects.keys())
         code = cli_command.main(["reconstruct", str(scene_a / "view_0.png"), str(scene_a / "view_1.png"),
                                  "--out", str(blend), "--preset", "tiny", "--device", "cpu", "--zup"])
+        new_objects = sorted((o.name, o.type) for o in bpy.data.objects if o.name not in objects_before)
         stderr = io.StringIO()
         with contextlib.redirect_stderr(stderr):
             bad = cli_command.main(["reconstruct", str(scene_a), "--out", str(out / "a_file" / "x.blend"),
@@ -456,7 +459,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         # The saved file opens and holds the reconstruction.
         with bpy.data.libraries.load(str(blend)) as (data_from, _data_to):
             saved = {"objects": list(data_from.objects), "cameras": list(data_from.cameras)}
-        return {"code": code, "exists": blend.is_file(), "saved": saved, "bad_code": bad,
+        return {"code": code, "exists": blend.is_file(), "saved": saved, "new_objects": new_objects, "bad_code": bad,
                 "bad_stderr": stderr.getvalue(), "leftovers": [p.name for p in blend.parent.iterdir() if p.name.startswith(".")]}
 
     @scenario("disable")
@@ -543,7 +546,7 @@ if __name__ != "__main__":
 
     def test_unmatched_scene_cameras_get_a_clear_report(results):
         r = scenario(results, "scene_cameras_mismatch")
-        assert r["message"] and "do not match" in r["message"] and "other_a" in r["message"]
+        assert r["message"] and "3 selected camera(s) (other_a, other_b, other_c) do not match 2 image(s)" in r["message"]
         assert r["unchanged"]
 
     def test_known_scene_cameras_stay_and_the_result_lands_in_their_frame(results):
@@ -583,7 +586,8 @@ if __name__ != "__main__":
     def test_batch_command_writes_a_blend_and_reports_bad_output(results):
         r = scenario(results, "batch_command")
         assert r["code"] == 0 and r["exists"] and not r["leftovers"]
-        assert len(r["saved"]["cameras"]) == 2 and any("splats" in name for name in r["saved"]["objects"])
+        assert sorted(t for _, t in r["new_objects"]) == ["CAMERA", "CAMERA", "MESH"]
+        assert {name for name, _ in r["new_objects"]} <= set(r["saved"]["objects"])
         assert r["bad_code"] == 2 and "error:" in r["bad_stderr"] and "x.blend" in r["bad_stderr"]
 
     def test_demo_writes_blend_render_and_fidelity(tmp_path, repo_root):

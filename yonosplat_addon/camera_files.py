@@ -37,7 +37,7 @@ class FileCamera:
 
 
 def read_known_cameras(path: str) -> list[FileCamera]:
-    """Cameras of a transforms.json, or of a COLMAP text model (its folder or one of its files)."""
+    """Cameras of a transforms.json, or of a COLMAP text model (its folder, its sparse/0, or one of its files)."""
     from yonosplat.io import cameras as camera_io
 
     path = os.path.abspath(path)
@@ -45,13 +45,16 @@ def read_known_cameras(path: str) -> list[FileCamera]:
         raise FileNotFoundError(f"camera file not found: {path}")
     if os.path.isdir(path) or path.lower().endswith(".txt"):
         folder = path if os.path.isdir(path) else os.path.dirname(path)
-        rig = camera_io.read_colmap_text(folder)
+        nested = os.path.join(folder, "sparse", "0")
+        if not os.path.isfile(os.path.join(folder, "cameras.txt")) and os.path.isfile(os.path.join(nested, "cameras.txt")):
+            folder = nested
+        frames = camera_io.read_colmap_text(folder)
     else:
-        rig = camera_io.read_transforms_json(path)
+        frames = camera_io.read_transforms(path)
     return [
-        FileCamera(os.path.basename(str(n)), np.asarray(c, dtype=np.float64), np.asarray(k, dtype=np.float64),
-                   int(size[0]), int(size[1]))
-        for n, c, k, size in zip(rig.names, rig.c2w, rig.intrinsics, rig.image_sizes)
+        FileCamera(os.path.basename(str(f.file_path)), np.asarray(f.c2w, dtype=np.float64),
+                   np.asarray(f.K, dtype=np.float64), int(f.width), int(f.height))
+        for f in frames
     ]
 
 
@@ -97,7 +100,7 @@ def write_cameras(path: str, format: str, camera_objects, scene) -> str:
     if format == "COLMAP":
         # COLMAP text is a folder: the chosen folder, or the folder of the chosen file name.
         folder = path if (os.path.isdir(path) or not os.path.splitext(path)[1]) else os.path.dirname(path)
-        camera_io.write_colmap_text(folder, names, c2w, K, sizes)
+        camera_io.write_colmap_text(folder, c2w, K, sizes, names)
         return folder
-    camera_io.write_transforms_json(path, names, c2w, K, sizes)
+    camera_io.write_transforms(path, c2w, K, sizes, names)
     return path

@@ -98,7 +98,7 @@ class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
         obj = context.active_object
         try:
             arrays = splat_object_to_arrays(obj)
-            write_ply(path, arrays)
+            write_ply(path, **arrays)
         except Exception as exc:
             return _report_error(self, f"cannot export {obj.name!r} to {path}", exc)
         self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}")
