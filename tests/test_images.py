@@ -104,6 +104,18 @@ def test_16_bit_images_are_scaled_to_8_bit(tmp_path, suffix):
     assert np.abs(gray[..., 1] - bgr16[..., 0] / 257.0).max() <= 1.0
 
 
+def test_encoded_bytes_decode_like_files(tmp_path):
+    rgba = np.zeros((6, 8, 4), np.uint8)
+    rgba[..., 0] = 200
+    rgba[:3, :, 3] = 255  # top half opaque red, bottom half transparent
+    path = write_png(tmp_path / "half.png", rgba)
+    from_bytes = io_images.load_image_bytes(path.read_bytes(), "half.png")
+    np.testing.assert_array_equal(from_bytes, load_image(path))
+    np.testing.assert_array_equal(from_bytes[5, 0], (255, 255, 255))
+    with pytest.raises(InputError, match="upload 3"):
+        io_images.load_image_bytes(b"nope", "upload 3")
+
+
 def test_corrupt_and_truncated_files_raise_naming_them(tmp_path):
     garbage = tmp_path / "garbage.jpg"
     garbage.write_bytes(b"this is not a jpeg" * 20)

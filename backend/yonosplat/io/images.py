@@ -15,6 +15,7 @@ continuous coordinates.
 
 from __future__ import annotations
 
+import io
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,20 +222,32 @@ def load_image(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     try:
-        with Image.open(path) as image:
-            image.load()  # decode now, so truncated files fail here, inside the try
-            image = ImageOps.exif_transpose(image)
-            return _pil_to_rgb8(image, str(path))
+        return _decode(path, str(path))
     except FileNotFoundError:
         raise InputError(f"image not found: {path}") from None
+
+
+def load_image_bytes(data: bytes, name: str = "image") -> np.ndarray:
+    """Like ``load_image`` for encoded bytes (e.g. a file sent over a pipe); ``name`` is used in errors."""
+    return _decode(io.BytesIO(data), name)
+
+
+def _decode(file: Path | io.BytesIO, name: str) -> np.ndarray:
+    try:
+        with Image.open(file) as image:
+            image.load()  # decode now, so truncated files fail here, inside the try
+            image = ImageOps.exif_transpose(image)
+            return _pil_to_rgb8(image, name)
+    except FileNotFoundError:
+        raise
     except UnidentifiedImageError:
-        raise InputError(f"cannot read image {path}: not an image file Pillow can decode; {_SUPPORTED_TEXT}") from None
+        raise InputError(f"cannot read image {name}: not an image file Pillow can decode; {_SUPPORTED_TEXT}") from None
     except Image.DecompressionBombError as exc:
-        raise InputError(f"cannot read image {path}: {exc}; downscale it first") from None
+        raise InputError(f"cannot read image {name}: {exc}; downscale it first") from None
     except (OSError, SyntaxError, ValueError) as exc:
         if isinstance(exc, InputError):
             raise
-        raise InputError(f"cannot read image {path}: the file is corrupt or truncated ({exc})") from None
+        raise InputError(f"cannot read image {name}: the file is corrupt or truncated ({exc})") from None
 
 
 def _pil_to_rgb8(image: Image.Image, name: str) -> np.ndarray:
