@@ -190,17 +190,37 @@ def bench_fidelity(folder: Path) -> dict:
     out = folder / "fidelity"
     out.mkdir()
     _, seconds = timed(reference.scenario_fidelity, out)
-    means, covs, scene, colours, w2c, K, _ = reference._fidelity_reference(out)
+    means, covs, scene, colours, w2c, K, directions = reference._fidelity_reference(out)
     expected = reference.reference_render(means, covs, scene["opacities"], colours, w2c, K,
                                           reference.WIDTH, reference.HEIGHT)
     rendered = reference._read_png(out / "cycles.png")
+    backend_psnr = None
+    try:  # the backend's rasterizer (torch) from the same camera, SH evaluated by the backend
+        import torch
+        from scipy.spatial.transform import Rotation
+
+        from yonosplat.render import rasterize
+        from yonosplat.render.sh import evaluate_sh
+
+        def tensor(array):
+            return torch.as_tensor(np.asarray(array), dtype=torch.float32)
+
+        turn = Rotation.from_matrix(scene["placement"][:3, :3]).as_quat()[[3, 0, 1, 2]]
+        quats = reference._quat_multiply(turn[None], scene["rotations"].astype(np.float64))
+        image, _, _ = rasterize(tensor(means), tensor(quats), tensor(scene["scales"]), tensor(scene["opacities"]),
+                                evaluate_sh(tensor(scene["sh"]), tensor(directions), 3), tensor(w2c[None]),
+                                tensor(K[None]), reference.WIDTH, reference.HEIGHT)
+        backend_psnr = reference.psnr(rendered, image[0].numpy().astype(np.float64))
+    except ImportError as missing:
+        print(f"backend rasterizer comparison skipped: {missing}")
     from PIL import Image
 
     side_by_side = np.clip(np.concatenate([rendered, expected], axis=1), 0, 1)
     with atomic_write(RESULTS / "addon.fidelity.png", "wb") as handle:
         Image.fromarray((side_by_side * 255 + 0.5).astype(np.uint8)).save(handle, format="PNG")
     return {"gaussians": 300, "width": reference.WIDTH, "height": reference.HEIGHT, "samples": 64,
-            "psnr_db_vs_bruteforce": reference.psnr(rendered, expected), "build_and_render_s": seconds}
+            "psnr_db_vs_bruteforce": reference.psnr(rendered, expected), "psnr_db_vs_backend_rasterize": backend_psnr,
+            "sh_degree": 3, "build_and_render_s": seconds}
 
 
 def markdown(results: dict) -> str:
@@ -232,10 +252,12 @@ def markdown(results: dict) -> str:
     lines += ["", f"Blender's importer made a point mesh of {m['blender_ply_import_vertices']:,} vertices "
               f"with raw attributes ({', '.join(m['blender_ply_import_attributes'])}): no splat shading.",
               f"PLY size {m['ply_bytes'] / 2**20:.1f} MiB; peak RSS {m['peak_rss_mib']:.0f} MiB.", "",
-              f"Fidelity: Cycles ({f['samples']} samples) render of {f['gaussians']} splats at "
-              f"{f['width']}x{f['height']} vs a brute-force 3DGS reference: **{f['psnr_db_vs_bruteforce']:.2f} dB** "
-              f"PSNR (build + render {f['build_and_render_s']:.1f} s). Side by side: addon.fidelity.png "
-              "(left Cycles, right reference).", ""]
+              f"Fidelity: Cycles ({f['samples']} samples) render of {f['gaussians']} splats (SH degree "
+              f"{f['sh_degree']}) at {f['width']}x{f['height']} vs a brute-force 3DGS reference: "
+              f"**{f['psnr_db_vs_bruteforce']:.2f} dB** PSNR; vs the backend's `yonosplat.render.rasterize`: "
+              + (f"**{f['psnr_db_vs_backend_rasterize']:.2f} dB**" if f["psnr_db_vs_backend_rasterize"] else "n/a")
+              + f" (build + render {f['build_and_render_s']:.1f} s). Side by side: addon.fidelity.png "
+              "(left Cycles, right brute-force reference).", ""]
     return "\n".join(lines)
 
 

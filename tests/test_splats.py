@@ -252,10 +252,8 @@ def scenario_fidelity(folder: Path):
           lens=cam.lens, sensor_width=cam.sensor_width, shift=np.array([cam.shift_x, cam.shift_y]), **data)
 
 
-SCENARIOS = {"round_trip": scenario_round_trip, "instances": scenario_instances, "fidelity": scenario_fidelity}
-
-
 def run_in_blender(name: str, folder: Path) -> Path:
+    """Run scenario ``name`` (see SCENARIOS at the end) in a fresh Python with bpy."""
     result = subprocess.run([sys.executable, __file__, name, str(folder)], capture_output=True, text=True,
                             timeout=300, cwd=REPO)
     assert result.returncode == 0, f"Blender scenario {name} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
@@ -431,24 +429,51 @@ def _quat_multiply(a, b):
                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
 
 
-def test_bad_input_names_the_array(tmp_path):
-    code = (
-        "import sys; sys.path[:0] = [%r, %r]\n"
-        "from test_splats import _import_splats_alone; _import_splats_alone()\n"
-        "import bpy, numpy as np\n"
-        "from yonosplat_addon.splats import build_splat_object\n"
-        "before = (len(bpy.data.objects), len(bpy.data.meshes))\n"
-        "try:\n"
-        "    build_splat_object('bad', bpy.context.scene.collection, np.zeros((4, 3)), np.zeros((4, 2)),\n"
-        "                       np.zeros((4, 4)), np.zeros(4), np.zeros((4, 1, 3)))\n"
-        "except ValueError as error:\n"
-        "    print('ERROR:', error)\n"
-        "print('UNCHANGED:', before == (len(bpy.data.objects), len(bpy.data.meshes)))\n"
-    ) % (str(REPO / "tests"), str(REPO / "backend"))
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert "ERROR: splat scales must have shape (4, 3)" in result.stdout, result.stdout + result.stderr
-    assert "UNCHANGED: True" in result.stdout  # nothing half-built is left behind
+def scenario_bad_input(folder: Path):
+    bpy = _blender_setup()
+    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
 
+    good = random_gaussians(4, seed=4)
+    cases = {
+        "scales_shape": dict(good, scales=np.zeros((4, 2))),
+        "opacity_logits": dict(good, opacities=np.full(4, 3.0)),
+        "log_scales": dict(good, scales=np.full((4, 3), -4.0)),
+        "plain_colours": dict(good, sh=np.full((4, 3), 0.5)),
+        "nan_means": dict(good, means=np.full((4, 3), np.nan)),
+        "empty": {key: value[:0] for key, value in good.items()},
+    }
+    before = (len(bpy.data.objects), len(bpy.data.meshes))
+    messages = {}
+    for name, arrays in cases.items():
+        try:
+            build_splat_object("bad", bpy.context.scene.collection, **arrays)
+            messages[name] = None
+        except ValueError as error:
+            messages[name] = str(error)
+    messages["unchanged"] = before == (len(bpy.data.objects), len(bpy.data.meshes))
+    plain = bpy.data.objects.new("plain mesh", bpy.data.meshes.new("plain mesh"))
+    try:
+        splat_object_to_arrays(plain)
+        messages["not_splats"] = None
+    except ValueError as error:
+        messages["not_splats"] = str(error)
+    (folder / "messages.json").write_text(json.dumps(messages))
+
+
+def test_bad_input_gets_a_clear_error_and_builds_nothing(tmp_path):
+    messages = json.loads((run_in_blender("bad_input", tmp_path) / "messages.json").read_text())
+    assert "splat scales must have shape (4, 3)" in messages["scales_shape"]
+    assert "not logits" in messages["opacity_logits"]
+    assert "not log scales" in messages["log_scales"]
+    assert "(N, K, 3)" in messages["plain_colours"] and "RGB" in messages["plain_colours"]
+    assert "NaN" in messages["nan_means"]
+    assert "no Gaussians" in messages["empty"]
+    assert "'plain mesh' is not a YoNoSplat Gaussian object" in messages["not_splats"]
+    assert messages["unchanged"] is True  # nothing half-built is left behind
+
+
+SCENARIOS = {"round_trip": scenario_round_trip, "instances": scenario_instances, "fidelity": scenario_fidelity,
+             "bad_input": scenario_bad_input}
 
 if __name__ == "__main__":
     SCENARIOS[sys.argv[1]](Path(sys.argv[2]))

@@ -108,11 +108,13 @@ def _checked_arrays(means, scales, rotations, opacities, sh) -> dict:
     for key, shape in expected.items():
         if arrays[key].shape != shape or count < 0:
             raise InputError(f"splat {key} must have shape {shape} (N = number of means), got {arrays[key].shape}")
-    if arrays["sh"].ndim == 2 and arrays["sh"].shape == (count, 3):
-        arrays["sh"] = arrays["sh"][:, None, :]  # DC band only
     k = arrays["sh"].shape[1] if arrays["sh"].ndim == 3 else 0
     if arrays["sh"].shape != (count, k, 3) or k not in (1, 4, 9, 16):
-        raise InputError(f"splat sh must have shape (N, K, 3) with K in 1, 4, 9, 16, got {arrays['sh'].shape}")
+        raise InputError(f"splat sh must be SH coefficients of shape (N, K, 3) with K in 1, 4, 9, 16, got "
+                         f"{arrays['sh'].shape}; for plain RGB colours c in [0, 1] pass ((c - 0.5) / 0.28209479)[:, None]")
+    if count == 0:
+        raise InputError("there are no Gaussians to build a splat object from (N = 0); "
+                         "lower the pruning threshold or check the input images")
     for key, values in arrays.items():
         if not np.isfinite(values).all():
             raise InputError(f"splat {key} contain NaN or infinite values; check the reconstruction")

@@ -200,6 +200,8 @@ def quat_left_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def _read(mesh, name: str, field: str, count: int, width: int) -> np.ndarray:
+    if count == 0:  # every point deleted: Blender drops even the position attribute
+        return np.zeros((0, width), dtype=np.float32)
     attribute = mesh.attributes.get(name)
     if attribute is None:
         raise InputError(f"mesh {mesh.name!r} has no {name!r} attribute; it is not a complete YoNoSplat "
