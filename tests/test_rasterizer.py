@@ -241,8 +241,100 @@ def test_gradients_match_finite_differences(wrt):
         return colours, alphas, depths
 
     colours, alphas, _ = render(target)
-    assert float(alphas.max()) > 0.5  # the Gaussians are really in view
+    assert float(alphas.detach().max()) > 0.5  # the Gaussians are really in view
     assert torch.autograd.gradcheck(render, (target,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
     # A gradient that is identically zero would pass trivially; make sure it is not.
     grad, = torch.autograd.grad(colours.sum(), target)
     assert float(grad.abs().max()) > 1e-4
+
+
+# ----------------------------------------------------------------------------------------
+# `yonosplat render` (a real subprocess) and preview.png
+# ----------------------------------------------------------------------------------------
+
+def _small_ply_and_cameras(tmp_path):
+    from yonosplat.io.cameras import write_transforms
+    from yonosplat.io.ply import write_ply
+
+    means, quats, scales, opacities, sh = random_scene(200, 1, 21, spread=0.4, size=(0.02, 0.1))
+    write_ply(tmp_path / "scene.ply", means=means.numpy(), scales=scales.numpy(), rotations=quats.numpy(),
+              opacities=opacities.numpy(), sh=sh.numpy())
+    viewmats = [look_at_viewmat([0.0, 0.0, 0.0], [0, 0, 4.0]), look_at_viewmat([1.0, -0.5, 0.5], [0, 0, 4.0])]
+    c2w = np.stack([np.linalg.inv(v.double().numpy()) for v in viewmats])
+    Ks = np.array([[[40.0, 0, 24.0], [0, 40.0, 16.0], [0, 0, 1]], [[30.0, 0, 20.0], [0, 32.0, 15.0], [0, 0, 1]]])
+    sizes = np.array([[48, 32], [40, 30]])
+    write_transforms(tmp_path / "transforms.json", c2w, Ks, sizes, ["images/frame_a.jpg", "other/frame_b.png"])
+    return tmp_path / "scene.ply", tmp_path / "transforms.json", c2w, Ks, sizes
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "yonosplat.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_render_command_writes_one_png_per_frame(tmp_path):
+    from PIL import Image
+
+    from yonosplat.io.ply import read_ply
+
+    ply, cams, c2w, Ks, sizes = _small_ply_and_cameras(tmp_path)
+    result = _run_cli("render", "--ply", ply, "--cameras", cams, "--out", tmp_path / "out", "--device", "cpu")
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["frame_a.png", "frame_b.png"]
+    cloud = read_ply(ply)
+    for name, i in (("frame_a.png", 0), ("frame_b.png", 1)):
+        image = np.asarray(Image.open(tmp_path / "out" / name))
+        assert image.shape == (sizes[i][1], sizes[i][0], 3)
+        expected, _, _ = rasterize(torch.tensor(cloud.means), torch.tensor(cloud.rotations), torch.tensor(cloud.scales),
+                                   torch.tensor(cloud.opacities), torch.tensor(cloud.sh),
+                                   torch.tensor(np.linalg.inv(c2w[i]), dtype=torch.float32)[None],
+                                   torch.tensor(Ks[i], dtype=torch.float32)[None], int(sizes[i][0]), int(sizes[i][1]),
+                                   sh_degree=1)
+        expected = (expected[0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+        assert np.abs(image.astype(int) - expected.astype(int)).max() <= 1
+        assert image[0, 0].tolist() == [0, 0, 0]  # black background by default
+        assert image.mean() > 10  # and the scene is there
+    assert "frames/s" in result.stdout
+
+    result = _run_cli("render", "--ply", ply, "--cameras", cams, "--out", tmp_path / "white", "--background", "1,1,1")
+    assert result.returncode == 0, result.stderr
+    assert np.asarray(Image.open(tmp_path / "white" / "frame_a.png"))[0, 0].tolist() == [255, 255, 255]
+
+
+def test_render_command_reports_bad_input(tmp_path):
+    ply, cams, *_ = _small_ply_and_cameras(tmp_path)
+    result = _run_cli("render", "--ply", tmp_path / "missing.ply", "--cameras", cams, "--out", tmp_path / "o")
+    assert result.returncode == 2 and "missing.ply" in result.stderr
+    from yonosplat.commands.render import parse_background
+    from yonosplat.errors import InputError
+
+    for bad in ("red", "1,1", "0,0,2"):
+        with pytest.raises(InputError, match="--background"):
+            parse_background(bad)
+    assert parse_background("0.5,1,0") == (0.5, 1.0, 0.0)
+    (tmp_path / "broken.json").write_text('{"frames": [{"file_path": "x.png", "transform_matrix": [[2,0,0,0],[0,2,0,0],[0,0,2,0],[0,0,0,1]]}], "w": 8, "h": 8, "fl_x": 8}')
+    result = _run_cli("render", "--ply", ply, "--cameras", tmp_path / "broken.json", "--out", tmp_path / "o")
+    assert result.returncode == 2 and "broken.json, frame 0" in result.stderr
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_render_preview_shows_each_input_view(tmp_path):
+    from PIL import Image
+
+    from yonosplat.reconstruction import Reconstruction
+    from yonosplat.render import render_preview
+
+    means, quats, scales, opacities, sh = random_scene(300, 1, 8, spread=0.4, size=(0.02, 0.1))
+    c2w = np.stack([np.linalg.inv(look_at_viewmat(e, [0, 0, 4.0]).double().numpy()) for e in ([0, 0, 0], [1, 0, 0.5])])
+    Ks = np.array([[[400.0, 0, 240.0], [0, 400.0, 160.0], [0, 0, 1]]] * 2, np.float32)
+    rec = Reconstruction(
+        means=means.numpy(), covariances=build_covariance(scales, quats).numpy(), scales=scales.numpy(),
+        rotations=quats.numpy(), opacities=opacities.numpy(), sh=sh.numpy(), view_index=np.zeros(300, np.int32),
+        c2w=c2w.astype(np.float32), intrinsics=Ks, image_sizes=np.array([[480, 320]] * 2, np.int32),
+        predicted_focal=np.ones((2, 2), np.float32), model_intrinsics=Ks, model_size=(224, 224))
+    path = render_preview(rec, tmp_path / "preview.png", tile_size=96)
+    image = np.asarray(Image.open(path))
+    assert image.shape == (64, 192, 3)  # two 96x64 tiles side by side (480x320 scaled to 96 wide)
+    left, right = image[:, :96].astype(float), image[:, 96:].astype(float)
+    assert left.mean() > 10 and right.mean() > 10
+    assert np.abs(left - right).mean() > 5  # two different viewpoints

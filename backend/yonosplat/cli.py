@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "worker",
     "make_data",
     "evaluate",
+    "render",
 ]
 
 
