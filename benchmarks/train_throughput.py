@@ -60,10 +60,11 @@ def synthetic_batch(views: int, targets: int, size: int) -> dict:
 
 
 def time_steps(preset: str, dtype: torch.dtype | None, batch: dict, steps: int, warmup: int) -> dict:
+    """Mean wall time of full steps, and of the network forward alone (the part autocast speeds up)."""
     torch.manual_seed(0)
     model = YoNoSplat(get_preset(preset))
     optimizer = build_optimizer(model, 2e-4, 0.1, 0.05)
-    times = []
+    times, forward_times = [], []
     for i in range(warmup + steps):
         start = time.perf_counter()
         result = compute_step(model, batch, use_gt_poses=True, autocast_dtype=dtype, sh_degree=model.cfg.sh_degree)
@@ -71,11 +72,16 @@ def time_steps(preset: str, dtype: torch.dtype | None, batch: dict, steps: int, 
         result.loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
         optimizer.step()
+        middle = time.perf_counter()
+        with torch.no_grad():
+            model(batch["context"]["image"], batch["context"]["intrinsics"], autocast_dtype=dtype)
         if i >= warmup:
-            times.append(time.perf_counter() - start)
+            times.append(middle - start)
+            forward_times.append(time.perf_counter() - middle)
     mean = sum(times) / len(times)
     return {"seconds_per_step": mean, "steps_per_second": 1 / mean, "min_seconds": min(times),
-            "max_seconds": max(times), "timed_steps": len(times)}
+            "max_seconds": max(times), "timed_steps": len(times),
+            "network_forward_seconds": sum(forward_times) / len(forward_times)}
 
 
 def main() -> None:
@@ -86,8 +92,14 @@ def main() -> None:
     parser.add_argument("--targets", type=int, default=4)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--tag", default="", help="suffix of the result file name, e.g. 112")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
     args = parser.parse_args()
+    if args.tag and args.out.endswith("train_throughput.json"):
+        args.out = args.out.replace("train_throughput.json", f"train_throughput_{args.tag}.json")
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     batch = synthetic_batch(args.views, args.targets, args.size)
     results = {}

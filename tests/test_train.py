@@ -294,3 +294,23 @@ def test_torchrun_two_processes_both_train(dataset_dir, tmp_path):
     # Averaged gradients keep the replicas identical.
     assert ranks[0]["weight_checksum"] == pytest.approx(ranks[1]["weight_checksum"], rel=1e-9)
     assert [r["step"] for r in read_rows(run) if "loss" in r] == [1, 2, 3]
+
+
+def test_ranks_read_disjoint_batches_and_a_resume_picks_up_the_next_one():
+    from yonosplat.data.dataset import ViewCountBatchSampler
+    from yonosplat.train.batches import rank_batches
+
+    def take(iterator, n):
+        return [next(iterator) for _ in range(n)]
+
+    sampler = ViewCountBatchSampler(5, 1, 2, 4, seed=3)  # 5 scenes, 5 batches per epoch
+    rank0 = take(rank_batches(sampler, 0, 2, 0), 5)
+    rank1 = take(rank_batches(sampler, 1, 2, 1), 5)
+    # Together the two ranks read the global batches 0..9 = two whole epochs, each scene
+    # once per epoch, and never the same batch at the same step.
+    for epoch in (0, 1):
+        seen = sorted(i for batch in rank0 + rank1 for (e, i, _) in batch if e == epoch)
+        assert seen == [0, 1, 2, 3, 4]
+    assert all(a != b for a, b in zip(rank0, rank1))
+    # A run resumed at step 3 continues rank 0 with its 4th batch.
+    assert take(rank_batches(sampler, 0, 2, 3 * 2 + 0), 2) == rank0[3:5]

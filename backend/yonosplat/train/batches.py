@@ -14,8 +14,7 @@ from __future__ import annotations
 
 from typing import Iterator
 
-import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
 from ..errors import InputError
 from ..data.dataset import SamplingConfig, ViewCountBatchSampler, ViewDataset, collate
@@ -47,27 +46,44 @@ def nest(batch: dict) -> dict:
     return {"context": views("context"), "target": views("target"), "key": batch.get("key")}
 
 
-def batches_from_folders(s, image_size: tuple[int, int], rank: int, world_size: int, start_step: int) -> Iterator[dict]:
-    """Endless batches for ``rank``, starting at ``start_step``. The folders are checked
-    now (bad --data fails before any training starts); batches are read on demand."""
-    dataset = ViewDataset(s.data, sampling_config(s, image_size), split="train")
-    sampler = ViewCountBatchSampler(len(dataset), s.batch_size, s.min_views, s.max_views, seed=s.seed, shuffle=True)
-    return _endless(dataset, sampler, s.workers, rank, world_size, start_step * world_size + rank)
+class _EpochItems(Dataset):
+    """Items addressed as (epoch, scene, views): each worker's copy of the dataset then draws
+    the right epoch's views without being told about epochs separately."""
+
+    def __init__(self, dataset: ViewDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item):
+        epoch, index, views = item
+        self.dataset.set_epoch(epoch)
+        return self.dataset[(index, views)]
 
 
-def _endless(dataset, sampler, workers: int, rank: int, world_size: int, global_index: int) -> Iterator[dict]:
+def rank_batches(sampler: ViewCountBatchSampler, rank: int, world_size: int, global_index: int) -> Iterator[list]:
+    """Endless [(epoch, scene, views), ...] batches of ``rank`` from global batch ``global_index`` on."""
     per_epoch = len(sampler)
     while True:
         epoch, offset = divmod(global_index, per_epoch)
         sampler.set_epoch(epoch)
-        dataset.set_epoch(epoch)
         planned = list(sampler)
-        # This rank's batches of the epoch: offset, offset + world_size, ...
-        mine = planned[offset::world_size]
-        loader = DataLoader(dataset, batch_sampler=mine, collate_fn=collate, num_workers=workers)
-        for batch in loader:
-            yield nest(batch)
+        for batch in planned[offset::world_size]:  # this rank's share: offset, offset + world_size, ...
+            yield [(epoch, index, views) for index, views in batch]
             global_index += world_size
+
+
+def batches_from_folders(s, image_size: tuple[int, int], rank: int, world_size: int, start_step: int) -> Iterator[dict]:
+    """Endless batches for ``rank``, starting at ``start_step``. The folders are read now
+    (bad --data fails before any training starts); batches are loaded on demand, by
+    ``s.workers`` processes when asked for."""
+    dataset = ViewDataset(s.data, sampling_config(s, image_size), split="train")
+    sampler = ViewCountBatchSampler(len(dataset), s.batch_size, s.min_views, s.max_views, seed=s.seed, shuffle=True)
+    plan = rank_batches(sampler, rank, world_size, start_step * world_size + rank)
+    loader = DataLoader(_EpochItems(dataset), batch_sampler=plan, collate_fn=collate, num_workers=s.workers,
+                        persistent_workers=False)
+    return (nest(batch) for batch in loader)
 
 
 def validation_batch(s, image_size: tuple[int, int]) -> dict:

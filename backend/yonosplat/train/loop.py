@@ -258,7 +258,10 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             log("note: --checkpointing on the CPU only saves memory; it makes steps slower")
         model.set_gradient_checkpointing(True)
     optimizer = build_optimizer(model, s.lr, s.backbone_lr_mult, s.weight_decay)
-    generator = torch.Generator().manual_seed(s.seed)  # mix-forcing draws; identical on all ranks
+    # The loop's own draws (mix-forcing, intrinsics dropout) come from this generator, the same
+    # on all ranks; the data's draws are seeded by (seed, epoch, scene) in yonosplat.data; ranks
+    # differ only in the batches they read.
+    generator = torch.Generator().manual_seed(s.seed)
 
     start_step = 0
     if s.resume:
@@ -272,7 +275,6 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
         restore_rng(state["rng"], generator)
         if start_step >= s.steps:
             log(f"--resume: the run already reached step {start_step} of --steps {s.steps}; nothing to do")
-    torch.manual_seed(s.seed * 1000 + ctx.rank + 7919 * start_step)  # per-rank randomness (flips, dropout)
 
     lpips_model, lpips_skip_reason = _lpips_for(s, device, log)
     model_cfg = model.cfg
