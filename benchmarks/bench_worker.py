@@ -15,8 +15,8 @@ as benchmarks/results/worker.md.
 from __future__ import annotations
 
 import argparse
-import io
 import json
+import os
 import platform
 import statistics
 import sys
@@ -65,25 +65,43 @@ def timed(function, repeats: int) -> list[float]:
     return times
 
 
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of another process (Linux /proc), None elsewhere."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def bench_overhead(preset: str | None, device: str, repeats: int, paths: list[Path]) -> dict:
+    """In process and through a worker, alternating run by run so that load from other
+    programs on the machine hits both alike."""
     import torch
 
     import yonosplat
 
     model = yonosplat.load_model(preset=preset, device=device)
-    in_process = lambda: yonosplat.reconstruct(model, [str(p) for p in paths])  # noqa: E731
-    scene = in_process()  # warm-up
-    in_times = timed(in_process, repeats)
-    del model
-
-    argv = [sys.executable, "-m", "yonosplat.cli", "worker", "--device", device]
+    argv = [sys.executable, "-m", "yonosplat.worker", "--device", device]
     if preset:
         argv += ["--preset", preset]
-    with WorkerClient(argv, timeout=120, start_timeout=300) as client:
-        encoded = [(str(p), p.read_bytes()) for p in paths]
+    with WorkerClient(argv, timeout=120, start_timeout=300) as client:  # the handshake loads its model
+        encoded = [(str(p), p.read_bytes()) for p in paths]  # what the add-on sends: the files' bytes
+        in_process = lambda: yonosplat.reconstruct(model, [str(p) for p in paths])  # noqa: E731
         through_worker = lambda: client.reconstruct(encoded)  # noqa: E731
-        through_worker()  # warm-up (the model is already loaded by the handshake)
-        sub_times = timed(through_worker, repeats)
+        scene = in_process()  # warm-up both
+        through_worker()
+        # Wall time is at the mercy of other programs on a shared machine; CPU time (this
+        # process, plus the worker's for the worker runs) is not, so both are recorded.
+        in_times, sub_times, in_cpu, sub_cpu = [], [], [], []
+        for _ in range(repeats):
+            cpu = time.process_time()
+            in_times += timed(in_process, 1)
+            in_cpu.append(time.process_time() - cpu)
+            cpu, worker_cpu = time.process_time(), process_cpu_seconds(client.pid)
+            sub_times += timed(through_worker, 1)
+            if worker_cpu is not None:
+                sub_cpu.append(time.process_time() - cpu + process_cpu_seconds(client.pid) - worker_cpu)
         info = client.info
     in_median, sub_median = statistics.median(in_times), statistics.median(sub_times)
     return {
@@ -99,7 +117,13 @@ def bench_overhead(preset: str | None, device: str, repeats: int, paths: list[Pa
         "in_process_median_s": in_median,
         "worker_median_s": sub_median,
         "overhead_fraction": (sub_median - in_median) / in_median,
+        "in_process_cpu_s": in_cpu,
+        "worker_cpu_s": sub_cpu,
+        "cpu_overhead_fraction": (
+            (statistics.median(sub_cpu) - statistics.median(in_cpu)) / statistics.median(in_cpu) if sub_cpu else None
+        ),
         "target_overhead_fraction": 0.10,
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
     }
 
 
@@ -179,8 +203,13 @@ def write_results(new: dict) -> None:
             lines.append(
                 f"- **{name}** ({machine}): {entry['images']} images, model `{entry['model']}` on {entry['device']}, "
                 f"{entry['gaussians']:,} Gaussians: in process {entry['in_process_median_s']:.3f} s, through the "
-                f"worker {entry['worker_median_s']:.3f} s, overhead **{100 * entry['overhead_fraction']:+.1f} %** "
-                f"(target < 10 %)."
+                f"worker {entry['worker_median_s']:.3f} s, wall-time overhead **{100 * entry['overhead_fraction']:+.1f} %**"
+                + (
+                    f", CPU-time overhead (both processes) **{100 * entry['cpu_overhead_fraction']:+.1f} %**"
+                    if entry.get("cpu_overhead_fraction") is not None
+                    else ""
+                )
+                + f" (target < 10 %; load average during the run {entry.get('load_average')})."
             )
         else:
             lines.append(
@@ -201,10 +230,7 @@ def main() -> None:
     parser.add_argument("--skip-transfer", action="store_true")
     parser.add_argument("--tag", default="", help="suffix for the result keys, e.g. the machine")
     args = parser.parse_args()
-    machine = f"{platform.node()}, {platform.processor() or platform.machine()}"
-    import os
-
-    machine += f", {os.cpu_count()} CPUs"
+    machine = f"{platform.node()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     new = {}
     if not args.skip_transfer:
         for k in (1, 16):

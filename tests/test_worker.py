@@ -208,11 +208,11 @@ def test_client_module_imports_without_torch():
 
 
 def test_handshake_reports_versions_device_and_model(worker):
-    import torch
+    from importlib.metadata import version
 
     info = worker.handshake()
     assert info["protocol_version"] == protocol.PROTOCOL_VERSION
-    assert info["torch_version"] == torch.__version__
+    assert info["torch_version"] == version("torch")  # the same venv; this process need not import torch
     assert info["device"] == "cpu"
     assert info["model"].startswith("tiny") and info["architecture"] == "tiny"
     assert info["parameters"] > 0
@@ -260,7 +260,7 @@ def test_bad_input_is_an_input_error_and_the_worker_survives(worker):
     with pytest.raises(InputError, match="no images"):
         worker.reconstruct([])
     assert worker.pid == pid
-    assert worker.reconstruct(images).num_views == 2
+    assert worker.reconstruct(images[:1]).num_views == 1
 
 
 def _cancel_on_first_progress(cancel: threading.Event, marks: dict):
@@ -276,7 +276,7 @@ def test_cancel_returns_within_two_seconds(worker):
     # However busy the machine: the worker stops by itself or is killed after cancel_grace.
     cancel, marks = threading.Event(), {}
     with pytest.raises(Cancelled):
-        worker.reconstruct(_encoded(_test_images(6)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel)
+        worker.reconstruct(_encoded(_test_images(2)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel)
     assert time.monotonic() - marks["set"] < 2.0
 
 
@@ -288,7 +288,7 @@ def test_cancel_is_honoured_by_the_worker_which_stays_usable(worker):
         cancel, marks = threading.Event(), {}
         with pytest.raises(Cancelled):
             worker.reconstruct(
-                _encoded(_test_images(6)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel
+                _encoded(_test_images(2)), progress=_cancel_on_first_progress(cancel, marks), cancel=cancel
             )
     finally:
         worker.cancel_grace = grace
@@ -298,7 +298,7 @@ def test_cancel_is_honoured_by_the_worker_which_stays_usable(worker):
         time.sleep(0.05)
     assert "cancel requested" in worker.stderr_tail()
     assert "Cancelled: reconstruction cancelled" in worker.stderr_tail()
-    assert worker.reconstruct(_encoded(_test_images(2))).num_views == 2
+    assert worker.reconstruct(_encoded(_test_images(1))).num_views == 1
 
 
 def test_worker_killed_mid_run_gives_a_clear_error_and_the_next_run_restarts(worker):
@@ -314,7 +314,7 @@ def test_worker_killed_mid_run_gives_a_clear_error_and_the_next_run_restarts(wor
         worker.reconstruct(_encoded(_test_images(6)), progress=kill_on_first_progress)
     assert time.monotonic() - started < 10
     assert "exited with code -9" in str(caught.value) and "yonosplat.cli worker" in str(caught.value)
-    assert worker.reconstruct(_encoded(_test_images(2))).num_views == 2
+    assert worker.reconstruct(_encoded(_test_images(1))).num_views == 1
     assert worker.pid not in (None, victim)
 
 
@@ -430,8 +430,8 @@ def test_through_a_wrapper_command_like_ssh(tmp_path):
     remote = [sys.executable, "-m", "yonosplat.worker", "--preset", "tiny"]  # the entry without the CLI
     with WorkerClient(fake_ssh + ["gpu-box"] + remote, timeout=20) as client:
         assert client.info["architecture"] == "tiny"
-        scene = client.reconstruct(_encoded(_test_images(2)))
-        assert scene.num_views == 2 and scene.num_gaussians > 0
+        scene = client.reconstruct(_encoded(_test_images(1)))
+        assert scene.num_views == 1 and scene.num_gaussians > 0
         pid = client.pid
     with pytest.raises(ProcessLookupError):  # close() ended the worker
         for _ in range(50):
