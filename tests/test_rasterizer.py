@@ -296,8 +296,11 @@ def test_render_command_writes_one_png_per_frame(tmp_path):
         assert image.mean() > 10  # and the scene is there
     assert "frames/s" in result.stdout
 
-    result = _run_cli("render", "--ply", ply, "--cameras", cams, "--out", tmp_path / "white", "--background", "1,1,1")
-    assert result.returncode == 0, result.stderr
+    # In-process through the same entry point (saves a second torch start-up).
+    from yonosplat.cli import main
+
+    assert main(["render", "--ply", str(ply), "--cameras", str(cams), "--out", str(tmp_path / "white"),
+                 "--background", "1,1,1"]) == 0
     assert np.asarray(Image.open(tmp_path / "white" / "frame_a.png"))[0, 0].tolist() == [255, 255, 255]
 
 
