@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -35,9 +36,12 @@ def run(scenes, frames, size, samples, denoise, out):
         command.append("--no-denoise")
     env = {**os.environ, "PYTHONPATH": str(REPO / "yonosplat_addon")}
     load_before = os.getloadavg()[0]
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - usage.ru_utime) + (after.ru_stime - usage.ru_stime)
     if done.returncode != 0:
         raise SystemExit(f"generator failed:\n{done.stderr[-3000:]}")
     events = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
@@ -53,6 +57,10 @@ def run(scenes, frames, size, samples, denoise, out):
         "seconds_per_frame_render": round(render / (scenes * frames), 3),
         "seconds_per_scene_build": round(build / scenes, 3),
         "seconds_per_frame_wall": round(wall / (scenes * frames), 3),
+        # CPU time barely depends on what else runs: divided by the cores it estimates
+        # the wall time on an idle machine (bpy start-up included).
+        "cpu_seconds_per_frame": round(cpu / (scenes * frames), 3),
+        "idle_estimate_seconds_per_frame": round(cpu / (scenes * frames) / os.cpu_count(), 3),
         "wall_seconds_including_bpy_start": round(wall, 1),
         "load_average_before": round(load_before, 2), "load_average_after": round(os.getloadavg()[0], 2),
     }
@@ -77,7 +85,8 @@ def main() -> None:
         "benchmark": "datagen_speed", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "machine": {"cpu_cores": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
-        "note": "render = Cycles time per frame with the scene already built; wall includes bpy start-up",
+        "note": ("render = Cycles wall time per frame with the scene already built; wall includes bpy "
+                 "start-up; idle estimate = child CPU seconds per frame / cores"),
         "rows": rows,
     }
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)

@@ -267,6 +267,7 @@ def test_layout_detection(dot_dataset, tmp_path_factory):
     assert detect_layout(root / "ns")[0] == "nerfstudio"
     assert detect_layout(root / "ns" / "ring_ns")[0] == "nerfstudio"
     assert [r.key for r in list_scenes(root / "re10k")] == ["ring"]
+    assert detect_layout(root) == ("re10k", root / "re10k" / "train")  # a make-data output folder
     empty = tmp_path_factory.mktemp("empty")
     with pytest.raises(InputError, match="no dataset found"):
         detect_layout(empty)

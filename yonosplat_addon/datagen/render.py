@@ -1,8 +1,9 @@
 """Cycles set-up and frame rendering (bpy).
 
 Speed choices, measured in benchmarks/results/datagen_speed.json: few samples (default
-8) with OpenImageDenoise on, which removes the noise such low sample counts leave; at
-most 4 light bounces; persistent data so that only the camera changes between frames
+4) with OpenImageDenoise on, which removes the noise such low sample counts leave
+(4 denoised samples look like 16; 1 is visibly blurred); fast GI; at most 4 light
+bounces; persistent data so that only the camera changes between frames
 of one scene (the scene's BVH is built once). Cycles runs on a GPU when Blender finds
 one (OptiX, CUDA, HIP, oneAPI or Metal) and falls back to the CPU otherwise.
 """
@@ -58,6 +59,11 @@ def configure_cycles(width: int, height: int, samples: int, denoise: bool, devic
         cycles.denoiser = "OPENIMAGEDENOISE"
         cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
         cycles.denoising_prefilter = "FAST"
+    # Fast GI ends light paths after one bounce with an ambient-occlusion estimate: in the
+    # closed rooms it halved the CPU time per frame (2.3 -> 1.2 CPU-s at 224x224, 4
+    # samples) with a barely visible change in brightness.
+    cycles.use_fast_gi = True
+    cycles.ao_bounces_render = 1
     cycles.max_bounces = 4
     cycles.diffuse_bounces = 2
     cycles.glossy_bounces = 2

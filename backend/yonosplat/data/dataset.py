@@ -81,10 +81,16 @@ class SceneRef:
 
 
 def detect_layout(path: str | os.PathLike, split: str | None = "train") -> tuple[str, Path]:
-    """("re10k" | "nerfstudio", the folder holding the scenes) for a --data folder."""
+    """("re10k" | "nerfstudio", the folder holding the scenes) for a --data folder.
+
+    Looked for in ``path/split`` first, then in ``path`` itself (a split folder given
+    directly is used whatever ``split`` asks for). A make-data output folder means its
+    ``re10k/`` part."""
     root = Path(path)
     if not root.is_dir():
         raise InputError(f"--data {root}: not a folder")
+    if (root / "re10k").is_dir():  # a `yonosplat make-data` output folder: use its chunks
+        root = root / "re10k"
     candidates = [root / split, root] if split else [root]
     for folder in candidates:
         if (folder / re10k.INDEX_FILE).is_file() or re10k.chunk_files(folder):
