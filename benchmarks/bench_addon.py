@@ -10,7 +10,7 @@ Measures, on this machine:
 - Blender's own PLY importer (bpy.ops.wm.ply_import) on the same PLY file;
 - fidelity: a Cycles render of 300 splats against a brute-force 3DGS reference (PSNR).
 
-Run:  .venv/bin/python benchmarks/bench_addon.py [--count 1000000]
+Run:  .venv/bin/python benchmarks/bench_addon.py [--count 1000000] [--render-count 200000]
 Writes benchmarks/results/addon.json and addon.md (and addon.fidelity.png).
 """
 
@@ -223,6 +223,22 @@ def bench_fidelity(folder: Path) -> dict:
             "sh_degree": 3, "build_and_render_s": seconds}
 
 
+def bench_render(count: int, folder: Path, width: int = 128, height: int = 96, samples: int = 16) -> dict:
+    """A Cycles render of many random splats (opt-in: slow on two cores)."""
+    from yonosplat_addon.splats import apply_splat_render_settings
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    add_camera(scene)
+    build_splat_object("render", scene.collection, **random_gaussians(count))
+    scene.render.engine = "CYCLES"
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = width, height, 100
+    apply_splat_render_settings(scene, samples=samples)
+    scene.render.filepath = str(folder / "render.png")
+    _, seconds = timed(bpy.ops.render.render, write_still=True)
+    return {"count": count, "width": width, "height": height, "samples": samples, "render_s": seconds}
+
+
 def markdown(results: dict) -> str:
     m, f = results["million"], results["fidelity"]
     rows = [
@@ -258,22 +274,29 @@ def markdown(results: dict) -> str:
               + (f"**{f['psnr_db_vs_backend_rasterize']:.2f} dB**" if f["psnr_db_vs_backend_rasterize"] else "n/a")
               + f" (build + render {f['build_and_render_s']:.1f} s). Side by side: addon.fidelity.png "
               "(left Cycles, right brute-force reference).", ""]
+    if results.get("render"):
+        r = results["render"]
+        lines += [f"Cycles render of {r['count']:,} random splats at {r['width']}x{r['height']}, {r['samples']} "
+                  f"samples (CPU): {r['render_s']:.1f} s.", ""]
     return "\n".join(lines)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=1_000_000, help="number of Gaussians")
+    parser.add_argument("--render-count", type=int, default=0,
+                        help="also time a Cycles render of this many splats (0: skip; slow on two cores)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         results = {
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
                        f"bpy {bpy.app.version_string}, Python {platform.python_version()}",
-            "command": f"python benchmarks/bench_addon.py --count {args.count}",
+            "command": f"python benchmarks/bench_addon.py --count {args.count} --render-count {args.render_count}",
             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "load_before": [round(x, 2) for x in os.getloadavg()],
             "million": bench_million(args.count, Path(scratch)),
             "fidelity": bench_fidelity(Path(scratch)),
+            "render": bench_render(args.render_count, Path(scratch)) if args.render_count else None,
         }
         results["load_after"] = [round(x, 2) for x in os.getloadavg()]
     RESULTS.mkdir(parents=True, exist_ok=True)
