@@ -238,12 +238,14 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
     def _():
         bad = _write_images(images / "scene_bad", 2, seed=2, broken="view_9.png")
         before = _data_snapshot()
-        try:
-            bpy.ops.yonosplat.reconstruct(directory=str(bad), model_preset="tiny", device="cpu")
-            message = None
-        except RuntimeError as exc:
-            message = str(exc)
-        return {"message": message, "unchanged": _data_snapshot() == before, "summary": scene.yonosplat.last_summary}
+        messages = []
+        for context in ("EXEC_DEFAULT", "INVOKE_DEFAULT"):  # a script, and the panel button (no window here)
+            try:
+                bpy.ops.yonosplat.reconstruct(context, directory=str(bad), model_preset="tiny", device="cpu")
+                messages.append(None)
+            except RuntimeError as exc:
+                messages.append(str(exc))
+        return {"messages": messages, "unchanged": _data_snapshot() == before, "summary": scene.yonosplat.last_summary}
 
     @scenario("cancel_from_thread")
     def _():
@@ -533,7 +535,8 @@ if __name__ != "__main__":
 
     def test_failing_reconstruct_changes_nothing(results):
         r = scenario(results, "reconstruct_fails_unchanged")
-        assert r["message"] is not None and "view_9.png" in r["message"]
+        for message in r["messages"]:
+            assert message is not None and "view_9.png" in message
         assert r["unchanged"]
         assert r["summary"].startswith("Failed:")
 
@@ -594,14 +597,15 @@ if __name__ != "__main__":
         import subprocess
 
         code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from yonosplat_addon.demo import write_demo; "
-                "print(json.dumps(write_demo(sys.argv[2], preset='tiny', device='cpu', render_width=48, samples=4)))")
+                "print(json.dumps(write_demo(sys.argv[2], preset='tiny', device='cpu', render_width=32, samples=2, views=2)))")
         proc = subprocess.run([sys.executable, "-c", code, str(repo_root), str(tmp_path / "demo")],
                               capture_output=True, text=True, timeout=600,
                               env=dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user")))
         assert proc.returncode == 0, proc.stderr[-3000:]
         summary = json.loads(proc.stdout.strip().splitlines()[-1])
         assert Path(summary["blend"]).is_file() and Path(summary["render"]).is_file()
-        assert summary["gaussians"] > 0 and summary["views"] >= 2
+        assert summary["gaussians"] > 0 and summary["views"] == 2
+        assert summary["psnr_cycles_vs_rasterizer"] is not None
         assert json.loads((tmp_path / "demo" / "demo.json").read_text())["gaussians"] == summary["gaussians"]
         from PIL import Image
 

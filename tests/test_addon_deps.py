@@ -59,3 +59,18 @@ def test_missing_modules_are_found_without_importing_them(repo_root):
             "print('torch' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(repo_root))
     assert result.stdout.strip() == "False", result.stderr
+
+
+def test_without_torch_a_run_says_what_is_missing_and_how_to_install_it(repo_root, tmp_path):
+    # sys.modules[name] = None is how Python marks a module as unavailable.
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from yonosplat_addon import backend_path, runner\n"
+        "print(backend_path.missing_modules())\n"
+        f"req = runner.ReconstructionRequest(inputs=[{str(tmp_path)!r}])\n"
+        "try:\n    runner.run(req)\nexcept RuntimeError as exc:\n    print(exc)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(repo_root))
+    lines = result.stdout.strip().splitlines()
+    assert lines[0] == "['torch']", result.stderr
+    assert "the backend needs torch" in lines[1] and "Install dependencies" in lines[1]

@@ -28,7 +28,7 @@ def samples_dir() -> Path:
 
 
 def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None = None, preset: str | None = None,
-               device: str = "auto", render_width: int = 128, samples: int = 32) -> dict:
+               device: str = "auto", render_width: int = 128, samples: int = 32, views: int | None = None) -> dict:
     """Reconstruct the samples into a fresh scene; returns the paths written and a few figures."""
     import bpy
 
@@ -52,7 +52,8 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
         from .camera_files import read_known_cameras
 
         known = read_known_cameras(str(inputs / "transforms.json"))
-    request = runner.ReconstructionRequest(inputs=[str(inputs)], known_cameras=known, use_known_intrinsics=bool(known),
+    request = runner.ReconstructionRequest(inputs=[str(inputs)], views=views, known_cameras=known,
+                                           use_known_intrinsics=bool(known),
                                            checkpoint=checkpoint, preset=preset, device=device)
     outcome = jobs.ReconstructionJob(request).run_sync()
     collection = scene_builder.build_result(scene, outcome, "scene", z_up=True, preview_density=0.2)
