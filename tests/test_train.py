@@ -314,3 +314,37 @@ def test_ranks_read_disjoint_batches_and_a_resume_picks_up_the_next_one():
     assert all(a != b for a, b in zip(rank0, rank1))
     # A run resumed at step 3 continues rank 0 with its 4th batch.
     assert take(rank_batches(sampler, 0, 2, 3 * 2 + 0), 2) == rank0[3:5]
+
+
+def test_init_loads_our_checkpoints_and_lightning_style_ckpt_files_and_reports_mismatches(dataset_dir, tmp_path, one_thread):
+    from yonosplat.checkpoint import save_checkpoint
+    from yonosplat.errors import CheckpointError
+    from yonosplat.model.config import get_preset
+    from yonosplat.model.network import YoNoSplat
+    from yonosplat.train.loop import train
+
+    torch.manual_seed(5)
+    source = YoNoSplat(get_preset("tiny"))
+    ours = save_checkpoint(source, tmp_path / "start.safetensors", {"name": "start"})
+    # The official release layout: a Lightning pickle whose model tensors sit under "encoder.".
+    lightning = tmp_path / "start.ckpt"
+    torch.save({"state_dict": {f"encoder.{k}": v for k, v in source.state_dict().items()}, "global_step": 7}, lightning)
+    total = len(source.state_dict())
+
+    for path in (ours, lightning):
+        messages = []
+        run = tmp_path / f"init_{path.suffix[1:]}"
+        train(settings(dataset_dir, run, 1, init=str(path), preset="tiny", lr=1e-12, image_size=(28, 28)),
+              progress=False, log=messages.append)
+        assert any(f"loaded {total} of {total} tensors (100% of the numbers); 0 missing" in m for m in messages), messages
+        # One step at a vanishing learning rate: the weights are (nearly) the initial ones.
+        trained = YoNoSplat(get_preset("tiny"))
+        from safetensors.torch import load_file
+
+        trained.load_state_dict(load_file(str(run / "model.safetensors")))
+        key = "backbone.encoder.patch_embed.proj.weight"
+        assert torch.allclose(trained.state_dict()[key], source.state_dict()[key], atol=1e-6)
+
+    with pytest.raises(CheckpointError, match="no tensor fits"):
+        train(settings(dataset_dir, tmp_path / "wrong", 1, init=str(ours), preset="small"), progress=False,
+              log=lambda m: None)

@@ -174,13 +174,15 @@ def _load_init(s: TrainSettings, log: Callable[[str], None]):
     expected = model.state_dict()
     misshaped = [k for k, v in state.items() if k in expected and v.shape != expected[k].shape]
     report = model.load_state_dict({k: v for k, v in state.items() if k not in misshaped}, strict=False)
-    loaded = len(state) - len(misshaped) - len(report.unexpected_keys)
-    log(f"--init {path}: loaded {loaded} of {len(expected)} tensors; {len(report.missing_keys)} missing, "
-        f"{len(report.unexpected_keys)} unexpected, {len(misshaped)} of another shape"
+    loaded = [k for k in state if k in expected and k not in misshaped]
+    share = sum(expected[k].numel() for k in loaded) / max(1, sum(v.numel() for v in expected.values()))
+    log(f"--init {path}: loaded {len(loaded)} of {len(expected)} tensors ({share:.0%} of the numbers); "
+        f"{len(report.missing_keys)} missing, {len(report.unexpected_keys)} unexpected, {len(misshaped)} of another shape"
         + (f" (missing e.g. {report.missing_keys[:3]})" if report.missing_keys else "")
         + (f" (mis-shaped e.g. {misshaped[:3]})" if misshaped else ""))
-    if loaded == 0:
-        raise CheckpointError(f"--init {path}: no tensor fits the '{config.name}' network; choose the matching --preset")
+    if share < 0.5:  # mostly random weights would pass for an initialised network
+        raise CheckpointError(f"--init {path}: no tensor fits for most of the '{config.name}' network "
+                              f"(only {share:.0%} of its weights); choose the --preset the checkpoint was trained as")
     return model
 
 
