@@ -85,13 +85,16 @@ def _similarity_factor(linear: np.ndarray) -> float | None:
 
 
 def _transform_covariances(scales, rotations, linear):
-    """Scales and rotations of the covariances A R S^2 R^T A^T (A = linear)."""
-    count = len(scales)
-    axes = quat_to_matrix(rotations.astype(np.float64)) * scales.astype(np.float64)[:, None, :]  # R S
-    # A (R S) for all Gaussians as one BLAS product: rows of (R S)^T times A^T.
-    moved = (np.swapaxes(axes, 1, 2).reshape(-1, 3) @ linear.T).reshape(count, 3, 3)  # = (A R S)^T
-    columns = [moved[:, :, i] for i in range(3)]  # row i of A R S, over the Gaussian's axes
-    entries = tuple(np.einsum("nk,nk->n", columns[i], columns[j]) for i, j in _UPPER)
+    """Scales and rotations of the covariances A R S^2 R^T A^T (A = linear).
+
+    On one flat array per matrix entry: numpy is slow on millions of tiny 3x3 matrices.
+    """
+    r = _quat_to_matrix_entries(rotations.astype(np.float64))
+    s = [scales[:, j].astype(np.float64) for j in range(3)]
+    # M = A R S: entry (i, j) = s_j * sum_k A_ik R_kj
+    m = [[s[j] * (linear[i, 0] * r[0][j] + linear[i, 1] * r[1][j] + linear[i, 2] * r[2][j]) for j in range(3)]
+         for i in range(3)]
+    entries = tuple(m[i][0] * m[k][0] + m[i][1] * m[k][1] + m[i][2] * m[k][2] for i, k in _UPPER)
     eigenvalues, eigenvectors = symmetric_eigen_3x3(entries)
     return np.sqrt(np.clip(eigenvalues, 0, None)), matrix_to_quat(eigenvectors)
 
@@ -169,28 +172,37 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ], -2)
 
 
+def _quat_to_matrix_entries(q: np.ndarray):
+    """Rotation matrix entries [row][column], each (N,), of wxyz quaternions (normalised here)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = (np.ascontiguousarray(q[:, i]) for i in range(4))
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+
+
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     """Rotation matrices (...,3,3) -> unit quaternions (...,4) wxyz with w >= 0.
 
     Uses the largest of the four candidate denominators, so it stays accurate near 180 degrees.
     """
     m = np.asarray(m, dtype=np.float64)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    candidates = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    best = np.argmax(candidates, axis=-1)
-    s = np.sqrt(np.clip(np.take_along_axis(candidates, best[..., None], -1)[..., 0], 1e-12, None)) * 2
-    options = np.stack([
-        np.stack([s / 4, (m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
-                  (m[..., 1, 0] - m[..., 0, 1]) / s], -1),
-        np.stack([(m[..., 2, 1] - m[..., 1, 2]) / s, s / 4, (m[..., 0, 1] + m[..., 1, 0]) / s,
-                  (m[..., 0, 2] + m[..., 2, 0]) / s], -1),
-        np.stack([(m[..., 0, 2] - m[..., 2, 0]) / s, (m[..., 0, 1] + m[..., 1, 0]) / s, s / 4,
-                  (m[..., 1, 2] + m[..., 2, 1]) / s], -1),
-        np.stack([(m[..., 1, 0] - m[..., 0, 1]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
-                  (m[..., 1, 2] + m[..., 2, 1]) / s, s / 4], -1),
-    ], -2)
-    q = np.take_along_axis(options, best[..., None, None], -2)[..., 0, :]
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+    shape = m.shape[:-2]
+    e = m.reshape(-1, 9)
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = (np.ascontiguousarray(e[:, i]) for i in range(9))
+    candidates = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22)
+    best = np.argmax(np.stack(candidates, -1), axis=-1)
+    s = np.sqrt(np.clip(np.choose(best, candidates), 1e-12, None)) * 2
+    quarter = s / 4
+    options = (  # (w, x, y, z) for each choice of the largest component
+        (quarter, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s),
+        ((m21 - m12) / s, quarter, (m01 + m10) / s, (m02 + m20) / s),
+        ((m02 - m20) / s, (m01 + m10) / s, quarter, (m12 + m21) / s),
+        ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, quarter),
+    )
+    q = np.stack([np.choose(best, [option[c] for option in options]) for c in range(4)], -1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(*shape, 4)
 
 
 def quat_left_matrix(q: np.ndarray) -> np.ndarray:
