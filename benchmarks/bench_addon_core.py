@@ -7,8 +7,11 @@ Measures, in bpy (module mode) on this machine:
   (scene_builder.build_result: cameras + splat object), and the operator end to end;
 - yonosplat.export_ply and yonosplat.import_ply on that result, beside Blender's own
   PLY importer (bpy.ops.wm.ply_import) on the same file;
-- the demo: Cycles render of the splat object from the first input camera against the
-  backend's rasterizer from the same camera (PSNR).
+- fidelity through the add-on's own cameras: 300 random Gaussians put into Blender by
+  scene_builder.build_result (a non-square image, off-centre principal point, Z-up),
+  rendered by Cycles from the camera it made, against the backend's rasterizer (PSNR);
+- the demo: Cycles render of the reconstructed sample scene from the first input camera
+  against the backend's rasterizer from the same camera (PSNR).
 
 Run:  .venv/bin/python benchmarks/bench_addon_core.py [--preset tiny | --checkpoint PATH] [--samples 64]
 Writes benchmarks/results/addon_core.json and addon_core.md.
@@ -34,6 +37,56 @@ def timed(fn):
     start = time.perf_counter()
     value = fn()
     return value, time.perf_counter() - start
+
+
+def controlled_fidelity(bpy, runner, scene_builder, package, samples: int) -> dict:
+    """Known Gaussians through build_result's camera: Cycles vs the backend rasterizer."""
+    from importlib import import_module
+
+    import numpy as np
+    import torch
+    from PIL import Image
+    from yonosplat.reconstruction import Reconstruction
+    from yonosplat.render import rasterize
+
+    apply_splat_render_settings = import_module(package + ".splats").apply_splat_render_settings
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    rng = np.random.default_rng(0)
+    count, width, height = 300, 64, 48
+    K = np.array([[70.0, 0, 29.3], [0, 70.0, 26.1], [0, 0, 1]], np.float32)
+    c2w = np.eye(4, dtype=np.float32)
+    c2w[:3, 3] = [0.1, -0.05, -0.2]
+    means = (rng.uniform(-1, 1, (count, 3)) * [1.0, 0.7, 0.5] + [0, 0, 3]).astype(np.float32)
+    quats = rng.normal(size=(count, 4))
+    quats = (quats / np.linalg.norm(quats, axis=1, keepdims=True)).astype(np.float32)
+    scales = rng.uniform(0.03, 0.15, (count, 3)).astype(np.float32)
+    opacities = rng.uniform(0.3, 1.0, count).astype(np.float32)
+    sh = (rng.normal(size=(count, 1, 3)) * 0.8).astype(np.float32)
+    recon = Reconstruction(
+        means=means, covariances=np.zeros((count, 3, 3), np.float32), scales=scales, rotations=quats,
+        opacities=opacities, sh=sh, view_index=np.zeros(count, np.int32), c2w=c2w[None], intrinsics=K[None],
+        image_sizes=np.array([[width, height]], np.int32), predicted_focal=K[None, [0, 1], [0, 1]],
+        model_intrinsics=K[None], model_size=(width, height))
+    outcome = runner.ReconstructionOutcome(recon, ["probe.png"], [None], [])
+    collection = scene_builder.build_result(scene, outcome, "fidelity", z_up=True, preview_density=1.0)
+    scene.camera = next(o for o in collection.objects if o.type == "CAMERA")
+    apply_splat_render_settings(scene, samples=samples)
+    scene.render.engine, scene.cycles.device = "CYCLES", "CPU"
+    scene.render.image_settings.file_format = "PNG"
+    path = Path(tempfile.mkdtemp()) / "cycles.png"
+    scene.render.filepath = str(path)
+    _, seconds = timed(lambda: bpy.ops.render.render(write_still=True))
+    w2c = torch.from_numpy(np.linalg.inv(c2w.astype(np.float64))[None]).float()
+    with torch.no_grad():
+        colors, _, _ = rasterize(torch.from_numpy(means), torch.from_numpy(quats), torch.from_numpy(scales),
+                                 torch.from_numpy(opacities), torch.from_numpy(sh), w2c, torch.from_numpy(K[None]),
+                                 width, height, sh_degree=0, backgrounds=torch.zeros(1, 3))
+    reference = np.round(colors[0].clamp(0, 1).numpy() * 255) / 255
+    cycles = np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255
+    psnr = 10 * np.log10(1.0 / np.mean((cycles - reference) ** 2))
+    return {"gaussians": count, "size": [width, height], "cycles_samples": samples,
+            "render_s": round(seconds, 2), "psnr_db": round(float(psnr), 2)}
 
 
 def main() -> int:
@@ -75,11 +128,13 @@ def main() -> int:
     collection, figures["build_blender_data_s"] = timed(
         lambda: scene_builder.build_result(bpy.context.scene, outcome, "bench", z_up=True))
 
-    settings = bpy.context.scene.yonosplat
-    settings.use_scene_intrinsics = False
+    # The operator as a script calls it, with the cameras just made as known intrinsics
+    # (an untrained network may predict a zero focal length on its own).
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj.type == "CAMERA" and obj.name in collection.objects)
     _, figures["operator_end_to_end_s"] = timed(lambda: bpy.ops.yonosplat.reconstruct(
         directory=str(samples), model_preset=preset or "", checkpoint=args.checkpoint or "", device="cpu",
-        views=2))
+        views=2, use_scene_intrinsics=True))
     figures["operator_views"] = 2
 
     splat = next(o for o in collection.objects if o.type == "MESH")
@@ -95,6 +150,8 @@ def main() -> int:
         figures["ply_mib"] = round(ply.stat().st_size / 2**20, 2)
     except Exception as exc:  # the PLY module may not be there yet
         figures["ply_error"] = str(exc)
+
+    figures["fidelity_controlled"] = controlled_fidelity(bpy, runner, scene_builder, package, args.samples)
 
     demo = import_module(package + ".demo")
     summary, figures["demo_s"] = timed(lambda: demo.write_demo(
