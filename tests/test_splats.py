@@ -156,6 +156,24 @@ def scenario_round_trip(folder: Path):
     obj.matrix_world = _matrix(sheared)
     _save(folder, "sheared", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
 
+    # Repeated eigenvalues (spheres, discs) and a mirror: the hard cases of re-decomposition.
+    degenerate = degenerate_gaussians()
+    other = build_splat_object("degenerate", bpy.context.scene.collection, **degenerate)
+    mirrored = np.diag([-1.0, 1.0, 1.0, 1.0])
+    other.matrix_world = _matrix(mirrored)
+    _save(folder, "mirrored", matrix=mirrored, **splat_object_to_arrays(other))
+    stretched = np.diag([2.0, 1.0, 1.0, 1.0])
+    other.matrix_world = _matrix(stretched)
+    _save(folder, "stretched", matrix=stretched, **splat_object_to_arrays(other))
+
+
+def degenerate_gaussians():
+    data = random_gaussians(60, seed=5)
+    data["scales"][:20] = 0.05  # spheres
+    data["scales"][20:40, 1] = data["scales"][20:40, 0]  # two equal axes
+    data["scales"][40:, 2] = 0.0  # flat
+    return data
+
 
 def _matrix(array):
     """numpy (rows) -> mathutils.Matrix. A plain nested list assigned to matrix_world is
@@ -315,6 +333,18 @@ def test_sheared_transform_moves_covariances(round_trip):
     got = covariances(out["scales"], out["rotations"])
     np.testing.assert_allclose(got, expected, atol=1e-5 * np.abs(expected).max())
     np.testing.assert_allclose(out["means"], data["means"] @ linear.T + out["matrix"][:3, 3], atol=1e-5)
+    assert np.all(np.isclose(np.linalg.norm(out["rotations"], axis=1), 1.0, atol=1e-5))
+
+
+@pytest.mark.parametrize("case", ["mirrored", "stretched"])
+def test_repeated_eigenvalues_and_mirrors_keep_covariances(round_trip, case):
+    data = degenerate_gaussians()
+    out = _load(round_trip, case)
+    linear = out["matrix"][:3, :3]
+    expected = linear @ covariances(data["scales"], data["rotations"]) @ linear.T
+    got = covariances(out["scales"], out["rotations"])
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    assert np.all(out["scales"] >= 0)
     assert np.all(np.isclose(np.linalg.norm(out["rotations"], axis=1), 1.0, atol=1e-5))
 
 
