@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 SSIM_WINDOW = 11
@@ -51,13 +50,25 @@ def _gaussian_taps(device: torch.device, dtype: torch.dtype) -> Tensor:
     return taps / taps.sum()
 
 
+def _band_matrix(size: int, taps: Tensor) -> Tensor:
+    """(size, size - 10) matrix whose column j holds the taps at rows j .. j + 10: multiplying by
+    it filters along an axis, keeping only the outputs whose whole window lies inside."""
+    out = size - len(taps) + 1
+    band = taps.new_zeros(size, out)
+    cols = torch.arange(out, device=taps.device)
+    rows = cols[:, None] + torch.arange(len(taps), device=taps.device)[None]
+    band[rows, cols[:, None].expand_as(rows)] = taps.expand(out, -1)
+    return band
+
+
 def _blur_valid(images: Tensor, taps: Tensor) -> Tensor:
-    """Separable Gaussian filter, keeping only the pixels whose whole window lies inside."""
-    channels = images.shape[1]
-    horizontal = taps.view(1, 1, 1, -1).expand(channels, 1, 1, -1)
-    vertical = taps.view(1, 1, -1, 1).expand(channels, 1, -1, 1)
-    out = F.conv2d(images, horizontal, groups=channels)
-    return F.conv2d(out, vertical, groups=channels)
+    """Separable Gaussian filter of (B, C, H, W) images over the 'valid' region.
+
+    Two matrix products with banded matrices: on CPUs this is several times faster than
+    a depthwise convolution, and it is exact (the same sums)."""
+    height, width = images.shape[-2:]
+    along_rows = images @ _band_matrix(width, taps)
+    return (along_rows.transpose(-1, -2) @ _band_matrix(height, taps)).transpose(-1, -2)
 
 
 def ssim(prediction: Tensor, target: Tensor) -> Tensor:
@@ -66,18 +77,20 @@ def ssim(prediction: Tensor, target: Tensor) -> Tensor:
     height, width = prediction.shape[-2:]
     if min(height, width) < SSIM_WINDOW:
         raise ValueError(f"ssim: images of {width}x{height} pixels are smaller than the {SSIM_WINDOW}-pixel window")
-    # float64 on CPU for exact agreement; float32 is plenty on an accelerator.
-    work = torch.float64 if prediction.device.type == "cpu" else torch.float32
+    # float32 keeps within 1e-5 of skimage's float64 for images in [0, 1]; float64 stays float64.
+    work = torch.float64 if prediction.dtype == torch.float64 else torch.float32
     x = prediction.to(work)
     y = target.to(work)
     taps = _gaussian_taps(x.device, work)
     n = SSIM_WINDOW * SSIM_WINDOW
     cov_norm = n / (n - 1)
 
-    mu_x, mu_y = _blur_valid(x, taps), _blur_valid(y, taps)
-    var_x = cov_norm * (_blur_valid(x * x, taps) - mu_x * mu_x)
-    var_y = cov_norm * (_blur_valid(y * y, taps) - mu_y * mu_y)
-    cov_xy = cov_norm * (_blur_valid(x * y, taps) - mu_x * mu_y)
+    # All five local moments in one filtering pass: (B, 15, H', W') -> five (B, 3, H', W').
+    moments = _blur_valid(torch.cat([x, y, x * x, y * y, x * y], dim=1), taps)
+    mu_x, mu_y, xx, yy, xy = moments.chunk(5, dim=1)
+    var_x = cov_norm * (xx - mu_x * mu_x)
+    var_y = cov_norm * (yy - mu_y * mu_y)
+    cov_xy = cov_norm * (xy - mu_x * mu_y)
 
     c1 = SSIM_K1**2  # data range 1
     c2 = SSIM_K2**2
