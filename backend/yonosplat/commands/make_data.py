@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import UserError
+from ..errors import InputError  # a ValueError: the CLI prints it without a traceback
 from ..io.atomic import atomic_write
 
 FORMATS = ("re10k", "nerfstudio")
@@ -42,7 +42,7 @@ def datagen_root() -> Path:
     """yonosplat_addon/ of this checkout: the folder that holds the `datagen` package."""
     root = Path(__file__).resolve().parents[3] / "yonosplat_addon"
     if not (root / "datagen" / "generate.py").is_file():
-        raise UserError(f"the scene generator is missing: expected {root / 'datagen'}; "
+        raise InputError(f"the scene generator is missing: expected {root / 'datagen'}; "
                         "make-data runs from a source checkout of the project")
     return root
 
@@ -81,14 +81,14 @@ def _validate(args) -> tuple[int, int]:
     if args.chunk_size < 1:
         problems.append(f"--chunk-size must be at least 1 (got {args.chunk_size})")
     if problems:
-        raise UserError("; ".join(problems))
+        raise InputError("; ".join(problems))
     return (args.size[0], args.size[0]) if len(args.size) == 1 else (args.size[0], args.size[1])
 
 
 def run(args) -> int:
     width, height = _validate(args)
     if importlib.util.find_spec("bpy") is None:
-        raise UserError(f"bpy is not importable in {sys.executable}; make-data renders with Blender's Python "
+        raise InputError(f"bpy is not importable in {sys.executable}; make-data renders with Blender's Python "
                         "module: install it into this environment (pip install bpy==5.0.1, Python 3.11)")
     formats = FORMATS if args.format == "both" else (args.format,)
     out = Path(args.out)
@@ -114,7 +114,7 @@ def run(args) -> int:
     except BaseException:
         packer.flush()  # scenes rendered before an interruption or failure are kept
         packer.remove_partial()
-        if not isinstance(sys.exc_info()[1], UserError):  # keep the log for a failed render
+        if not isinstance(sys.exc_info()[1], InputError):  # keep the log for a failed render
             shutil.rmtree(staging, ignore_errors=True)
         raise
     packer.flush()
@@ -156,21 +156,21 @@ def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
                 elif kind == "scene":
                     folder = Path(event["folder"])
                     if folder.name != scene_key(seed, event["scene"]):
-                        raise UserError(f"the generator wrote {folder.name}, expected {scene_key(seed, event['scene'])}; "
+                        raise InputError(f"the generator wrote {folder.name}, expected {scene_key(seed, event['scene'])}; "
                                         "yonosplat_addon/datagen and the backend disagree on scene names")
                     packer.add(folder, split_of[event["scene"]])
                     shutil.rmtree(folder, ignore_errors=True)
                     done += 1
                     bar.set_postfix(scenes=f"{done}/{n_scenes}")
                 elif kind == "error":
-                    raise UserError(event.get("message", "the scene generator failed"))
+                    raise InputError(event.get("message", "the scene generator failed"))
             code = child.wait()
         except BaseException:
             _stop(child)
             raise
     if code != 0:
         tail = "".join(Path(log_path).read_text(errors="replace").splitlines(keepends=True)[-15:])
-        raise UserError(f"the scene generator exited with code {code}; the end of {log_path}:\n{tail}")
+        raise InputError(f"the scene generator exited with code {code}; the end of {log_path}:\n{tail}")
     return device
 
 
