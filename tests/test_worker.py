@@ -424,6 +424,45 @@ def test_real_worker_refuses_a_client_of_another_version():
         process.wait()
 
 
+def test_worker_sends_heartbeats_while_busy(tiny_model):
+    # The server in this process on a pair of pipes; the handshake's model load is the busy job.
+    from yonosplat.worker.server import WorkerServer
+
+    to_server_r, to_server_w = os.pipe()
+    to_client_r, to_client_w = os.pipe()
+    server = WorkerServer(os.fdopen(to_server_r, "rb"), os.fdopen(to_client_w, "wb"), preset="tiny", device="cpu",
+                          heartbeat_interval=0.01, log=lambda text: None)
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    to_server, from_server = os.fdopen(to_server_w, "wb"), os.fdopen(to_client_r, "rb")
+    assert protocol.read_message(from_server).type == protocol.HELLO
+    protocol.write_message(to_server, protocol.Message(protocol.HANDSHAKE, {"id": 5, "protocol_version": 1}))
+    replies = []
+    while not replies or replies[-1].type not in (protocol.INFO, protocol.ERROR):
+        replies.append(protocol.read_message(from_server))
+    assert replies[-1].type == protocol.INFO
+    heartbeats = [m for m in replies if m.type == protocol.HEARTBEAT]
+    assert heartbeats and all(m.get("id") == 5 for m in heartbeats)
+    protocol.write_message(to_server, protocol.Message(protocol.SHUTDOWN, {"id": 6}))
+    assert protocol.read_message(from_server).type == protocol.BYE
+    thread.join(10)
+    assert not thread.is_alive()
+    to_server.close()
+    from_server.close()
+
+
+def test_real_worker_exits_when_its_client_disappears():
+    # Blender crashing (or an ssh link dropping) closes the worker's stdin: it must not linger.
+    process = subprocess.Popen(WORKER, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert protocol.read_message(process.stdout).type == protocol.HELLO
+        process.stdin.close()
+        assert process.wait(timeout=30) == 0
+    finally:
+        process.kill()
+        process.wait()
+
+
 def test_through_a_wrapper_command_like_ssh(tmp_path):
     # Stands in for `ssh gpu-box CMD...`: drops the host name and execs the remote command.
     fake_ssh = _script(tmp_path, "fake_ssh.py", "import os, sys\nos.execvp(sys.argv[2], sys.argv[2:])\n")
