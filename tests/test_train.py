@@ -150,7 +150,12 @@ def write_dataset(root: Path, scenes: int = 2, frames: int = 8, size: int = 56) 
 
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory) -> Path:
-    return write_dataset(tmp_path_factory.mktemp("train_data"))
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # see one_thread below
+    try:
+        return write_dataset(tmp_path_factory.mktemp("train_data"))
+    finally:
+        torch.set_num_threads(before)
 
 
 # -- real training runs -------------------------------------------------------------------
@@ -185,8 +190,9 @@ def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_pa
     from yonosplat.train.loop import train
 
     run = tmp_path / "run"
-    # Ground-truth poses throughout (t_start = steps), no flips: a fixed problem to overfit.
-    result = train(settings(dataset_dir, run, 30, t_start=30, flip=0.0, val_every=15), progress=False)
+    # Ground-truth poses throughout (t_start = steps), no flips: a fixed problem to overfit;
+    # bf16 autocast, the default (the other runs use fp32 for bit-exact comparisons).
+    result = train(settings(dataset_dir, run, 30, t_start=30, flip=0.0, val_every=15, dtype="bf16"), progress=False)
     assert result.final_step == 30
     rows = [r for r in read_rows(run) if "loss" in r]
     assert [r["step"] for r in rows] == list(range(1, 31))
