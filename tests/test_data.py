@@ -362,3 +362,15 @@ def test_bad_sampling_config_is_rejected(dot_dataset):
         ViewDataset(root / "re10k", _config(min_context=6, max_context=3))
     with pytest.raises(InputError, match="flip_probability"):
         ViewDataset(root / "re10k", _config(flip_probability=2.0))
+
+
+def test_scene_without_baseline_gets_clear_error(tmp_path):
+    # A camera that only turns: every window has coincident centres, so nothing can be normalised.
+    c2w = _orbit_cameras(6)
+    c2w[:, :3, 3] = [1.0, 2.0, 3.0]
+    example = re10k.make_example("spin", [np.zeros((16, 16, 3), np.uint8)] * 6, c2w, np.repeat(np.eye(3)[None], 6, 0))
+    re10k.write_chunk(tmp_path / "000000.torch", [example])
+    dataset = ViewDataset(tmp_path, _config(image_size=(16, 16), min_context=2, max_context=2, num_targets=1,
+                                            min_frame_gap=1, max_frame_gap=5))
+    with pytest.raises(InputError, match="scene spin .*coincident"):
+        dataset[0]

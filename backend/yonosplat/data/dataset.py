@@ -42,6 +42,8 @@ from .sampling import sample_views
 from .scenes import SceneRecord, pixel_k
 
 MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+MAX_WINDOW_TRIES = 5
+COINCIDENT_CAMERAS = 1e-6  # the threshold of geometry.normalize_poses
 
 
 @dataclass
@@ -177,8 +179,14 @@ class ViewDataset(Dataset):
         scene = self.load_scene(index)
         if scene.num_frames < 2:
             raise InputError(f"scene {scene.key} ({scene.source}) has {scene.num_frames} frame(s); at least 2 are needed")
-        context, targets = sample_views(scene.c2w[:, :3, 3], rng, forced_views or drawn_views, cfg.num_targets,
-                                        cfg.min_frame_gap, cfg.max_frame_gap)
+        centres = scene.c2w[:, :3, 3]
+        for attempt in range(MAX_WINDOW_TRIES):
+            context, targets = sample_views(centres, rng, forced_views or drawn_views, cfg.num_targets,
+                                            cfg.min_frame_gap, cfg.max_frame_gap)
+            # A window where the camera only turned has no baseline to normalise by: draw another.
+            spread = np.linalg.norm(centres[context][:, None] - centres[context][None], axis=-1).max()
+            if spread > COINCIDENT_CAMERAS:
+                break
         flip = bool(rng.random() < cfg.flip_probability)
         return make_sample(scene, context, targets, cfg, flip)
 
