@@ -370,6 +370,33 @@ while True:  # busy, heartbeating, ignoring cancel
     client.close()
 
 
+def test_worker_dying_mid_run_reports_its_stderr_and_a_hanging_restart_can_be_cancelled(tmp_path):
+    marker = tmp_path / "started-once"
+    argv = _script(tmp_path, "flaky.py", _FAKE_PREAMBLE + f"""
+import os, pathlib
+if pathlib.Path({str(marker)!r}).exists():
+    time.sleep(600)  # the second start hangs before its hello
+pathlib.Path({str(marker)!r}).touch()
+hello_and_handshake()
+p.read_message(inp)
+sys.stderr.write("RuntimeError: CUDA out of memory\\n")
+sys.stderr.flush()
+os._exit(3)
+""")
+    client = WorkerClient(argv, timeout=30)
+    with pytest.raises(WorkerDied, match="exited with code 3 during the reconstruction") as caught:
+        client.reconstruct(_encoded(_test_images(1)))
+    assert "CUDA out of memory" in str(caught.value) and "flaky.py" in str(caught.value)
+    cancel = threading.Event()
+    threading.Timer(0.3, cancel.set).start()
+    started = time.monotonic()
+    with pytest.raises(Cancelled):
+        client.reconstruct(_encoded(_test_images(1)), cancel=cancel)  # restarts the worker, which hangs
+    assert time.monotonic() - started < 0.3 + 2.0
+    assert client.pid is None
+    client.close()
+
+
 def test_garbage_on_stdout_is_a_protocol_error_naming_the_command(tmp_path):
     argv = _script(tmp_path, "chatty.py", "print('Welcome to gpu-box, have a nice day', flush=True)\nimport time; time.sleep(60)\n")
     started = time.monotonic()

@@ -283,7 +283,8 @@ class WorkerClient:
         images: (name, encoded JPEG/PNG bytes) pairs, or paths whose bytes are sent.
         intrinsics: (V, 3, 3) pixel K of the images, or None to let the model predict them.
         c2w: (V, 4, 4) OpenCV camera-to-world, or None to let the model predict poses.
-        options: passed to yonosplat.reconstruct (prune_threshold, dtype).
+        options: prune_threshold and dtype (passed to yonosplat.reconstruct); include_images
+            (default True) sends the network's input crops back as ``images``.
         Raises Cancelled when ``cancel`` is set, InputError for bad input, WorkerError on faults.
         """
         names, blobs = _encoded_images(images)
@@ -297,7 +298,7 @@ class WorkerClient:
         with self._lock:
             if cancel is not None and cancel.is_set():
                 raise Cancelled("reconstruction cancelled before it started")
-            conn = self._ensure_started(progress)
+            conn = self._ensure_started(progress, cancel)  # a (re)start is cancellable too
             request_id = next(self._ids)
             fields = {"id": request_id, "names": names, "options": dict(options or {})}
             conn.send(Message(protocol.RECONSTRUCT, fields, arrays, blobs))
@@ -320,7 +321,7 @@ class WorkerClient:
 
     # ------------------------------------------------------------------ internals
 
-    def _ensure_started(self, progress: ProgressCallback | None) -> _Connection:
+    def _ensure_started(self, progress: ProgressCallback | None, cancel: threading.Event | None = None) -> _Connection:
         if self._conn is not None and self._conn.alive():
             return self._conn
         self._discard()
@@ -332,7 +333,7 @@ class WorkerClient:
                 "Check the worker command (the program must exist and be executable)"
             ) from None
         try:
-            hello = self._wait_for(protocol.HELLO, None, "start-up", self.start_timeout, None, None)
+            hello = self._wait_for(protocol.HELLO, None, "start-up", self.start_timeout, None, cancel)
             theirs = hello.get("protocol_version")
             if theirs != protocol.PROTOCOL_VERSION:
                 raise ProtocolVersionError(theirs, protocol.PROTOCOL_VERSION, who=f"the worker `{self.command}`")
@@ -344,7 +345,7 @@ class WorkerClient:
                 )
             )
             # The worker loads its model here: heartbeats keep the watchdog quiet meanwhile.
-            info = self._wait_for(protocol.INFO, request_id, "the handshake", self.timeout, progress, None)
+            info = self._wait_for(protocol.INFO, request_id, "the handshake", self.timeout, progress, cancel)
         except BaseException:
             self._discard()
             raise
@@ -429,7 +430,7 @@ class WorkerClient:
                 raise self._remote_error(message)
             if message.type == expected:
                 if cancel is not None and cancel.is_set():
-                    raise Cancelled("reconstruction cancelled (it had just finished; the result was dropped)")
+                    raise Cancelled(f"cancelled during {phase} (its answer came in just after the cancel)")
                 return message
             self._discard()
             raise ProtocolError(
