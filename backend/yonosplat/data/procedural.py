@@ -165,38 +165,38 @@ def _sample(surface: Surface, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(surface.texture[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
 
 
-def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 2) -> np.ndarray:
+def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1) -> np.ndarray:
     """uint8 (H, W, 3) image of the scene from one camera."""
     w, h = width * supersample, height * supersample
-    xs = (torch.arange(w, dtype=torch.float64) + 0.5) / w
-    ys = (torch.arange(h, dtype=torch.float64) + 0.5) / h
+    xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w
+    ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
-    K = torch.from_numpy(K_norm)
+    K = torch.from_numpy(K_norm).float()
     dirs_cam = torch.stack([(xx - K[0, 2]) / K[0, 0], (yy - K[1, 2]) / K[1, 1], torch.ones_like(xx)], -1).reshape(-1, 3)
-    pose = torch.from_numpy(c2w)
+    pose = torch.from_numpy(c2w).float()
     dirs = dirs_cam @ pose[:3, :3].T
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
     origin = pose[:3, 3].expand_as(dirs)
     n = dirs.shape[0]
-    best_t = torch.full((n,), float("inf"), dtype=torch.float64)
-    normal = torch.zeros(n, 3, dtype=torch.float64)
-    colour = torch.zeros(n, 3, dtype=torch.float64)
+    best_t = torch.full((n,), float("inf"), dtype=torch.float32)
+    normal = torch.zeros(n, 3, dtype=torch.float32)
+    colour = torch.zeros(n, 3, dtype=torch.float32)
 
     def take(t, hit_normal, hit_colour_fn):
         closer = torch.isfinite(t) & (t > 1e-4) & (t < best_t)
         if bool(closer.any()):
             best_t[closer] = t[closer]
             normal[closer] = hit_normal[closer]
-            colour[closer] = hit_colour_fn(closer).double()
+            colour[closer] = hit_colour_fn(closer).float()
 
     # Room interior: the exit point through the nearest wall.
-    room = torch.from_numpy(scene.room)
-    sign = torch.where(dirs > 0, 1.0, -1.0).double()
+    room = torch.from_numpy(scene.room).float()
+    sign = torch.where(dirs > 0, 1.0, -1.0).float()
     t_axes = (sign * room - origin) / dirs.where(dirs.abs() > 1e-12, torch.full_like(dirs, 1e-12))
     t_room, axis = t_axes.min(dim=-1)
     hit = origin + t_room[:, None] * dirs
     wall = axis * 2 + (sign.gather(1, axis[:, None])[:, 0] > 0).long()
-    wall_normal = torch.zeros(n, 3, dtype=torch.float64)
+    wall_normal = torch.zeros(n, 3, dtype=torch.float32)
     wall_normal.scatter_(1, axis[:, None], -sign.gather(1, axis[:, None]))
     uv_axes = torch.tensor([[1, 2], [0, 2], [0, 1]])[axis]
 
@@ -215,16 +215,16 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
     # Boxes, rotated about y: slab test in box coordinates.
     for b in range(len(scene.box_half)):
         c, s = math.cos(scene.box_yaw[b]), math.sin(scene.box_yaw[b])
-        rot = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float64)  # box -> world
-        o = (origin - torch.from_numpy(scene.box_centres[b])) @ rot
+        rot = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float32)  # box -> world
+        o = (origin - torch.from_numpy(scene.box_centres[b]).float()) @ rot
         d = dirs @ rot
-        half = torch.from_numpy(scene.box_half[b])
+        half = torch.from_numpy(scene.box_half[b]).float()
         d_safe = d.where(d.abs() > 1e-12, torch.full_like(d, 1e-12))
         t1, t2 = (-half - o) / d_safe, (half - o) / d_safe
         t_near, near_axis = torch.minimum(t1, t2).max(dim=-1)
         t_far = torch.maximum(t1, t2).min(dim=-1).values
         t_hit = torch.where((t_near <= t_far) & (t_near > 0), t_near, torch.full_like(t_near, float("inf")))
-        local_normal = torch.zeros(n, 3, dtype=torch.float64)
+        local_normal = torch.zeros(n, 3, dtype=torch.float32)
         local_normal.scatter_(1, near_axis[:, None], -torch.sign(d.gather(1, near_axis[:, None])))
         local_hit = o + t_near[:, None] * d
         face_uv = torch.tensor([[1, 2], [0, 2], [0, 1]])[near_axis]
@@ -236,7 +236,7 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
         take(t_hit, local_normal @ rot.T, box_colour)
 
     for k in range(len(scene.sphere_radii)):
-        centre = torch.from_numpy(scene.sphere_centres[k])
+        centre = torch.from_numpy(scene.sphere_centres[k]).float()
         oc = origin - centre
         b_half = (oc * dirs).sum(-1)
         disc = b_half**2 - ((oc * oc).sum(-1) - scene.sphere_radii[k] ** 2)
@@ -254,7 +254,7 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
         take(t_hit, sphere_normal, sphere_colour)
 
     points = origin + best_t[:, None] * dirs
-    to_light = torch.from_numpy(scene.light) - points
+    to_light = torch.from_numpy(scene.light).float() - points
     dist = to_light.norm(dim=-1, keepdim=True)
     lambert = ((normal * to_light / dist).sum(-1)).abs().clamp(0, 1)  # walls face inwards either way
     falloff = 1.0 / (1.0 + 0.04 * dist[:, 0] ** 2)
