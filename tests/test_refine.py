@@ -51,7 +51,7 @@ def test_pose_delta_is_rigid_and_identity_at_zero():
 
 
 def test_alignment_shrinks_target_pose_error_five_fold():
-    splats = _scene()
+    splats = _scene(count=150)
     true_c2w = torch.eye(4)[None]
     K = _intrinsics(1)
     with torch.no_grad():
