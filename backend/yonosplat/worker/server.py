@@ -12,7 +12,6 @@ duplicated and fd 0 pointed at the null device. No network port is ever opened.
 
 from __future__ import annotations
 
-import io
 import os
 import platform
 import socket
@@ -23,10 +22,9 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO, Callable
 
-import numpy as np
-
 from .. import __version__
 from ..errors import Cancelled, InputError
+from ..io.images import load_image_bytes
 from . import protocol
 from .protocol import Message, ProtocolError, ProtocolVersionError
 
@@ -269,7 +267,8 @@ class WorkerServer:
             if job.cancel.is_set():
                 raise Cancelled("reconstruction cancelled while decoding images")
             progress("decoding images", index / len(names))
-            images.append(decode_image(data, str(name)))
+            # Decoded exactly as a file read in process (EXIF, gray, alpha, 16-bit): same arrays.
+            images.append(load_image_bytes(data, str(name)))
         progress("decoding images", 1.0)
 
         import yonosplat
@@ -289,28 +288,6 @@ class WorkerServer:
             raise Cancelled("reconstruction cancelled")
         progress("sending result", 1.0)
         return protocol.reconstruction_to_message(scene, job.request_id, include_images=include_images)
-
-
-def decode_image(data: bytes, name: str) -> np.ndarray:
-    """Encoded image bytes -> uint8 HxWx3 RGB, handled exactly like a file read in process
-    (EXIF orientation, gray, alpha onto white, 16-bit), so both paths give the same arrays."""
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
-    from ..io import images as image_io
-
-    try:
-        with Image.open(io.BytesIO(data)) as image:
-            image.load()
-            image = ImageOps.exif_transpose(image)
-            return image_io._pil_to_rgb8(image, name)  # the same conversion load_image applies to files
-    except UnidentifiedImageError:
-        raise InputError(f"cannot decode image {name}: the bytes are not an image Pillow can read") from None
-    except Image.DecompressionBombError as exc:
-        raise InputError(f"cannot decode image {name}: {exc}; downscale it first") from None
-    except (OSError, SyntaxError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(f"cannot decode image {name}: the data is corrupt or truncated ({exc})") from None
 
 
 def claim_stdio() -> tuple[BinaryIO, BinaryIO]:
