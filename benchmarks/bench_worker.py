@@ -172,7 +172,12 @@ def bench_transfer(gaussians: int, sh_coefficients: int, repeats: int) -> dict:
         with WorkerClient(argv, timeout=60) as client:
             tiny_jpeg = [("x.jpg", b"\xff\xd8\xff")]
             scene = client.reconstruct(tiny_jpeg)  # warm-up: page in both processes
-            times = timed(lambda: client.reconstruct(tiny_jpeg), repeats)
+            times, cpu = [], []
+            for _ in range(repeats):
+                own, worker = time.process_time(), process_cpu_seconds(client.pid)
+                times += timed(lambda: client.reconstruct(tiny_jpeg), 1)
+                if worker is not None:
+                    cpu.append(time.process_time() - own + process_cpu_seconds(client.pid) - worker)
     payload = sum(
         getattr(scene, name).nbytes
         for name in ("means", "covariances", "scales", "rotations", "opacities", "sh", "view_index", "images")
@@ -186,6 +191,8 @@ def bench_transfer(gaussians: int, sh_coefficients: int, repeats: int) -> dict:
         "seconds": times,
         "median_s": median,
         "throughput_mb_per_s": payload / 1e6 / median,
+        "cpu_s_both_processes": cpu,
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
         "target_s": 1.0,
     }
 
@@ -215,7 +222,9 @@ def write_results(new: dict) -> None:
             lines.append(
                 f"- **{name}** ({machine}): {entry['gaussians']:,} Gaussians, {entry['sh_coefficients']} SH "
                 f"coefficients, {entry['payload_mb']:.0f} MB: **{entry['median_s']:.3f} s** worker to client "
-                f"({entry['throughput_mb_per_s']:.0f} MB/s; target < 1 s)."
+                f"({entry['throughput_mb_per_s']:.0f} MB/s; target < 1 s), CPU time of both processes "
+                f"{statistics.median(entry.get('cpu_s_both_processes') or [float('nan')]):.3f} s "
+                f"(load average {entry.get('load_average')})."
             )
     with atomic_write(md_path, "w") as handle:
         handle.write("\n".join(lines) + "\n")
