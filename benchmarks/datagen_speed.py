@@ -7,7 +7,8 @@ with it off at the first sample count, in the generator's child process, exactly
 `yonosplat make-data` runs it. Writes benchmarks/results/datagen_speed.json with the
 per-frame render time (camera moves only: the scene is built once), the per-scene
 set-up time, the machine's core count and its load average (the 2-core CI machine is
-shared, so a loaded machine gives slower figures).
+shared, so a loaded machine gives slower figures), and a contact sheet of the first
+setting's frames to benchmarks/results/datagen_preview.png.
 """
 
 from __future__ import annotations
@@ -26,9 +27,25 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "datagen_speed.json"
+PREVIEW = REPO / "benchmarks" / "results" / "datagen_preview.png"
 
 
-def run(scenes, frames, size, samples, denoise, out):
+def save_preview(out: Path, scenes: int, frames: int, path: Path) -> None:
+    """A contact sheet: one row per scene, its first, middle and last frame."""
+    import numpy as np
+    from PIL import Image
+
+    rows = []
+    for i in range(scenes):
+        folder = out / f"synth_s0_{i:05d}"
+        picks = sorted({0, frames // 2, frames - 1})
+        rows.append(np.concatenate([np.array(Image.open(folder / f"frame_{f:04d}.png")) for f in picks], axis=1))
+    tmp = path.with_suffix(".tmp.png")
+    Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
+    os.replace(tmp, path)
+
+
+def run(scenes, frames, size, samples, denoise, out, preview=None):
     command = [sys.executable, "-m", "datagen", "--out", str(out), "--seed", "0", "--first", "0",
                "--count", str(scenes), "--frames", str(frames), "--size", str(size), "--samples", str(samples),
                "--device", "auto"]
@@ -50,6 +67,8 @@ def run(scenes, frames, size, samples, denoise, out):
     render = sum(m["render"]["render_seconds"] for m in metas)
     build = sum(m["render"]["build_seconds"] for m in metas)
     kinds = [f"{m['kind']}/{m['path']}" for m in metas]
+    if preview:
+        save_preview(out, scenes, frames, preview)
     shutil.rmtree(out)
     return {
         "samples": samples, "denoise": denoise, "device": device, "scenes": scenes, "frames_per_scene": frames,
@@ -77,8 +96,9 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         settings = [(s, True) for s in args.samples] + [(args.samples[0], False)]
-        for samples, denoise in settings:
-            row = run(args.scenes, args.frames, args.size, samples, denoise, Path(tmp) / f"s{samples}{denoise}")
+        for n, (samples, denoise) in enumerate(settings):
+            row = run(args.scenes, args.frames, args.size, samples, denoise, Path(tmp) / f"s{samples}{denoise}",
+                      preview=PREVIEW if n == 0 else None)
             print(json.dumps(row), flush=True)
             rows.append(row)
     result = {

@@ -69,6 +69,8 @@ def render_scene(out_root: str, seed: int, index: int, frames: int, width: int, 
     rng = scene_rng(seed, index)
     started = time.perf_counter()
     spec = build_random_scene(rng, frames, width, height)
+    if device != "CPU":
+        cycles_render.enable_gpu()  # clearing the scene reset the preferences that held the device
     cycles_render.configure_cycles(width, height, samples, denoise, device, seed=int(rng.integers(0, 2**31 - 1)))
     cam = cycles_render.add_camera(spec.K, width, height)
     built = time.perf_counter()
@@ -130,6 +132,9 @@ def main(argv=None) -> int:
         import bpy  # noqa: F401  (the check the parent relies on)
     except ImportError as exc:
         reporter.send("error", message=f"bpy is not importable in {sys.executable}: {exc}")
+        return 3
+    if not bpy.app.background:  # every scene starts from factory settings: that would wipe a user's session
+        reporter.send("error", message="the scene generator runs only in background Blender (blender --background)")
         return 3
     width, height = (args.size[0], args.size[0]) if len(args.size) == 1 else args.size[:2]
     from . import render as cycles_render
