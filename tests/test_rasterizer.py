@@ -182,6 +182,54 @@ def test_culls_behind_near_and_beyond_far_and_outside():
     assert float(alpha.max()) > 0.5 and abs(float(depth[0, 5, 5, 0]) - 5.0) < 1e-4
 
 
+def test_empty_and_invisible_scenes_and_per_camera_colours():
+    K = torch.tensor([[[10.0, 0, 5.0], [0, 10.0, 5.0], [0, 0, 1]]])
+    colour, alpha, depth = rasterize(torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0),
+                                     torch.zeros(0, 3), torch.eye(4)[None], K, 10, 10,
+                                     backgrounds=torch.tensor([[0.0, 1.0, 0.0]]))
+    assert colour.shape == (1, 10, 10, 3) and float(alpha.abs().max()) == 0
+    assert torch.equal(colour[0, 3, 4], torch.tensor([0.0, 1.0, 0.0]))
+    # Nothing visible: backward still works and gives zero gradients.
+    means = torch.tensor([[0.0, 0.0, -1.0]], requires_grad=True)
+    colour, _, _ = rasterize(means, torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1, 3), torch.ones(1), torch.ones(1, 3),
+                             torch.eye(4)[None], K, 10, 10)
+    colour.sum().backward()
+    assert torch.equal(means.grad, torch.zeros(1, 3))
+    # Per-camera colours with any channel count (here 1) when sh_degree is None.
+    colors = torch.tensor([1.0, 2.0])[:, None, None].expand(2, 1, 1)
+    colour, alpha, _ = rasterize(torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1),
+                                 torch.full((1,), 0.5), colors, torch.eye(4).expand(2, 4, 4), K.expand(2, 3, 3), 10, 10)
+    assert colour.shape == (2, 10, 10, 1)
+    torch.testing.assert_close(colour[1], 2 * colour[0])
+    torch.testing.assert_close(colour[0, ..., 0], alpha[0, ..., 0])
+
+
+def test_cpu_never_uses_gsplat():
+    means, quats, scales, opacities, sh = random_scene(4, 1, 0)
+    with pytest.raises(ValueError, match="needs CUDA tensors"):
+        rasterize(means, quats, scales, opacities, sh, torch.eye(4)[None], torch.eye(3)[None], 8, 8, sh_degree=1,
+                  backend="gsplat")
+    # Record every attempt to find or import gsplat while rendering on the CPU.
+    class Recorder:
+        asked = []
+
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] == "gsplat":
+                self.asked.append(name)
+            return None
+
+    recorder = Recorder()
+    sys.meta_path.insert(0, recorder)
+    sys.modules.pop("gsplat", None)
+    try:
+        for backend in ("auto", "torch"):
+            rasterize(means, quats, scales, opacities, sh, torch.eye(4)[None], torch.eye(3)[None], 8, 8, sh_degree=1,
+                      backend=backend)
+    finally:
+        sys.meta_path.remove(recorder)
+    assert recorder.asked == []
+
+
 def test_bad_shapes_give_clear_errors():
     means, quats, scales, opacities, sh = random_scene(4, 1, 0)
     K = torch.eye(3)[None]

@@ -29,10 +29,13 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                   backgrounds)
-    use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and torch.cuda.is_available()
-                                         and _gsplat_available())
     if backend not in ("auto", "torch", "gsplat"):
-        raise ValueError(f"backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
+        raise ValueError(f"rasterize: backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
+    if backend == "gsplat" and not (means.is_cuda and _gsplat_available()):
+        raise ValueError("rasterize: backend 'gsplat' needs CUDA tensors and the gsplat package "
+                         "(pip install gsplat); use backend='torch' or 'auto' otherwise")
+    # Checking is_cuda first means a CPU call never looks for (let alone imports) gsplat.
+    use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and _gsplat_available())
     if use_gsplat:
         from .gsplat_backend import rasterize_gsplat
 

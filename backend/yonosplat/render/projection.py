@@ -68,17 +68,3 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
     cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
     return Projected(means2d, conics, z, torch.stack([cxx, cxy, cyy], -1), visible, cam_centres)
-
-
-def pixel_extents(cov2d: Tensor, opacities: Tensor) -> tuple[Tensor, Tensor]:
-    """Half-widths (x, y) in pixels of the region where alpha >= 1/255.
-
-    alpha = o * exp(-q/2) >= 1/255 holds for q <= 2 ln(255 o); the axis-aligned bounding
-    box of that ellipse has half-widths sqrt(q_max * var_x), sqrt(q_max * var_y).
-    Zero or negative q_max means the Gaussian is never visible.
-    """
-    q_max = 2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))
-    q_max = q_max.clamp_min(0.0)
-    ext_x = torch.sqrt(q_max * cov2d[..., 0].clamp_min(0))
-    ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
-    return ext_x, ext_y

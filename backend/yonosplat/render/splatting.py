@@ -45,34 +45,34 @@ def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tens
     """
     num_cams, num_gauss = visible.shape
     feat_dim = features.shape[-1]
-    flat_means = means2d.reshape(-1, 2)
-    flat_conics = conics.reshape(-1, 3)
-    # One extra channel of ones accumulates the alpha (the sum of weights) alongside.
-    flat_features = features.reshape(-1, feat_dim)
-    flat_features = torch.cat([flat_features, torch.ones_like(flat_features[:, :1])], dim=-1)
-    total = flat_features.new_zeros(num_cams * height * width, feat_dim + 1)
+    # Everything a fragment needs from its Gaussian, in one row, so that one gather (whose
+    # backward is one index_add) serves all of it: mean (2), conic (3), opacity, features,
+    # and a 1 that accumulates alpha (the sum of weights) alongside the features.
+    packed = torch.cat([
+        means2d, conics, opacities.expand(num_cams, num_gauss)[..., None], features,
+        torch.ones_like(features[..., :1]),
+    ], dim=-1).reshape(num_cams * num_gauss, 6 + feat_dim + 1)
+    total = packed.new_zeros(num_cams * height * width, feat_dim + 1)
     with torch.no_grad():
         spans = _row_spans(means2d.detach(), conics.detach(), cov2d.detach(), opacities.detach(),
                            depths.detach(), visible, width, height)
     if spans is None:
-        return _unflatten(total + 0 * flat_features.sum(), num_cams, height, width)
+        return _unflatten(total + 0 * packed.sum(), num_cams, height, width)
 
     bands = _plan_bands(spans, num_cams * height, band_budget)
-    needs_grad = any(t.requires_grad for t in (flat_means, flat_conics, opacities, flat_features))
-    use_checkpoint = torch.is_grad_enabled() and needs_grad and len(bands) > 1
+    use_checkpoint = torch.is_grad_enabled() and packed.requires_grad and len(bands) > 1
     for band_start, band_stop in bands:
         band_spans = spans.in_rows(band_start, band_stop)
         if band_spans.count == 0:
             continue
 
-        def run_band(m, c, o, f, _spans=band_spans):
-            return _composite_band(m, c, o, f, _spans, num_gauss, width, height, total.shape[0])
+        def run_band(rows, _spans=band_spans):
+            return _composite_band(rows, _spans, width, height, total.shape[0])
 
         if use_checkpoint:
-            total = total + checkpoint(run_band, flat_means, flat_conics, opacities, flat_features,
-                                       use_reentrant=False)
+            total = total + checkpoint(run_band, packed, use_reentrant=False)
         else:
-            total = total + run_band(flat_means, flat_conics, opacities, flat_features)
+            total = total + run_band(packed)
     return _unflatten(total, num_cams, height, width)
 
 
@@ -153,43 +153,43 @@ def _plan_bands(spans: _Spans, num_rows: int, budget: int) -> list[tuple[int, in
     return bands
 
 
-def _composite_band(means, conics, opacities, features, spans: _Spans, num_gauss, width, height, num_pixels):
+def _composite_band(packed: Tensor, spans: _Spans, width: int, height: int, num_pixels: int) -> Tensor:
+    """(num_pixels, F+1) weighted feature sums (last column: alpha) of one band."""
     with torch.no_grad():
         widths = spans.x1 - spans.x0 + 1
         owner = torch.repeat_interleave(torch.arange(spans.count, device=widths.device), widths)
         first = torch.repeat_interleave(widths.cumsum(0) - widths, widths)
-        frag_x = spans.x0[owner] + torch.arange(owner.shape[0], device=owner.device) - first
-        frag_row = spans.row[owner]
-        frag_gauss = spans.gauss[owner]
+        frag_x = spans.x0.index_select(0, owner) + torch.arange(owner.shape[0], device=owner.device) - first
+        frag_row = spans.row.index_select(0, owner)
+        frag_gauss = spans.gauss.index_select(0, owner)
         pixel = frag_row * width + frag_x
         # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
         key = pixel.int() if num_pixels < 2**31 else pixel
         order = torch.sort(key, stable=True).indices
-        frag_gauss, frag_x, pixel = frag_gauss[order], frag_x[order], pixel[order]
-        frag_y = (pixel // width) % height
+        frag_gauss, frag_x, frag_row, pixel = torch.stack([frag_gauss, frag_x, frag_row, pixel]).index_select(1, order)
         is_first = torch.ones_like(pixel, dtype=torch.bool)
         is_first[1:] = pixel[1:] != pixel[:-1]
-        positions = torch.arange(pixel.shape[0], device=pixel.device)
-        segment_start = torch.where(is_first, positions, torch.zeros_like(positions)).cummax(0).values
+        first_index = is_first.nonzero()[:, 0]
+        run_lengths = torch.diff(first_index, append=first_index.new_tensor([pixel.shape[0]]))
+        # Pixel centres; rows are camera-stacked, so the image row is row mod height.
+        pixel_x = frag_x.to(packed.dtype) + 0.5
+        pixel_y = (frag_row % height).to(packed.dtype) + 0.5
 
-    alpha = _alpha(means, conics, opacities, frag_gauss, frag_x, frag_y, num_gauss)
+    rows = packed.index_select(0, frag_gauss)
+    mx, my, ca, cb, cc, opacity = rows[:, :6].unbind(-1)
+    features = rows[:, 6:]
+    dx = pixel_x - mx
+    dy = pixel_y - my
+    q = ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy
+    alpha = (opacity * torch.exp(-0.5 * q)).clamp_max(ALPHA_MAX)
     # Rounding at span ends may admit a fragment a hair under 1/255: skip it, as 3DGS does.
     alpha = alpha * (alpha.detach() >= ALPHA_MIN)
     log_keep = torch.log1p(-alpha).double()
     before = log_keep.cumsum(0) - log_keep  # sum of log(1 - alpha) of everything earlier
-    trans_before = torch.exp(before - before[segment_start]).to(alpha.dtype)
+    segment_offset = before.index_select(0, first_index).repeat_interleave(run_lengths)
+    trans_before = torch.exp(before - segment_offset).to(alpha.dtype)
     with torch.no_grad():
         contributes = trans_before * (1 - alpha) >= TRANSMITTANCE_MIN
     weight = alpha * trans_before * contributes
-    values = weight[:, None] * features[frag_gauss]
+    values = weight[:, None] * features
     return values.new_zeros(num_pixels, values.shape[1]).index_add(0, pixel, values)
-
-
-def _alpha(means, conics, opacities, frag_gauss, frag_x, frag_y, num_gauss):
-    """alpha = min(0.99, o * exp(-q / 2)) at the pixel centres of the fragments."""
-    m = means[frag_gauss]
-    c = conics[frag_gauss]
-    dx = frag_x.to(m.dtype) + 0.5 - m[:, 0]
-    dy = frag_y.to(m.dtype) + 0.5 - m[:, 1]
-    q = c[:, 0] * dx * dx + 2 * c[:, 1] * dx * dy + c[:, 2] * dy * dy
-    return (opacities[frag_gauss % num_gauss] * torch.exp(-0.5 * q)).clamp_max(ALPHA_MAX)
