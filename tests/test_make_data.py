@@ -113,6 +113,20 @@ def test_bad_arguments_get_clear_errors(tmp_path):
     assert "--scenes must be at least 1" in result.stderr and "--frames must be at least 2" in result.stderr
 
 
+def test_extending_with_other_settings_is_refused(tiny_dataset):
+    out, _ = tiny_dataset
+    result = _run(["--out", str(out), *TINY[:2], "--frames", "6", *TINY[4:]], timeout=60)
+    assert result.returncode == 2 and "--frames 4 (now 6)" in result.stderr
+
+
+def test_test_split_is_spread_and_stable_when_extending():
+    from yonosplat.commands.make_data import split_for
+
+    assert [i for i in range(30) if split_for(i, 0.1) == "test"] == [9, 19, 29]
+    assert all(split_for(i, 0.0) == "train" and split_for(i, 1.0) == "test" for i in range(50))
+    assert sum(split_for(i, 0.25) == "test" for i in range(400)) == 100
+
+
 def test_ctrl_c_stops_the_renderer_and_leaves_consistent_files(tmp_path):
     out = tmp_path / "data"
     args = ["--out", str(out), "--scenes", "4", "--frames", "3", "--size", "48", "--samples", "2",

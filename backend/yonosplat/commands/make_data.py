@@ -7,8 +7,8 @@ and packs each finished scene into the requested formats:
     OUT/re10k/{train,test}/NNNNNN.torch + index.json    (RE10K chunks)
     OUT/nerfstudio/{train,test}/<scene>/transforms.json + images/
 
-Scene i depends only on (--seed, i). The last round(N * --test-fraction) scenes form the
-test split. A second run into the same OUT skips scenes that are already there, so an
+Scene i depends only on (--seed, i). Test scenes are spread evenly through the indices
+(--test-fraction 0.1: scenes 9, 19, 29, ...). A second run into the same OUT skips scenes that are already there, so an
 interrupted run resumes, and a larger --scenes extends a dataset. Ctrl-C stops the
 child; every file is written atomically and chunks that were not finished are not
 written, so OUT stays consistent.
@@ -22,6 +22,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,12 @@ STAGING = ".renders"
 def scene_key(seed: int, index: int) -> str:
     """Must match yonosplat_addon/datagen/generate.py (the child checks nothing; we check it)."""
     return f"synth_s{seed}_{index:05d}"
+
+
+def split_for(index: int, test_fraction: float) -> str:
+    """Spread test scenes evenly (fraction 0.1: scenes 9, 19, 29, ...), independent of
+    --scenes, so that extending a dataset never moves a scene from one split to the other."""
+    return "test" if int((index + 1) * test_fraction) > int(index * test_fraction) else "train"
 
 
 def datagen_root() -> Path:
@@ -92,9 +99,9 @@ def run(args) -> int:
                         "module: install it into this environment (pip install bpy==5.0.1, Python 3.11)")
     formats = FORMATS if args.format == "both" else (args.format,)
     out = Path(args.out)
+    _check_same_settings(out, args, width, height)
     out.mkdir(parents=True, exist_ok=True)
-    n_test = int(round(args.scenes * args.test_fraction))
-    split_of = {i: ("test" if i >= args.scenes - n_test else "train") for i in range(args.scenes)}
+    split_of = {i: split_for(i, args.test_fraction) for i in range(args.scenes)}
     packer = ScenePacker(out, formats, args.chunk_size, args.image_format)
     todo = [i for i in range(args.scenes) if not packer.has(scene_key(args.seed, i), split_of[i])]
     if not todo:
@@ -108,7 +115,7 @@ def run(args) -> int:
     if args.no_denoise:
         command.append("--no-denoise")
     log_path = staging / "blender.log"
-    started = _now()
+    started = time.perf_counter()
     try:
         device = _render(command, log_path, len(todo), args.frames, args.seed, split_of, packer)
     except BaseException:
@@ -118,18 +125,12 @@ def run(args) -> int:
             shutil.rmtree(staging, ignore_errors=True)
         raise
     packer.flush()
-    seconds = _now() - started
+    seconds = time.perf_counter() - started
     _write_summary(out, args, width, height, formats, len(todo), seconds, device)
     shutil.rmtree(staging, ignore_errors=True)
     print(f"make-data: {len(todo)} scenes ({len(todo) * args.frames} frames) in {seconds:.0f} s "
           f"({seconds / (len(todo) * args.frames):.2f} s per frame, {device}) -> {out}", file=sys.stderr)
     return 0
-
-
-def _now() -> float:
-    import time
-
-    return time.perf_counter()
 
 
 def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
@@ -254,6 +255,24 @@ class ScenePacker:
         re10k.write_index(folder, self.index[split])  # after the chunk: the index never names a missing file
         self.next_chunk[split] += 1
         self.pending[split] = []
+
+
+def _check_same_settings(out: Path, args, width: int, height: int) -> None:
+    """Extending or resuming a dataset must not mix frame counts, sizes or seeds' meanings."""
+    summary_path = out / "make_data.json"
+    if not summary_path.is_file():
+        return
+    try:
+        before = json.loads(summary_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return  # an unreadable summary is rewritten at the end of this run
+    mismatched = [f"--{name} {before.get(key)} (now {now})" for name, key, now in
+                  (("frames", "frames", args.frames), ("size", "size", [width, height]),
+                   ("test-fraction", "test_fraction", args.test_fraction))
+                  if key in before and before[key] != now]
+    if mismatched:
+        raise InputError(f"{out} was made with {', '.join(mismatched)}; use the same settings to extend it, "
+                         "or choose a new --out")
 
 
 def _write_summary(out: Path, args, width, height, formats, rendered, seconds, device) -> None:
