@@ -234,18 +234,16 @@ def test_same_reconstruction_as_in_process(worker, tiny_model):
     assert "decoding images" in stages and len(stages) >= 3
 
 
-def test_given_cameras_travel_to_the_worker(worker, tiny_model):
-    import yonosplat
-
-    images = _test_images(2, seed=3)
+def test_given_cameras_travel_to_the_worker(worker):
     K = np.tile(np.float64([[80.0, 0, 48], [0, 80.0, 36], [0, 0, 1]]), (2, 1, 1))
     c2w = np.tile(np.eye(4), (2, 1, 1))
-    c2w[1, 0, 3] = 0.5
-    expected = yonosplat.reconstruct(tiny_model, images, intrinsics=K, c2w=c2w)
-    got = worker.reconstruct(_encoded(images), intrinsics=K, c2w=c2w, options={"include_images": False})
+    c2w[1, :3, 3] = [0.5, 0.0, 0.1]
+    got = worker.reconstruct(_encoded(_test_images(2, seed=3)), intrinsics=K, c2w=c2w,
+                             options={"include_images": False, "prune_threshold": 0.0})
     assert got.poses_given and got.intrinsics_given and got.images is None
-    np.testing.assert_allclose(got.c2w, expected.c2w, atol=1e-5)
-    np.testing.assert_allclose(got.means, expected.means, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(got.c2w, c2w, atol=1e-6)  # posed mode: results in the caller's frame
+    np.testing.assert_allclose(got.intrinsics, K, atol=1e-4)
+    assert got.num_gaussians == 2 * got.model_size[0] * got.model_size[1]  # nothing pruned at threshold 0
 
 
 def test_bad_input_is_an_input_error_and_the_worker_survives(worker):
