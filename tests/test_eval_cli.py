@@ -152,6 +152,10 @@ def test_bad_index_is_reported_with_the_scene(dataset, tmp_path, capsys, monkeyp
     assert main(["eval", "--data", str(root), "--index", str(elsewhere), "--out", str(tmp_path / "o"),
                  "--checkpoint", str(checkpoint)]) == 2
     assert "none of the 1 scenes" in capsys.readouterr().err
+    good_index = re10k.write_eval_index(tmp_path / "good.json", {"scene_a": {"context": [0, 4], "target": [1]}})
+    assert main(["eval", "--data", str(root), "--index", str(good_index), "--out", str(tmp_path / "o"),
+                 "--checkpoint", str(checkpoint), "--align-lpips", "0.1"]) == 2
+    assert "--align-lpips needs the LPIPS weights" in capsys.readouterr().err
 
 
 def test_target_start_poses_follow_the_predicted_frame_and_scale():

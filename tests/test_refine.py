@@ -131,3 +131,21 @@ def test_refine_reconstruction_improves_its_own_views_and_cancels():
         refine_reconstruction(scene, steps=5, cancel=cancel)
     with pytest.raises(InputError, match="expected 1 images"):
         refine_reconstruction(scene, images=np.zeros((2, HEIGHT, WIDTH, 3), np.uint8), steps=5)
+
+
+def test_alignment_with_an_lpips_term(tmp_path):
+    """The optional LPIPS term runs through the real LPIPS module (trunk file in torchvision's
+    layout with random values: the real one cannot be downloaded here)."""
+    from yonosplat.evaluation import lpips as lpips_module
+
+    trunk = tmp_path / lpips_module.VGG16_FILE
+    torch.save(lpips_module.VGG16Features().state_dict(), trunk)
+    metric = lpips_module.load_lpips(vgg_path=trunk).model
+    splats = _scene(3, count=100)
+    true_c2w = torch.eye(4)[None]
+    K = _intrinsics(1)
+    with torch.no_grad():
+        image = render_splats(splats, true_c2w, K, WIDTH, HEIGHT)
+    start = true_c2w @ pose_delta(torch.tensor([[0.02, 0.0, 0.0]]), torch.tensor([[0.05, 0.0, 0.0]]))
+    result = align_target_poses(splats, start, K, image, steps=3, lpips_weight=0.5, lpips_model=metric)
+    assert result.losses[-1] < result.losses[0]

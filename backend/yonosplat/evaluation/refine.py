@@ -235,13 +235,14 @@ def _mse_to_psnr(mse: float) -> float:
 
 
 def refine_reconstruction(reconstruction, images=None, steps: int = 200, progress: Progress | None = None,
-                          cancel=None, device: str | torch.device = "cpu"):
+                          cancel=None, device: str | torch.device | None = None):
     """A copy of ``reconstruction`` with camera poses, Gaussian means and colours refined
     against its input views (`post_optimize` with the paper's rates).
 
     ``images``: (V, H, W, 3) views at the network's input size; by default the crops kept
     in ``reconstruction.images``. The copy's ``info["refine"]`` records the steps, the
-    context PSNR before and after, and the time taken.
+    context PSNR before and after, and the time taken. ``device``: by default the one the
+    reconstruction was made on (``info["device"]``), else the GPU when there is one.
     """
     from ..reconstruction import Reconstruction
 
@@ -255,6 +256,10 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
     width, height = reconstruction.model_size
     _images_tensor(views, "cpu", "refinement images", reconstruction.num_views, width, height)
 
+    if device is None:
+        device = reconstruction.info.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        device = "cpu"
     c2w = torch.as_tensor(reconstruction.c2w, dtype=torch.float32)
     # The paper's rates assume a unit camera baseline; a single view has none, so its
     # scale is the typical distance of its Gaussians instead.
@@ -264,9 +269,9 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
         scale = float(np.median(np.linalg.norm(reconstruction.means - reconstruction.c2w[0, :3, 3], axis=1)))
     scale = scale if np.isfinite(scale) and scale > 1e-6 else 1.0
 
-    result = post_optimize(Splats.from_any(reconstruction, device), c2w.to(device),
-                           torch.as_tensor(reconstruction.model_intrinsics), views, steps=steps, scene_scale=scale,
-                           progress=progress, cancel=cancel)
+    intrinsics = torch.as_tensor(reconstruction.model_intrinsics).to(device)
+    result = post_optimize(Splats.from_any(reconstruction, device), c2w.to(device), intrinsics, views, steps=steps,
+                           scene_scale=scale, progress=progress, cancel=cancel)
     info = dict(reconstruction.info)
     info["refine"] = {
         "steps": steps,

@@ -46,6 +46,7 @@ class EvalSettings:
     given_intrinsics: bool = True
     align_steps: int = 100
     align_lr: float = 0.005
+    align_lpips_weight: float = 0.0
     post_opt_steps: int = 0
     pose_protocol: str = "noposplat"
     save_images: bool = False
@@ -182,7 +183,9 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         ).float().to(device)
         if settings.align_steps > 0:
             aligned = align_target_poses(splats, start_poses, K, ground_truth.permute(0, 2, 3, 1),
-                                         steps=settings.align_steps, lr=settings.align_lr, cancel=cancel,
+                                         steps=settings.align_steps, lr=settings.align_lr,
+                                         lpips_weight=settings.align_lpips_weight, lpips_model=lpips.model,
+                                         cancel=cancel,
                                          progress=lambda s, f: report(s, 0.7 + 0.2 * f))
             target_c2w = aligned.c2w
             times["align_s"] = aligned.seconds
@@ -278,6 +281,8 @@ def run_evaluation(model, data: str | Path, index: str | Path, out: str | Path, 
     if not keys:
         raise InputError(f"none of the {len(views)} scenes of {index} is in {source.folder}; check --data and --index")
     lpips = load_lpips(device, vgg_path=lpips_path, allow_download=allow_download)
+    if settings.align_lpips_weight > 0 and lpips.model is None:
+        raise InputError(f"--align-lpips needs the LPIPS weights, which are unavailable: {lpips.reason}")
 
     info = getattr(model, "info", {})
     document = {
