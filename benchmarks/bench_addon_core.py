@@ -163,7 +163,8 @@ def main() -> int:
 
     meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "bpy": bpy.app.version_string,
             "python": platform.python_version(), "model": args.checkpoint or f"preset {preset} (untrained)",
-            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "load_average_1min": round(os.getloadavg()[0], 1)}  # shared machine: timings scale with load
     RESULTS.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT / "backend"))
     from yonosplat.io.atomic import atomic_write
@@ -172,7 +173,8 @@ def main() -> int:
         json.dump({"meta": meta, "figures": figures}, handle, indent=2, default=str)
     rows = [(k, v) for k, v in figures.items() if k != "demo"]
     lines = [f"# Add-on core benchmark", "", f"{meta['machine']}, bpy {meta['bpy']}, Python {meta['python']}, "
-             f"model: {meta['model']}, {meta['when']}.", "", "| figure | value |", "|---|---:|"]
+             f"model: {meta['model']}, {meta['when']}, load average {meta['load_average_1min']} "
+             "(the 2 cores are shared: wall times grow with the load).", "", "| figure | value |", "|---|---:|"]
     lines += [f"| {k} | {round(v, 3) if isinstance(v, float) else v} |" for k, v in rows]
     lines += ["", f"Demo (Cycles vs the backend's rasterizer, same camera): {json.dumps(figures['demo'])}", ""]
     with atomic_write(RESULTS / "addon_core.md", "w") as handle:

@@ -423,18 +423,31 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
 
     @scenario("worker_process_mode")
     def _():
+        backend_path = import_module(addon.__name__ + ".backend_path")
         prefs.backend_mode = "SUBPROCESS"
         prefs.worker_command = f"{sys.executable} -m yonosplat.worker --preset tiny --device cpu"
+        # A bare Blender has neither Pillow nor OpenCV: None in sys.modules makes them unavailable,
+        # so the images must go to the worker as file bytes.
+        hidden = {name: sys.modules.get(name) for name in ("PIL", "cv2")}
+        sys.modules.update({name: None for name in hidden})
         try:
+            missing = backend_path.missing_modules_for_images()
             connection = sorted(bpy.ops.yonosplat.test_connection())
             before = set(bpy.data.collections.keys())
             result = bpy.ops.yonosplat.reconstruct(filepaths="\n".join(str(scene_a / f"view_{i}.png") for i in range(2)))
             new = [bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in before]
             kinds = sorted(o.type for c in new for o in c.objects)
+            images = sorted(str(o.get("yonosplat_image")) for c in new for o in c.objects if o.type == "CAMERA")
         finally:
+            for name, module in hidden.items():
+                if module is None:
+                    sys.modules.pop(name, None)
+                else:
+                    sys.modules[name] = module
             prefs.backend_mode, prefs.worker_command = "IN_PROCESS", ""
             runner.close_workers()
-        return {"connection": connection, "result": sorted(result), "kinds": kinds}
+        return {"connection": connection, "result": sorted(result), "kinds": kinds, "images": images,
+                "missing_image_modules": sorted(missing)}
 
     @scenario("test_connection")
     def _():
@@ -528,10 +541,11 @@ if __name__ != "__main__":
         errors = scenario(results, "blender_camera_to_opencv")["errors"]
         assert len(errors) == 6 and max(errors.values()) < 0.01, errors
 
-    def test_worker_process_mode_reconstructs_through_the_worker(results):
+    def test_worker_process_mode_reconstructs_through_the_worker_without_image_libraries(results):
         r = scenario(results, "worker_process_mode")
         assert r["connection"] == ["FINISHED"] and r["result"] == ["FINISHED"]
-        assert r["kinds"] == ["CAMERA", "CAMERA", "MESH"]
+        assert r["kinds"] == ["CAMERA", "CAMERA", "MESH"] and r["images"] == ["view_0.png", "view_1.png"]
+        assert r["missing_image_modules"] == ["PIL", "cv2"]  # so the files went to the worker as bytes
 
     def test_failing_reconstruct_changes_nothing(results):
         r = scenario(results, "reconstruct_fails_unchanged")
