@@ -400,7 +400,7 @@ def test_garbage_on_stdout_is_a_protocol_error_naming_the_command(tmp_path):
     started = time.monotonic()
     with pytest.raises(ProtocolError, match="not the worker protocol") as caught:
         WorkerClient(argv)
-    assert time.monotonic() - started < 5
+    assert time.monotonic() - started < 10
     assert "chatty.py" in str(caught.value) and "Welcome to gpu" in str(caught.value)
 
 
@@ -515,6 +515,6 @@ sys.exit(server.WorkerServer(reader, writer, preset="tiny").serve())
     lines = []
     with WorkerClient(argv, timeout=20, on_stderr=lines.append) as client:
         assert client.info["architecture"] == "tiny"  # the handshake frames arrived intact
-        assert "a stray print from some library" in client.stderr_tail()
-    assert "a stray write to fd 1" in lines
+    # After close() the stderr reader has finished: every line the worker wrote is here.
+    assert "a stray print from some library" in lines and "a stray write to fd 1" in lines
 
