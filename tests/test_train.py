@@ -203,8 +203,14 @@ def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_pa
     assert sum(r["loss_mse"] for r in rows[-5:]) < sum(r["loss_mse"] for r in rows[:5])
     assert (run / "val" / "step_000015.png").is_file() and (run / "val" / "step_000030.png").is_file()
     assert (run / "loss.png").stat().st_size > 1000
+    # LPIPS takes part exactly when its real VGG weights are on this machine; else the reason is recorded.
+    from yonosplat.evaluation.lpips import load_lpips
+
+    available = load_lpips().model is not None
     recorded = json.loads((run / "settings.json").read_text())
-    assert recorded["lpips_used"] is False and recorded["lpips_skip_reason"]  # no VGG weights on this machine
+    assert recorded["lpips_used"] is available and all(r["lpips_used"] is available for r in rows)
+    assert ("loss_lpips" in rows[0]) is available
+    assert bool(recorded["lpips_skip_reason"]) is not available
 
     model = yonosplat.load_model(str(run), device="cpu")  # the run folder is a checkpoint
     saved = load_file(str(run / "model.safetensors"))
@@ -286,7 +292,8 @@ def test_torchrun_two_processes_both_train(dataset_dir, tmp_path):
     torchrun = Path(PYTHON).with_name("torchrun")
     command = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "yonosplat.cli", "train",
                "--preset", "tiny", "--data", str(dataset_dir), "--steps", "3", "--out", str(run),
-               "--image-size", "28", "--max-views", "2", "--targets", "2", "--log-every", "1", "--quiet"]
+               "--image-size", "28", "--max-views", "2", "--targets", "2", "--log-every", "1", "--quiet",
+               "--checkpointing"]  # gradient checkpointing under DDP (bf16 autocast, the default dtype)
     done = subprocess.run(command, capture_output=True, text=True, env=command_env(), timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     record = json.loads((run / "ddp.json").read_text())

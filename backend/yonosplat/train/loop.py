@@ -358,7 +358,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 now = time.perf_counter()
                 row = {"step": step, **means, "lr": optimizer.param_groups[0]["lr"], "p_gt": p_gt,
                        "seconds": now - window_start, "steps_in_row": len(window["loss"]),
-                       "elapsed": now - run_start, "skipped": skipped}
+                       "elapsed": now - run_start, "skipped": skipped, "lpips_used": lpips_model is not None}
                 window, window_start = {}, now
                 last_row = row
                 if ctx.is_main:
