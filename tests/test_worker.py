@@ -320,8 +320,9 @@ def test_worker_killed_mid_run_gives_a_clear_error_and_the_next_run_restarts(wor
 
 
 def test_missing_program_is_a_start_error_naming_it():
-    with pytest.raises(WorkerStartError, match="no-such-yonosplat-binary"):
+    with pytest.raises(WorkerStartError, match="no-such-yonosplat-binary") as caught:
         WorkerClient(["/nonexistent/no-such-yonosplat-binary", "worker"])
+    assert isinstance(caught.value, WorkerError) and isinstance(caught.value, YoNoSplatError)
 
 
 def test_worker_that_exits_at_once_reports_its_stderr():
