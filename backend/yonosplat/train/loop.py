@@ -55,8 +55,9 @@ class TrainSettings:
     max_gap: int | None = None
     flip: float = 0.5  # probability of a horizontal flip per scene
     image_size: tuple[int, int] | None = None  # (H, W); None = the preset's
-    t_start: int | None = None  # None = 80% of --steps
-    t_end: int | None = None  # None = --steps
+    # Mix-forcing; None = the paper's proportions (80k and 100k of 150k steps).
+    t_start: int | None = None
+    t_end: int | None = None
     gt_final: float = 0.9
     intrinsics_dropout: float = 0.0  # share of steps where K is withheld (predicted focal conditions ICE)
     dtype: str = "bf16"
@@ -70,8 +71,8 @@ class TrainSettings:
     lpips: bool = True  # use LPIPS when its weights are present
 
     def resolved_mix_forcing(self) -> tuple[int, int]:
-        t_start = self.t_start if self.t_start is not None else int(0.8 * self.steps)
-        t_end = self.t_end if self.t_end is not None else self.steps
+        t_start = self.t_start if self.t_start is not None else round(self.steps * 80 / 150)
+        t_end = self.t_end if self.t_end is not None else max(t_start, round(self.steps * 100 / 150))
         return t_start, t_end
 
 
