@@ -159,7 +159,10 @@ class WorkerServer:
             self._send_error(job.request_id, error)
         else:
             self._log(f"{job.kind} {job.request_id}: done in {time.perf_counter() - started:.2f} s")
-            self._send(reply)
+            try:
+                self._send(reply)
+            except Exception as exc:  # the reply could not be encoded (nothing was written yet)
+                self._send_error(job.request_id, exc)
 
     def _heartbeat_loop(self) -> None:
         while not self._stopping.wait(self.heartbeat_interval):
