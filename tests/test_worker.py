@@ -199,8 +199,13 @@ def test_reconstruction_survives_the_protocol():
     assert copy.sh_degree == 1 and copy.info["timings"]["network"] == 0.25
 
 
-def test_client_module_imports_without_torch():
-    code = "import sys, yonosplat.worker.client; assert 'torch' not in sys.modules, 'torch was imported'"
+def test_client_module_imports_without_torch_pillow_or_opencv():
+    # What a bare Blender Python has: numpy only.
+    code = (
+        "import sys, yonosplat.worker.client\n"
+        "heavy = [m for m in ('torch', 'PIL', 'cv2') if m in sys.modules]\n"
+        "assert not heavy, f'imported {heavy}'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
