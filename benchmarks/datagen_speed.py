@@ -8,7 +8,7 @@ with it off at the first sample count, in the generator's child process, exactly
 per-frame render time (camera moves only: the scene is built once), the per-scene
 set-up time, the machine's core count and its load average (the 2-core CI machine is
 shared, so a loaded machine gives slower figures), and a contact sheet of the first
-setting's frames to benchmarks/results/datagen_preview.png.
+setting's frames to benchmarks/results/datagen_preview.jpg.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "datagen_speed.json"
-PREVIEW = REPO / "benchmarks" / "results" / "datagen_preview.png"
+PREVIEW = REPO / "benchmarks" / "results" / "datagen_preview.jpg"
 
 
 def save_preview(out: Path, scenes: int, frames: int, path: Path) -> None:
@@ -40,8 +40,8 @@ def save_preview(out: Path, scenes: int, frames: int, path: Path) -> None:
         folder = out / f"synth_s0_{i:05d}"
         picks = sorted({0, frames // 2, frames - 1})
         rows.append(np.concatenate([np.array(Image.open(folder / f"frame_{f:04d}.png")) for f in picks], axis=1))
-    tmp = path.with_suffix(".tmp.png")
-    Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
+    tmp = path.with_suffix(".tmp.jpg")
+    Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, quality=88)
     os.replace(tmp, path)
 
 

@@ -49,6 +49,17 @@ def _smooth_noise(rng: np.random.Generator, n: int, amplitude: float) -> np.ndar
     return amplitude * out / 2
 
 
+def _free_distance(point_xy: np.ndarray, direction_xy: np.ndarray, room_min, room_max) -> float:
+    """Distance from a point inside the room's footprint to its walls along a direction."""
+    direction = direction_xy / np.linalg.norm(direction_xy)
+    limits = []
+    for axis in range(2):
+        if abs(direction[axis]) > 1e-9:
+            wall = room_max[axis] if direction[axis] > 0 else room_min[axis]
+            limits.append((wall - point_xy[axis]) / direction[axis])
+    return float(min(limits))
+
+
 def walkthrough(
     rng: np.random.Generator,
     room_min: np.ndarray,
@@ -65,7 +76,9 @@ def walkthrough(
     floor = float(room_min[2])
     for _ in range(1000):  # rejection-sample a start and end inside the room
         start, end = lo[:2] + rng.random(2) * (hi - lo)[:2], lo[:2] + rng.random(2) * (hi - lo)[:2]
-        if 0.8 <= np.linalg.norm(end - start) <= 2.5:
+        # Keep at least 1.5 m of room ahead of the last frame, so the clip does not end
+        # staring into a wall from up close.
+        if 0.8 <= np.linalg.norm(end - start) <= 2.5 and _free_distance(end, end - start, room_min, room_max) > 1.5:
             break
     else:  # a tiny room: walk along its longest side
         axis = int(np.argmax(hi[:2] - lo[:2]))
@@ -73,7 +86,7 @@ def walkthrough(
         start[axis], end[axis] = lo[axis], hi[axis]
     heading = np.rad2deg(np.arctan2(*(end - start)[::-1]))
     eye_height = floor + rng.uniform(1.2, 1.8)
-    look_offset = rng.uniform(-25, 25)  # people rarely look exactly where they walk
+    look_offset = rng.uniform(-15, 15)  # people rarely look exactly where they walk
     turn = rng.uniform(-20, 20)  # a slow pan over the whole clip
     yaw = heading + look_offset + turn * np.linspace(-0.5, 0.5, n_frames) + _smooth_noise(rng, n_frames, 3.0)
     pitch = rng.uniform(-12, 4) + _smooth_noise(rng, n_frames, 2.0)

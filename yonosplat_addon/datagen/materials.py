@@ -38,6 +38,17 @@ def random_colour(rng: np.random.Generator) -> tuple[float, float, float, float]
     return (r, g, b, 1.0)
 
 
+def contrasting_colours(rng: np.random.Generator):
+    """Two colours whose brightness differs clearly: a pattern that fades into a flat
+    colour gives the network nothing to match between views."""
+    first = random_colour(rng)
+    for _ in range(100):
+        second = random_colour(rng)
+        if abs(sum(second[:3]) - sum(first[:3])) / 3 > 0.2:
+            break
+    return first, second
+
+
 def _pattern_node(nodes, rng: np.random.Generator, kind: str):
     """The texture node for ``kind`` with random settings; returns (node, scalar output socket)."""
     if kind == "noise":
@@ -132,7 +143,7 @@ def random_material(rng: np.random.Generator, name: str, photos: list[str] | Non
         links.new(mapping.outputs["Vector"], texture.inputs["Vector"])
         ramp = nodes.new("ShaderNodeValToRGB")
         elements = ramp.color_ramp.elements
-        elements[0].color, elements[1].color = random_colour(rng), random_colour(rng)
+        elements[0].color, elements[1].color = contrasting_colours(rng)
         elements[0].position, elements[1].position = rng.uniform(0, 0.4), rng.uniform(0.6, 1.0)
         if rng.random() < 0.5:
             middle = elements.new(rng.uniform(0.4, 0.6))

@@ -206,5 +206,5 @@ def build_random_scene(rng: np.random.Generator, n_frames: int, width: int, heig
         spec = build_room_scene(rng, n_frames, width, height, photos)
     else:
         spec = build_objects_scene(rng, n_frames, width, height, photos)
-    bpy.context.scene.view_settings.exposure = rng.uniform(-0.6, 0.2)  # cameras expose differently
+    bpy.context.scene.view_settings.exposure = rng.uniform(-0.3, 0.4)  # cameras expose differently
     return spec
