@@ -99,6 +99,26 @@ def test_targets_follow_the_predicted_frame_under_a_similarity():
     assert torch.allclose(aligned, similarity(gt_tgt), atol=1e-4)
 
 
+def test_adamw_gives_the_pretrained_encoder_and_decoder_the_lower_rate():
+    from yonosplat.model.config import get_preset
+    from yonosplat.model.network import YoNoSplat
+    from yonosplat.train.optim import build_optimizer, set_learning_rate
+
+    model = YoNoSplat(get_preset("tiny"))
+    optimizer = build_optimizer(model, lr=2e-4, backbone_lr_mult=0.1, weight_decay=0.05)
+    by_name = {g["name"]: g for g in optimizer.param_groups}
+    names = {id(p): n for n, p in model.named_parameters()}
+    pretrained = {names[id(p)] for p in by_name["pretrained"]["params"]}
+    heads = {names[id(p)] for p in by_name["heads"]["params"]}
+    assert pretrained and all(n.startswith(("backbone.encoder.", "backbone.decoder.")) for n in pretrained)
+    assert any(n.startswith("point_head.") for n in heads) and any(n.startswith("camera_head.") for n in heads)
+    assert pretrained | heads == set(names.values()) and not pretrained & heads
+    assert by_name["heads"]["lr"] == pytest.approx(2e-4) and by_name["pretrained"]["lr"] == pytest.approx(2e-5)
+    assert by_name["heads"]["betas"] == (0.9, 0.95) and by_name["heads"]["weight_decay"] == 0.05
+    set_learning_rate(optimizer, 0.5)
+    assert by_name["pretrained"]["lr"] == pytest.approx(1e-5)
+
+
 # -- a tiny RE10K-style dataset, rendered from random Gaussians ----------------------------
 
 def look_at(centre: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
