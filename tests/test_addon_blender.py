@@ -168,6 +168,26 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
             "torch_imported": "torch" in sys.modules,
         }
 
+    @scenario("reconstruct_video")
+    def _():
+        import cv2
+
+        video = out / "clip.avi"
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+        rng = np.random.default_rng(5)
+        for _frame in range(10):
+            writer.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+        writer.release()
+        before = set(bpy.data.collections.keys())
+        result = bpy.ops.yonosplat.reconstruct(video=str(video), views=2, model_preset="tiny", device="cpu")
+        new = [bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in before]
+        cams = [o for c in new for o in c.objects if o.type == "CAMERA"]
+        backgrounds = [c.data.background_images[0].image for c in cams]
+        return {"result": sorted(result), "collections": [c.name for c in new],
+                "cameras": sorted(c.name for c in cams),
+                "packed": [bool(image.packed_file) for image in backgrounds],
+                "sizes": [list(image.size) for image in backgrounds]}
+
     @scenario("projection")
     def _():
         from bpy_extras.object_utils import world_to_camera_view
@@ -531,6 +551,12 @@ if __name__ != "__main__":
         assert r["splat_is_marked"] and r["splat_points"] > 0
         assert r["render"] == [80, 60]  # the input images' size
         assert f"{r['splat_points']:,} Gaussians from 2 views" in r["summary"]
+
+    def test_reconstruct_from_video_packs_the_frames_as_backgrounds(results):
+        r = scenario(results, "reconstruct_video")
+        assert r["result"] == ["FINISHED"] and r["collections"] == ["clip"]
+        assert r["cameras"] == ["clip.avi#frame0000", "clip.avi#frame0009"]
+        assert r["packed"] == [True, True] and r["sizes"] == [[64, 48], [64, 48]]
 
     def test_imported_camera_projects_like_opencv_pinhole(results):
         r = scenario(results, "projection")
