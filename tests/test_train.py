@@ -6,7 +6,6 @@ torchrun with two processes trains with both."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -135,8 +134,6 @@ def look_at(centre: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def write_dataset(root: Path, scenes: int = 2, frames: int = 8, size: int = 56) -> Path:
     """RE10K-style chunks (one per scene) under root/train, from 400 random Gaussians per
     scene seen by cameras on an arc; returns root."""
-    import numpy as np
-
     from yonosplat.data import re10k
     from yonosplat.geometry import invert_rigid as inverse
     from yonosplat.render import rasterize
@@ -289,6 +286,10 @@ def test_bad_inputs_get_errors_that_name_them(dataset_dir, tmp_path):
         train(settings(dataset_dir, tmp_path / "r2", 1, resume=True), progress=False)
     with pytest.raises(ValueError, match="--min-views"):
         train(settings(dataset_dir, tmp_path / "r3", 1, min_views=3, max_views=2), progress=False)
+    (tmp_path / "r4").mkdir()
+    (tmp_path / "r4" / "training_state.pt").write_bytes(b"")
+    with pytest.raises(InputError, match="already holds a training run; pass --resume"):
+        train(settings(dataset_dir, tmp_path / "r4", 1), progress=False)
 
 
 # -- the command line and torchrun --------------------------------------------------------

@@ -13,14 +13,13 @@ from __future__ import annotations
 import json
 import math
 import time
-import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
 import torch
 
-from ..errors import Cancelled, CheckpointError
+from ..errors import Cancelled, CheckpointError, InputError
 from ..io.atomic import atomic_write
 from . import ddp
 from .losses import LossWeights
@@ -29,7 +28,7 @@ from .objective import compute_step
 from .optim import build_optimizer, set_learning_rate, split_parameters
 from .run_files import MetricsLog, plot_losses, save_image_grid
 from .schedule import gt_pose_probability, lr_factor
-from .state import load_training_state, restore_rng, save_training_state
+from .state import STATE_FILE, load_training_state, restore_rng, save_training_state
 
 
 @dataclass
@@ -243,6 +242,9 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     run_dir = Path(s.out)
     if s.resume and not run_dir.is_dir():
         raise FileNotFoundError(f"--resume: run folder {run_dir} does not exist; start without --resume")
+    if not s.resume and (run_dir / STATE_FILE).is_file():
+        raise InputError(f"--out {run_dir} already holds a training run; pass --resume to continue it "
+                         "or choose another --out")
     if ctx.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     ddp.barrier(ctx)
