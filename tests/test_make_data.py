@@ -80,7 +80,10 @@ def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
         "    spec = build_random_scene(scene_rng(seed, 0), 4, 64, 64)\n"
         "    objects = sorted((o.name, [round(x, 6) for x in o.location], [m.name for m in getattr(o.data, 'materials', [])])"
         " for o in bpy.data.objects)\n"
-        "    print('RESULT' + json.dumps({'c2w': spec.c2w.tolist(), 'K': spec.K.tolist(), 'objects': objects}))\n"
+        "    textured = all(any(n.type.startswith('TEX_') for n in m.node_tree.nodes) for m in bpy.data.materials)\n"
+        "    sky = [n.type for n in bpy.context.scene.world.node_tree.nodes]\n"
+        "    print('RESULT' + json.dumps({'c2w': spec.c2w.tolist(), 'K': spec.K.tolist(), 'objects': objects,\n"
+        "                                 'textured': textured, 'sky': sorted(sky)}))\n"
     )
 
     def build(*seeds):
@@ -92,6 +95,8 @@ def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
 
     (first,), (second, other) = build(3), build(3, 4)  # two processes: nothing carried over
     assert first == second
+    # Every surface is textured (not a flat colour), and the sky is one of the studio photographs.
+    assert first["textured"] and other["textured"] and "TEX_ENVIRONMENT" in first["sky"]
     assert first["c2w"] != other["c2w"]
     rendered = nerfstudio.read_scene(out / "nerfstudio" / "train" / "synth_s3_00000")
     np.testing.assert_allclose(rendered.c2w, np.array(first["c2w"]), atol=1e-6)
