@@ -87,7 +87,7 @@ def test_pose_free_eval_writes_metrics_table_and_images(dataset, tmp_path):
     root, index, checkpoint = dataset
     out = tmp_path / "out"
     done = _run_eval(tmp_path, "--data", str(root), "--index", str(index), "--out", str(out),
-                     "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "3", "--save-images")
+                     "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "3", "--save-images", "--rescale-targets")
     assert done.returncode == 0, done.stderr
     assert "eval" in done.stderr  # the tqdm bar
 
@@ -109,7 +109,8 @@ def test_pose_free_eval_writes_metrics_table_and_images(dataset, tmp_path):
     assert set(metrics["by_views"]) == {"2", "3"}
 
     table = (out / "table.md").read_text()
-    assert "2 views PSNR↑" in table and "3 views PSNR↑" in table and "pose-free" in table
+    assert "2 views PSNR↑" in table and "3 views PSNR↑" in table and "targets at predicted scale" in table
+    assert scene_a["refine_lpips_weight"] == 0.0  # LPIPS unavailable: MSE alone, recorded
     assert f"{metrics['by_views']['2']['psnr']:.2f}" in table
 
     for scene, frame in (("scene_a", 1), ("scene_a", 3), ("scene_b", 4)):
@@ -125,7 +126,8 @@ def test_given_poses_predicted_intrinsics_post_opt_vggt(dataset, tmp_path):
     out = tmp_path / "given"
     done = _run_eval(tmp_path, "--data", str(root / "test"), "--index", str(index), "--out", str(out),
                      "--checkpoint", str(checkpoint), "--device", "cpu", "--given-poses", "--predicted-intrinsics",
-                     "--post-opt-steps", "2", "--pose-protocol", "vggt", "--limit", "1")
+                     "--post-opt-steps", "2", "--pose-protocol", "vggt", "--limit", "1",
+                     "--align-lpips", "0")
     assert done.returncode == 0, done.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics["scenes"]) == ["scene_a"]
@@ -172,10 +174,11 @@ def test_target_start_poses_follow_the_predicted_frame_and_scale():
     # A perfect prediction in view 0's frame at half the ground-truth baseline.
     predicted = np.linalg.inv(context[0]) @ context
     predicted[:, :3, 3] *= 0.5 / baseline
-    start = _target_start_poses(context, targets, predicted)
     expected = np.linalg.inv(context[0]) @ targets
-    expected[:, :3, 3] *= 0.5 / baseline
-    np.testing.assert_allclose(start, expected, atol=1e-9)
+    expected[:, :3, 3] /= baseline  # the official protocol: normalised ground truth
+    np.testing.assert_allclose(_target_start_poses(context, targets), expected, atol=1e-9)
+    expected[:, :3, 3] *= 0.5  # --rescale-targets: at the predicted baseline
+    np.testing.assert_allclose(_target_start_poses(context, targets, predicted), expected, atol=1e-9)
 
 
 def test_table_combines_runs_by_view_count():

@@ -26,8 +26,11 @@ def register(subparsers) -> None:
     intrinsics.add_argument("--predicted-intrinsics", dest="given_intrinsics", action="store_false",
                             help="let the network predict the focal length; targets use the predicted one")
     p.add_argument("--align-steps", type=int, default=100, help="Adam steps of target-pose alignment (pose-free; 100)")
-    p.add_argument("--align-lpips", type=float, default=0.0, metavar="WEIGHT",
-                   help="add WEIGHT x LPIPS to the alignment's MSE loss (needs the LPIPS weights; default 0)")
+    p.add_argument("--align-lpips", type=float, default=None, metavar="WEIGHT",
+                   help="weight of LPIPS beside MSE in the alignment and post-optimisation loss (default: 0.05, the "
+                        "training loss, when the LPIPS weights are available, else 0)")
+    p.add_argument("--rescale-targets", action="store_true",
+                   help="pose-free: scale the normalised target start poses to the predicted context baseline")
     p.add_argument("--post-opt-steps", type=int, default=0,
                    help="post-optimise context poses, means and colours for this many steps first (paper: 200)")
     p.add_argument("--pose-protocol", default="noposplat", choices=["noposplat", "vggt"],
@@ -52,15 +55,15 @@ def run(args: argparse.Namespace) -> int:
     from ._progress import progress_bar
 
     for name in ("align_steps", "post_opt_steps", "align_lpips"):
-        if getattr(args, name) < 0:
+        if (getattr(args, name) or 0) < 0:
             raise InputError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(args, name)}")
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit must be at least 1, got {args.limit}")
     settings = EvalSettings(
         pose_free=args.pose_free, given_intrinsics=args.given_intrinsics, align_steps=args.align_steps,
         align_lpips_weight=args.align_lpips, post_opt_steps=args.post_opt_steps, pose_protocol=args.pose_protocol,
-        save_images=args.save_images,
-        limit=args.limit, dtype=args.dtype, split=args.split,
+        rescale_targets=args.rescale_targets, save_images=args.save_images, limit=args.limit, dtype=args.dtype,
+        split=args.split,
     )
     model = load_model(args.checkpoint, device=args.device, preset=args.preset, trust_checkpoint=args.trust_checkpoint)
     if not model.info.get("trained", False):

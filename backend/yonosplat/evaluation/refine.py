@@ -180,13 +180,15 @@ class PostOptResult:
 
 def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: float = 0.005,
                   lr_means: float = 1.6e-3, lr_colors: float = 2.5e-3, scene_scale: float = 1.0,
-                  fix_first_pose: bool = True, background: Tensor | None = None,
+                  fix_first_pose: bool = True, lpips_weight: float = 0.0, lpips_model=None,
+                  background: Tensor | None = None,
                   progress: Progress | None = None, cancel=None) -> PostOptResult:
     """Jointly refine context camera corrections, Gaussian means and SH colours.
 
     The rates are the paper's, for scenes normalised to a unit camera baseline;
     ``scene_scale`` multiplies the translation and mean rates for other units. View 0
     stays fixed by default: it anchors the frame, which is otherwise free to drift.
+    The loss is MSE (+ lpips_weight * LPIPS when a model is given).
     """
     start = time.perf_counter()
     splats = Splats.from_any(gaussians)
@@ -215,7 +217,7 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation * free, translation * free)
         rendered = render_splats(splats, c2w, intrinsics, width, height, means=means, sh=sh, background=background)
-        loss = (rendered - target).pow(2).mean()
+        loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:
             break

@@ -11,8 +11,13 @@ Frames:
     change a rendering).
   * pose-free: the scene is in the frame of context view 0 at the network's scale. Each
     target starts from its ground-truth pose normalised like the context (relative to
-    view 0, translations divided by the context baseline), rescaled to the predicted
-    baseline, and is then aligned photometrically (`align_target_poses`).
+    view 0, translations divided by the context baseline) -- optionally rescaled to the
+    predicted baseline -- and is then aligned photometrically (`align_target_poses`).
+
+As in the official test code, targets are rendered with the dataset's intrinsics also
+when the network predicted its own for the context views, and the alignment loss is the
+training loss: MSE + 0.05 LPIPS (MSE alone when the LPIPS weights are missing; the
+setting actually used is recorded in metrics.json).
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ class EvalSettings:
     given_intrinsics: bool = True
     align_steps: int = 100
     align_lr: float = 0.005
-    align_lpips_weight: float = 0.0
+    align_lpips_weight: float | None = None  # None: 0.05 when LPIPS is available, else 0
+    rescale_targets: bool = False
     post_opt_steps: int = 0
     pose_protocol: str = "noposplat"
     save_images: bool = False
@@ -59,6 +65,8 @@ class EvalSettings:
                  "given intrinsics" if self.given_intrinsics else "predicted intrinsics"]
         if self.pose_free:
             parts.append(f"target alignment {self.align_steps} steps")
+            if self.rescale_targets:
+                parts.append("targets at predicted scale")
         if self.post_opt_steps:
             parts.append(f"post-opt {self.post_opt_steps} steps")
         return ", ".join(parts)
@@ -102,13 +110,17 @@ def _pixel_K(normalised: np.ndarray, image: np.ndarray) -> np.ndarray:
     return K
 
 
-def _target_start_poses(gt_context: np.ndarray, gt_targets: np.ndarray, predicted_context: np.ndarray) -> np.ndarray:
-    """Ground-truth target poses normalised like the context, at the predicted scene scale."""
+def _target_start_poses(gt_context: np.ndarray, gt_targets: np.ndarray,
+                        predicted_context: np.ndarray | None = None) -> np.ndarray:
+    """Ground-truth target poses normalised like the context; with ``predicted_context``,
+    rescaled so the context baseline matches the predicted one."""
     both = torch.from_numpy(np.concatenate([gt_context, gt_targets])).double()
     _, scale = normalize_poses(both[: len(gt_context)])
     scaled = both.clone()
     scaled[:, :3, 3] /= scale
     relative = torch.linalg.inv(scaled[0]) @ scaled
+    if predicted_context is None:
+        return relative[len(gt_context):].numpy()
     predicted_scale = float(max_pairwise_distance(torch.from_numpy(predicted_context).double()))
     if not math.isfinite(predicted_scale) or predicted_scale < 1e-8:
         predicted_scale = 1.0
@@ -156,14 +168,12 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
     times["reconstruct_s"] = time.perf_counter() - t
 
     width, height = scene.model_size
-    prepared = prepare_views(target_images, size=(width, height),
-                             intrinsics=target_K if settings.given_intrinsics else None)
+    prepared = prepare_views(target_images, size=(width, height), intrinsics=target_K)
     ground_truth = torch.from_numpy(prepared.pixels).to(device)  # (T, 3, H, W)
-    if settings.given_intrinsics:
-        K = torch.from_numpy(prepared.model_intrinsics).float()
-    else:  # the network's own focal estimates, with a centred principal point
-        K = torch.from_numpy(scene.model_intrinsics.mean(axis=0)).float().expand(len(targets), 3, 3)
-    K = K.to(device)
+    K = torch.from_numpy(prepared.model_intrinsics).float().to(device)
+    lpips_weight = settings.align_lpips_weight
+    if lpips_weight is None:
+        lpips_weight = 0.05 if lpips.model is not None else 0.0
 
     splats = Splats.from_any(scene, device)
     context_c2w = torch.from_numpy(scene.c2w).float().to(device)
@@ -172,19 +182,20 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         scale = float(max_pairwise_distance(context_c2w)) if len(context) > 1 else 1.0
         optimised = post_optimize(splats, context_c2w, torch.from_numpy(scene.model_intrinsics).float().to(device),
                                   scene.images, steps=settings.post_opt_steps, scene_scale=max(scale, 1e-6),
-                                  cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
+                                  lpips_weight=lpips_weight, lpips_model=lpips.model, cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
         splats, context_c2w = optimised.splats, optimised.c2w
         times["post_opt_s"] = optimised.seconds
 
     entry: dict = {"context": list(context), "target_frames": list(targets)}
     if settings.pose_free:
+        predicted = context_c2w.cpu().double().numpy() if settings.rescale_targets else None
         start_poses = torch.from_numpy(
-            _target_start_poses(record.c2w[context], record.c2w[targets], context_c2w.cpu().double().numpy())
+            _target_start_poses(record.c2w[context], record.c2w[targets], predicted)
         ).float().to(device)
         if settings.align_steps > 0:
             aligned = align_target_poses(splats, start_poses, K, ground_truth.permute(0, 2, 3, 1),
                                          steps=settings.align_steps, lr=settings.align_lr,
-                                         lpips_weight=settings.align_lpips_weight, lpips_model=lpips.model,
+                                         lpips_weight=lpips_weight, lpips_model=lpips.model,
                                          cancel=cancel,
                                          progress=lambda s, f: report(s, 0.7 + 0.2 * f))
             target_c2w = aligned.c2w
@@ -216,6 +227,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         for frame, p, s, l in zip(targets, psnrs, ssims, lpipss)
     }
     entry["gaussians"] = scene.num_gaussians
+    entry["refine_lpips_weight"] = lpips_weight
     times["total_s"] = time.perf_counter() - start
     entry["times"] = times
     report("scene done", 1.0)
@@ -281,7 +293,7 @@ def run_evaluation(model, data: str | Path, index: str | Path, out: str | Path, 
     if not keys:
         raise InputError(f"none of the {len(views)} scenes of {index} is in {source.folder}; check --data and --index")
     lpips = load_lpips(device, vgg_path=lpips_path, allow_download=allow_download)
-    if settings.align_lpips_weight > 0 and lpips.model is None:
+    if (settings.align_lpips_weight or 0) > 0 and lpips.model is None:
         raise InputError(f"--align-lpips needs the LPIPS weights, which are unavailable: {lpips.reason}")
 
     info = getattr(model, "info", {})
