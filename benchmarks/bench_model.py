@@ -291,6 +291,12 @@ def write_results(results: dict, stem: Path) -> None:
         handle.write(markdown(results))
 
 
+def per_cpu_second(run: dict) -> str:
+    """GFLOP per CPU-second of the timed pass: less distorted than wall time when the machine is shared."""
+    cpu = run.get("cpu_s_of_best")
+    return f"{run['gflop'] / cpu:.1f}" if cpu else "?"
+
+
 def markdown(results: dict) -> str:
     machine = results.get("machine", {})
     lines = [
@@ -303,14 +309,15 @@ def markdown(results: dict) -> str:
         "FLOPs from torch's FlopCounterMode plus CPU attention. The machine is shared: the load average at the "
         "start of each row says how busy it was.",
         "",
-        "| preset | size | views | dtype | forward s | CPU s | s/view | GFLOP | GFLOP/s | peak RSS GiB | model RSS GiB | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| preset | size | views | dtype | forward s | CPU s | s/view | GFLOP | GFLOP/s | GFLOP per CPU s | peak RSS GiB "
+        "| model RSS GiB | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in results.get("runs", []):
         lines.append(
             f"| {run['preset']} | {run['width']}x{run['height']} | {run['views']} | {run['dtype']} | {run['best_s']} | "
             f"{run.get('cpu_s_of_best')} | "
-            f"{run['s_per_view']} | {run['gflop']} | {run['gflop_per_s']} | {run['peak_rss_gib']} | "
+            f"{run['s_per_view']} | {run['gflop']} | {run['gflop_per_s']} | {per_cpu_second(run)} | {run['peak_rss_gib']} | "
             f"{run['model_rss_gib']} | {run['load_average_1min_at_start']} |"
         )
     three = {r["dtype"]: r for r in results.get("runs", []) if r["views"] == 3 and r["preset"] == "official"}
@@ -350,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--psnr-cameras", type=int, default=4, help="cameras rendered per comparison")
     parser.add_argument("--timeout", type=float, default=None, help="seconds per configuration")
     parser.add_argument("--out", type=Path, default=RESULTS / "model", help="results stem (.json and .md)")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the .md from the .json and stop")
     parser.add_argument("--run-task", nargs=2, metavar=("TASK", "CONFIG"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
@@ -359,10 +367,13 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result), flush=True)
         return 0
 
+    results = load_results(args.out.with_suffix(".json"))
+    if args.report_only:
+        write_results(results, args.out)
+        return 0
     from tqdm import tqdm
     import torch
 
-    results = load_results(args.out.with_suffix(".json"))
     results["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "torch": torch.__version__,
                           "python": platform.python_version()}
     failed = set(results.get("failed", []))
