@@ -308,13 +308,22 @@ def test_cli_help_lists_the_training_options():
         assert option in done.stdout
 
 
+def test_cli_reports_a_missing_data_folder_in_one_line(tmp_path):
+    missing = tmp_path / "no_such_data"
+    done = subprocess.run([PYTHON, "-m", "yonosplat.cli", "train", "--preset", "tiny", "--data", str(missing),
+                           "--steps", "1", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                          env=command_env(), timeout=120)
+    assert done.returncode == 2
+    assert f"--data {missing}: not a folder" in done.stderr and "Traceback" not in done.stderr
+
+
 def test_torchrun_two_processes_both_train(dataset_dir, tmp_path):
     run = tmp_path / "ddp"
     torchrun = Path(PYTHON).with_name("torchrun")
     command = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "yonosplat.cli", "train",
                "--preset", "tiny", "--data", str(dataset_dir), "--steps", "3", "--out", str(run),
                "--image-size", "28", "--max-views", "2", "--targets", "2", "--log-every", "1", "--quiet",
-               "--checkpointing"]  # gradient checkpointing under DDP (bf16 autocast, the default dtype)
+               "--checkpointing", "--threads", "1"]  # gradient checkpointing under DDP; bf16 (the default)
     done = subprocess.run(command, capture_output=True, text=True, env=command_env(), timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     record = json.loads((run / "ddp.json").read_text())

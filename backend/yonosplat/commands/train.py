@@ -4,6 +4,7 @@ nerfstudio/DL3DV folders. Under `torchrun --nproc_per_node=N` it trains data-par
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 
 
@@ -37,6 +38,8 @@ def register(subparsers) -> None:
     g.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
+    g.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads per process (on a busy machine 1 can be many times faster than 2)")
     g = p.add_argument_group("data sampling")
     g.add_argument("--batch-size", type=int, default=1, help="scenes per step and process")
     g.add_argument("--min-views", type=int, default=2, help="fewest context views per step")
@@ -73,16 +76,10 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import CheckpointError
     from ..train.loop import TrainSettings, train
 
-    settings = TrainSettings(
-        out=args.out, data=list(args.data), steps=args.steps, preset=args.preset, init=args.init,
-        resume=args.resume, batch_size=args.batch_size, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult,
-        weight_decay=args.weight_decay, warmup=args.warmup, clip=args.clip, min_views=args.min_views,
-        max_views=args.max_views, targets=args.targets,
-        min_gap=args.min_gap, max_gap=args.max_gap, flip=args.flip, image_size=args.image_size, t_start=args.t_start,
-        t_end=args.t_end, gt_final=args.gt_final, intrinsics_dropout=args.intrinsics_dropout, dtype=args.dtype,
-        checkpointing=args.checkpointing, val_every=args.val_every, save_every=args.save_every,
-        log_every=args.log_every, device=args.device, seed=args.seed, workers=args.workers, lpips=args.lpips,
-    )
+    # Every option is named like its TrainSettings field.
+    fields = {f.name for f in dataclasses.fields(TrainSettings)}
+    settings = TrainSettings(**{k: v for k, v in vars(args).items() if k in fields})
+    settings.data = list(settings.data)
     if not settings.data and not settings.resume:
         raise ValueError("--data: give at least one dataset folder (RE10K chunks or transforms.json scenes)")
     try:

@@ -67,6 +67,7 @@ class TrainSettings:
     device: str = "auto"
     seed: int = 0
     workers: int = 0
+    threads: int | None = None  # torch CPU threads of this process (None = torch's choice)
     lpips: bool = True  # use LPIPS when its weights are present
 
     def resolved_mix_forcing(self) -> tuple[int, int]:
@@ -114,6 +115,8 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append("--lr must be positive; --backbone-lr-mult, --weight-decay and --clip non-negative")
     if not 0 <= s.intrinsics_dropout <= 1:
         problems.append(f"--intrinsics-dropout must lie in [0, 1] (got {s.intrinsics_dropout})")
+    if s.threads is not None and s.threads < 1:
+        problems.append(f"--threads must be at least 1 (got {s.threads})")
     if min(s.log_every, s.save_every, s.val_every) < 0:
         problems.append("--log-every, --save-every and --val-every must not be negative")
     if not s.resume and s.preset is None and s.init is None:
@@ -219,6 +222,8 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     """
     s = _with_saved_data(s)
     validate_settings(s)
+    if s.threads:
+        torch.set_num_threads(s.threads)
     ctx = ddp.context_from_env()
     device = ddp.resolve_device(s.device, ctx)
     ddp.init_process_group(ctx, device)
