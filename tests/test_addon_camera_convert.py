@@ -42,16 +42,14 @@ def test_intrinsics_round_trip(width, height, fit):
         cc.intrinsics_from_blender(s.lens, s.sensor_width, 24.0, "HORIZONTAL", s.shift_x, s.shift_y, width, height),
         K, atol=1e-9,
     )
-    # The same physical camera described with another fit gives the same K.
-    if fit == "AUTO":
-        lens = s.lens * width / max(width, height)
-        back = cc.intrinsics_from_blender(lens, s.sensor_width, 24.0, fit, s.shift_x, s.shift_y, width, height)
-    elif fit == "VERTICAL":
-        sensor_height = 20.0
-        lens = K[1, 1] * sensor_height / height
-        back = cc.intrinsics_from_blender(lens, 36.0, sensor_height, fit, s.shift_x, s.shift_y, width, height)
-    else:
-        back = cc.intrinsics_from_blender(s.lens, s.sensor_width, 24.0, fit, s.shift_x, s.shift_y, width, height)
+    # The same physical camera described with another fit gives the same K: the lens and
+    # the shifts are both measured against the fitted image side.
+    fitted = {"AUTO": max(width, height), "HORIZONTAL": width, "VERTICAL": height}[fit]
+    sensor_height = 20.0
+    sensor = sensor_height if fit == "VERTICAL" else s.sensor_width
+    lens = K[0, 0] * sensor / fitted
+    shift_x, shift_y = s.shift_x * width / fitted, s.shift_y * width / fitted
+    back = cc.intrinsics_from_blender(lens, s.sensor_width, sensor_height, fit, shift_x, shift_y, width, height)
     np.testing.assert_allclose(back, K, atol=1e-9)
 
 
