@@ -185,42 +185,53 @@ def bench_million(count: int, folder: Path) -> dict:
 
 
 def bench_fidelity(folder: Path) -> dict:
-    import test_splats as reference  # the test's brute-force 3DGS renderer and scene
+    """Cycles against a brute-force 3DGS reference and the backend rasterizer, at the default
+    settings (1 sample, pixel centres) and anti-aliased (64 samples)."""
+    import test_splats as reference  # the test's scene and brute-force 3DGS renderer
 
-    out = folder / "fidelity"
-    out.mkdir()
-    _, seconds = timed(reference.scenario_fidelity, out)
-    means, covs, scene, colours, w2c, K, directions = reference._fidelity_reference(out)
-    expected = reference.reference_render(means, covs, scene["opacities"], colours, w2c, K,
-                                          reference.WIDTH, reference.HEIGHT)
-    rendered = reference._read_png(out / "cycles.png")
-    backend_psnr = None
-    try:  # the backend's rasterizer (torch) from the same camera, SH evaluated by the backend
+    results = {"gaussians": 300, "width": reference.WIDTH, "height": reference.HEIGHT, "sh_degree": 3, "runs": []}
+    for samples in (1, 64):
+        out = folder / f"fidelity_{samples}"
+        out.mkdir()
+        _, seconds = timed(reference.scenario_fidelity, out, samples)
+        means, covs, scene, colours, w2c, K, directions = reference._fidelity_reference(out)
+        expected = reference.reference_render(means, covs, scene["opacities"], colours, w2c, K,
+                                              reference.WIDTH, reference.HEIGHT)
+        rendered = reference._read_png(out / "cycles.png")
+        results["runs"].append({"samples": samples, "build_and_render_s": seconds,
+                                "psnr_db_vs_bruteforce": reference.psnr(rendered, expected),
+                                "psnr_db_vs_backend_rasterize": _backend_psnr(reference, rendered, means, scene,
+                                                                              w2c, K, directions)})
+        if samples == 1:
+            from PIL import Image
+
+            side_by_side = np.clip(np.concatenate([rendered, expected], axis=1), 0, 1)
+            with atomic_write(RESULTS / "addon.fidelity.png", "wb") as handle:
+                Image.fromarray((side_by_side * 255 + 0.5).astype(np.uint8)).save(handle, format="PNG")
+    return results
+
+
+def _backend_psnr(reference, rendered, means, scene, w2c, K, directions):
+    """The backend's rasterizer (torch) from the same camera, SH evaluated by the backend."""
+    try:
         import torch
         from scipy.spatial.transform import Rotation
 
         from yonosplat.render import rasterize
         from yonosplat.render.sh import evaluate_sh
-
-        def tensor(array):
-            return torch.as_tensor(np.asarray(array), dtype=torch.float32)
-
-        turn = Rotation.from_matrix(scene["placement"][:3, :3]).as_quat()[[3, 0, 1, 2]]
-        quats = reference._quat_multiply(turn[None], scene["rotations"].astype(np.float64))
-        image, _, _ = rasterize(tensor(means), tensor(quats), tensor(scene["scales"]), tensor(scene["opacities"]),
-                                evaluate_sh(tensor(scene["sh"]), tensor(directions), 3), tensor(w2c[None]),
-                                tensor(K[None]), reference.WIDTH, reference.HEIGHT)
-        backend_psnr = reference.psnr(rendered, image[0].numpy().astype(np.float64))
     except ImportError as missing:
         print(f"backend rasterizer comparison skipped: {missing}")
-    from PIL import Image
+        return None
 
-    side_by_side = np.clip(np.concatenate([rendered, expected], axis=1), 0, 1)
-    with atomic_write(RESULTS / "addon.fidelity.png", "wb") as handle:
-        Image.fromarray((side_by_side * 255 + 0.5).astype(np.uint8)).save(handle, format="PNG")
-    return {"gaussians": 300, "width": reference.WIDTH, "height": reference.HEIGHT, "samples": 64,
-            "psnr_db_vs_bruteforce": reference.psnr(rendered, expected), "psnr_db_vs_backend_rasterize": backend_psnr,
-            "sh_degree": 3, "build_and_render_s": seconds}
+    def tensor(array):
+        return torch.as_tensor(np.asarray(array), dtype=torch.float32)
+
+    turn = Rotation.from_matrix(scene["placement"][:3, :3]).as_quat()[[3, 0, 1, 2]]
+    quats = reference._quat_multiply(turn[None], scene["rotations"].astype(np.float64))
+    image, _, _ = rasterize(tensor(means), tensor(quats), tensor(scene["scales"]), tensor(scene["opacities"]),
+                            evaluate_sh(tensor(scene["sh"]), tensor(directions), 3), tensor(w2c[None]),
+                            tensor(K[None]), reference.WIDTH, reference.HEIGHT)
+    return reference.psnr(rendered, image[0].numpy().astype(np.float64))
 
 
 def bench_render(count: int, folder: Path, width: int = 128, height: int = 96, samples: int = 16) -> dict:
@@ -268,12 +279,17 @@ def markdown(results: dict) -> str:
     lines += ["", f"Blender's importer made a point mesh of {m['blender_ply_import_vertices']:,} vertices "
               f"with raw attributes ({', '.join(m['blender_ply_import_attributes'])}): no splat shading.",
               f"PLY size {m['ply_bytes'] / 2**20:.1f} MiB; peak RSS {m['peak_rss_mib']:.0f} MiB.", "",
-              f"Fidelity: Cycles ({f['samples']} samples) render of {f['gaussians']} splats (SH degree "
-              f"{f['sh_degree']}) at {f['width']}x{f['height']} vs a brute-force 3DGS reference: "
-              f"**{f['psnr_db_vs_bruteforce']:.2f} dB** PSNR; vs the backend's `yonosplat.render.rasterize`: "
-              + (f"**{f['psnr_db_vs_backend_rasterize']:.2f} dB**" if f["psnr_db_vs_backend_rasterize"] else "n/a")
-              + f" (build + render {f['build_and_render_s']:.1f} s). Side by side: addon.fidelity.png "
-              "(left Cycles, right brute-force reference).", ""]
+              f"Fidelity: Cycles renders of {f['gaussians']} splats (SH degree {f['sh_degree']}) at "
+              f"{f['width']}x{f['height']} with `apply_splat_render_settings` (side by side, 1 sample: "
+              "addon.fidelity.png, left Cycles, right brute-force reference):", "",
+              "| Cycles samples | PSNR vs brute-force 3DGS | PSNR vs yonosplat.render.rasterize | build + render s |",
+              "|---:|---:|---:|---:|"]
+    for run in f["runs"]:
+        backend = run["psnr_db_vs_backend_rasterize"]
+        lines.append(f"| {run['samples']} | {run['psnr_db_vs_bruteforce']:.2f} dB | "
+                     + (f"{backend:.2f} dB" if backend is not None else "n/a") + f" | {run['build_and_render_s']:.1f} |")
+    lines += ["", "One sample lands on each pixel centre, like a rasterizer; 64 samples average the pixel area "
+              "(anti-aliased), which differs from point samples where splats are smaller than a pixel.", ""]
     if results.get("render"):
         r = results["render"]
         lines += [f"Cycles render of {r['count']:,} random splats at {r['width']}x{r['height']}, {r['samples']} "

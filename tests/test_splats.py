@@ -248,7 +248,7 @@ def scenario_instances(folder: Path):
     _save(folder, "oriented", transforms=flat.reshape(-1, 4, 4))
 
 
-def scenario_fidelity(folder: Path):
+def scenario_fidelity(folder: Path, samples: int | None = None):
     bpy = _blender_setup()
     from yonosplat_addon.splats import apply_splat_render_settings, build_splat_object
 
@@ -262,7 +262,10 @@ def scenario_fidelity(folder: Path):
     obj.matrix_world = _matrix(placement)
     scene.render.engine = "CYCLES"
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = WIDTH, HEIGHT, 100
-    apply_splat_render_settings(scene)
+    if samples is None:
+        apply_splat_render_settings(scene)  # the defaults: one sample at each pixel centre
+    else:
+        apply_splat_render_settings(scene, samples=samples)
     scene.render.filepath = str(folder / "cycles.png")
     bpy.ops.render.render(write_still=True)
     cam = camera.data
@@ -423,7 +426,9 @@ def test_cycles_render_matches_brute_force_splatting(fidelity):
     rendered = _read_png(fidelity / "cycles.png")
     assert rendered.shape == (HEIGHT, WIDTH, 3)
     assert expected.mean() > 0.05  # the splats really are in view
-    assert psnr(rendered, expected) >= 30.0
+    # The requirement is 30 dB; these settings measure about 58 dB (8-bit rounding), so
+    # 40 dB also catches smaller mistakes (a missing dilation, a half-pixel shift).
+    assert psnr(rendered, expected) >= 40.0
     # The higher SH bands really shade: the base colour alone would not match.
     base_only = reference_render(means, covs, scene["opacities"], np.clip(SH_C0 * scene["sh"][:, 0] + 0.5, 0, None),
                                  w2c, K, WIDTH, HEIGHT)
@@ -449,7 +454,7 @@ def test_cycles_render_matches_backend_rasterizer(fidelity):
                                    tensor(scene["opacities"]), colours, tensor(w2c[None]), tensor(K[None]),
                                    WIDTH, HEIGHT)
     expected = image[0].numpy().astype(np.float64)
-    assert psnr(_read_png(fidelity / "cycles.png"), expected) >= 30.0
+    assert psnr(_read_png(fidelity / "cycles.png"), expected) >= 40.0
 
 
 def _quat_multiply(a, b):

@@ -162,16 +162,6 @@ def _null_vector(entries, eigenvalue: np.ndarray) -> np.ndarray:
 
 # Quaternions (wxyz) in numpy: the add-on must not need torch. -------------------------
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def _quat_to_matrix_entries(q: np.ndarray):
     """Rotation matrix entries [row][column], each (N,), of wxyz quaternions (normalised here)."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

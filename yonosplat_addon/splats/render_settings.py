@@ -6,8 +6,10 @@ and then applies a view transform, so:
   to the PNG is the 3DGS colour, and soft edges blend in the same space as in 3DGS.
   (Emitting the sRGB-to-linear colour under 'Standard' blends edges in linear light
   and loses about 18 dB against the rasterizer.)
-- a 1-pixel box pixel filter, like a rasterizer's one sample per pixel area;
-- enough transparent bounces for deep stacks of overlapping splats;
+- a 1-pixel box pixel filter; with one sample Cycles samples the pixel centre, as a
+  rasterizer does;
+- enough transparent bounces for deep stacks of overlapping splats, and no Russian
+  roulette on them (it randomly cuts paths through faint splats: the main noise);
 - no denoising and no dithering of the 8-bit output, both of which change pixels;
 - optionally a black world, the rasterizer's default background.
 """
@@ -19,9 +21,15 @@ import bpy
 WORLD_NAME = "YoNoSplat Black"
 
 
-def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True, samples: int = 64,
+def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True, samples: int = 1,
                                 transparent_bounces: int = 1024) -> None:
-    """Set colour management, Cycles sampling/filtering and (optionally) the world for splats."""
+    """Set colour management, Cycles sampling/filtering and (optionally) the world for splats.
+
+    samples=1 samples each pixel at its centre, as a rasterizer does: the render then
+    matches it to within 8-bit rounding. More samples anti-alias (average the pixel
+    area), which looks smoother but differs from a rasterizer's point samples where
+    splats are smaller than a pixel.
+    """
     view = scene.view_settings
     view.view_transform = "Raw"
     view.look = "None"
@@ -39,6 +47,9 @@ def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True
     cycles.pixel_filter_type = "BOX"
     cycles.filter_width = 1.0
     cycles.transparent_max_bounces = int(transparent_bounces)
+    # Without this, Russian roulette randomly ends paths through stacks of faint splats:
+    # the dominant noise of splat renders (measured: 37 dB at 64 samples with it, 51 without).
+    cycles.min_transparent_bounces = int(transparent_bounces)
 
     if black_world:
         world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
