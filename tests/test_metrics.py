@@ -194,3 +194,38 @@ def test_lpips_rejects_a_file_of_the_wrong_network(tmp_path):
     torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7)}, bad)
     status = lpips_module.load_lpips(vgg_path=bad)
     assert status.model is None and "VGG16" in status.reason
+
+
+def test_lpips_equals_the_lpips_package_with_the_same_trunk(monkeypatch):
+    """The lpips package is the reference. It needs torchvision only to build its VGG16
+    trunk, so a minimal torchvision providing our trunk (same weights) lets it run here."""
+    import sys
+    import types
+
+    torch.manual_seed(1)
+    trunk = lpips_module.VGG16Features()
+    models = types.ModuleType("torchvision.models")
+    models.vgg16 = lambda pretrained=True, **kwargs: types.SimpleNamespace(features=trunk.features)
+    torchvision = types.ModuleType("torchvision")
+    torchvision.models = models
+    before = set(sys.modules)
+    monkeypatch.setitem(sys.modules, "torchvision", torchvision)
+    monkeypatch.setitem(sys.modules, "torchvision.models", models)
+    try:
+        import lpips as reference_package
+
+        reference = reference_package.LPIPS(net="vgg", verbose=False).eval()
+    finally:
+        for name in set(sys.modules) - before:  # forget the package built on the stand-in
+            if name.startswith("lpips"):
+                del sys.modules[name]
+    heads = torch.load(lpips_module.lpips_head_path(), map_location="cpu", weights_only=True)
+    ours = lpips_module.LPIPS({f"features.{k}": v for k, v in trunk.features.state_dict().items()}, heads)
+
+    a = torch.rand(2, 3, 32, 48)
+    b = (a + 0.3 * torch.randn_like(a)).clamp(0, 1)
+    with torch.no_grad():
+        expected = reference(a, b, normalize=True).flatten()
+        got = ours(a, b)
+    assert float(expected.min()) > 0
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-7)
