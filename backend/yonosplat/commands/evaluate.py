@@ -24,7 +24,8 @@ def register(subparsers) -> None:
     intrinsics.add_argument("--given-intrinsics", dest="given_intrinsics", action="store_true", default=True,
                             help="give the network the dataset intrinsics (default)")
     intrinsics.add_argument("--predicted-intrinsics", dest="given_intrinsics", action="store_false",
-                            help="let the network predict the focal length; targets use the predicted one")
+                            help="let the network predict the context focal length (targets are still rendered "
+                                 "with the dataset intrinsics, as in the official test code)")
     p.add_argument("--align-steps", type=int, default=100, help="Adam steps of target-pose alignment (pose-free; 100)")
     p.add_argument("--align-lpips", type=float, default=None, metavar="WEIGHT",
                    help="weight of LPIPS beside MSE in the alignment and post-optimisation loss (default: 0.05, the "
