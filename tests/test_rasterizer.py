@@ -118,8 +118,18 @@ def psnr(a, b):
     return 10 * math.log10(1.0 / max(mse, 1e-20))
 
 
+@pytest.fixture(params=["one_slab", "many_slabs"])
+def slab_size(request, monkeypatch):
+    """Run with the default depth-slab size and with tiny slabs (the early-termination path)."""
+    from yonosplat.render import splatting
+
+    if request.param == "many_slabs":
+        monkeypatch.setattr(splatting, "_FIRST_SLAB_FRAGMENTS", 32)
+    return request.param
+
+
 @pytest.mark.parametrize("sh_degree,seed", [(1, 0), (3, 1)])
-def test_matches_brute_force_reference(sh_degree, seed):
+def test_matches_brute_force_reference(sh_degree, seed, slab_size):
     width, height = 40, 30
     means, quats, scales, opacities, sh = random_scene(120, sh_degree, seed)
     viewmats = torch.stack([look_at_viewmat([0.3, -0.2, 0.0], [0, 0, 4.0]), look_at_viewmat([1.5, 0.5, 1.0], [0, 0, 4.0])])
@@ -140,7 +150,7 @@ def test_matches_brute_force_reference(sh_degree, seed):
         assert drawn.mean() > 0.5
 
 
-def test_early_termination_and_alpha_cap_follow_3dgs():
+def test_early_termination_and_alpha_cap_follow_3dgs(slab_size):
     """Opaque splats stacked on one pixel: compositing stops by the 3DGS 1e-4 rule."""
     n = 12
     means = torch.tensor([[0.0, 0.0, 2.0 + 0.1 * i] for i in range(n)])
@@ -160,7 +170,7 @@ def test_early_termination_and_alpha_cap_follow_3dgs():
     opacities = torch.full((n,), 0.95)
     colour, alpha, _ = rasterize(means, None, None, opacities, colors, torch.eye(4)[None], K, 9, 9, covars=covs)
     weights = torch.tensor([0.95, 0.05 * 0.95, 0.05**2 * 0.95])
-    torch.testing.assert_close(colour[0, 4, 4], (weights[:, None] * colors[:3]).sum(0), atol=1e-6, rtol=1e-5)
+    np.testing.assert_allclose(colour[0, 4, 4].numpy(), (weights[:, None] * colors[:3]).sum(0).numpy(), atol=1e-6, rtol=1e-5)
     assert abs(float(alpha[0, 4, 4, 0]) - (1 - 0.05**3)) < 1e-6
     # Opacity 1.0 is capped at 0.99 (a single splat leaves T = 0.01).
     _, alpha, _ = rasterize(means[:1], None, None, torch.ones(1), colors[:1], torch.eye(4)[None], K, 9, 9,
@@ -200,8 +210,8 @@ def test_empty_and_invisible_scenes_and_per_camera_colours():
     colour, alpha, _ = rasterize(torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1),
                                  torch.full((1,), 0.5), colors, torch.eye(4).expand(2, 4, 4), K.expand(2, 3, 3), 10, 10)
     assert colour.shape == (2, 10, 10, 1)
-    torch.testing.assert_close(colour[1], 2 * colour[0])
-    torch.testing.assert_close(colour[0, ..., 0], alpha[0, ..., 0])
+    np.testing.assert_allclose(colour[1].numpy(), 2 * colour[0].numpy(), rtol=1e-6)
+    np.testing.assert_allclose(colour[0, ..., 0].numpy(), alpha[0, ..., 0].numpy(), rtol=1e-6, atol=1e-7)
 
 
 def test_cpu_never_uses_gsplat():
@@ -256,7 +266,7 @@ def test_banded_rendering_equals_single_band(monkeypatch):
     monkeypatch.setattr(splatting.composite, "__defaults__", (2000,))
     banded = rasterize(*args, sh_degree=2)
     for a, b in zip(whole, banded):
-        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------
@@ -272,8 +282,14 @@ def _tiny_scene():
     return means, quats, scales, opacities, sh, viewmat, K, background
 
 
-@pytest.mark.parametrize("wrt", ["means", "covars", "scales", "quats", "opacities", "sh", "viewmat"])
-def test_gradients_match_finite_differences(wrt):
+@pytest.mark.parametrize("wrt,slabs", [(w, "one_slab") for w in
+                                       ("means", "covars", "scales", "quats", "opacities", "sh", "viewmat")]
+                         + [("means", "many_slabs"), ("opacities", "many_slabs")])
+def test_gradients_match_finite_differences(wrt, slabs, monkeypatch):
+    from yonosplat.render import splatting
+
+    if slabs == "many_slabs":  # transmittance carried from slab to slab must differentiate too
+        monkeypatch.setattr(splatting, "_FIRST_SLAB_FRAGMENTS", 8)
     means, quats, scales, opacities, sh, viewmat, K, background = _tiny_scene()
     covars = build_covariance(scales, quats)
     inputs = {"means": means, "covars": covars, "scales": scales, "quats": quats, "opacities": opacities,

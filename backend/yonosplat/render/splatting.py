@@ -99,7 +99,11 @@ class _Spans:
 
     def in_rows(self, start: int, stop: int) -> "_Spans":
         inside = ((self.row >= start) & (self.row < stop)).nonzero()[:, 0]
-        return _Spans(self.gauss[inside], self.row[inside], self.x0[inside], self.x1[inside])
+        return self.take(inside)
+
+    def take(self, index: Tensor) -> "_Spans":
+        # One gather of the four stacked columns (index_select is much faster than [] on CPU).
+        return _Spans(*torch.stack([self.gauss, self.row, self.x0, self.x1]).index_select(1, index))
 
 
 def _row_spans(means2d, conics, cov2d, opacities, depths, visible, width, height) -> _Spans | None:
@@ -123,17 +127,16 @@ def _row_spans(means2d, conics, cov2d, opacities, depths, visible, width, height
     first = torch.repeat_interleave(counts.cumsum(0) - counts, counts)
     y = y0.repeat_interleave(counts) + torch.arange(owner.shape[0], device=owner.device) - first
     # Solve a dx^2 + 2 b dx dy + c dy^2 <= q_max for dx on this row.
-    a, b, c = conics.reshape(-1, 3)[owner].unbind(-1)
-    mx, my = means2d.reshape(-1, 2)[owner].unbind(-1)
+    a, b, c = conics.reshape(-1, 3).index_select(0, owner).unbind(-1)
+    mx, my = means2d.reshape(-1, 2).index_select(0, owner).unbind(-1)
     dy = y.to(mx.dtype) + 0.5 - my
-    disc = (a * q_max.reshape(-1)[owner] - dy * dy * (a * c - b * b)).clamp_min(0)
+    disc = (a * q_max.reshape(-1).index_select(0, owner) - dy * dy * (a * c - b * b)).clamp_min(0)
     centre = mx - b * dy / a
     half = torch.sqrt(disc) / a
     x0 = torch.ceil(centre - half - 0.5).clamp(0, width).long()
     x1 = torch.floor(centre + half - 0.5).clamp(-1, width - 1).long()
-    nonempty = (x0 <= x1).nonzero()[:, 0]
     row = y + (owner // num_gauss) * height
-    return _Spans(owner[nonempty], row[nonempty], x0[nonempty], x1[nonempty])
+    return _Spans(owner, row, x0, x1).take((x0 <= x1).nonzero()[:, 0])
 
 
 def _plan_bands(spans: _Spans, num_rows: int, budget: int) -> list[tuple[int, int]]:
@@ -154,7 +157,60 @@ def _plan_bands(spans: _Spans, num_rows: int, budget: int) -> list[tuple[int, in
 
 
 def _composite_band(packed: Tensor, spans: _Spans, width: int, height: int, num_pixels: int) -> Tensor:
-    """(num_pixels, F+1) weighted feature sums (last column: alpha) of one band."""
+    """(num_pixels, F+1) weighted feature sums (last column: alpha) of one band.
+
+    The band's spans are taken in depth slabs (contiguous runs of the depth-sorted spans,
+    each slab twice the fragments of the previous one). The log-transmittance after each
+    slab is carried to the next, and fragments on pixels already below the 1e-4
+    transmittance are dropped before any work is done on them: the vectorised form of
+    3DGS's early termination, exact because such fragments could never contribute.
+    """
+    log_t = packed.new_zeros(num_pixels, dtype=torch.float64)  # log transmittance so far
+    out = packed.new_zeros(num_pixels, packed.shape[1] - 6)
+    widths = spans.x1 - spans.x0 + 1
+    for start, stop in _depth_slabs(widths):
+        slab = _Spans(spans.gauss[start:stop], spans.row[start:stop], spans.x0[start:stop], spans.x1[start:stop])
+        if start > 0:
+            with torch.no_grad():
+                slab, live = _drop_finished(slab, log_t.detach(), width)
+            if slab.count == 0:
+                break
+        else:
+            live = None
+        contribution, slab_log_keep, pixel = _composite_slab(packed, slab, live, log_t, width, height)
+        out = out + contribution
+        log_t = log_t.index_add(0, pixel, slab_log_keep)
+    return out
+
+
+_LOG_T_MIN = float(torch.log(torch.tensor(TRANSMITTANCE_MIN, dtype=torch.float64)))
+_FIRST_SLAB_FRAGMENTS = 1 << 18
+
+
+def _depth_slabs(widths: Tensor) -> list[tuple[int, int]]:
+    """Split depth-ordered spans into runs of growing fragment counts."""
+    ends = widths.cumsum(0)
+    total = int(ends[-1]) if ends.numel() else 0
+    slabs, start, target = [], 0, _FIRST_SLAB_FRAGMENTS
+    while start < widths.shape[0]:
+        done_before = int(ends[start - 1]) if start > 0 else 0
+        stop = int(torch.searchsorted(ends, done_before + target, right=True))
+        stop = min(max(stop, start + 1), widths.shape[0])
+        slabs.append((start, stop))
+        start, target = stop, target * 2
+    return slabs if total else []
+
+
+def _drop_finished(slab: _Spans, log_t: Tensor, width: int) -> tuple[_Spans, Tensor]:
+    """Remove spans all of whose pixels are finished (T < 1e-4); return the live mask too."""
+    live = log_t >= _LOG_T_MIN
+    live_before = torch.nn.functional.pad(live.to(torch.int32).cumsum(0), (1, 0))
+    first = slab.row * width + slab.x0
+    live_count = live_before.index_select(0, slab.row * width + slab.x1 + 1) - live_before.index_select(0, first)
+    return slab.take((live_count > 0).nonzero()[:, 0]), live
+
+
+def _composite_slab(packed, spans: _Spans, live, log_t, width, height):
     with torch.no_grad():
         widths = spans.x1 - spans.x0 + 1
         owner = torch.repeat_interleave(torch.arange(spans.count, device=widths.device), widths)
@@ -163,8 +219,11 @@ def _composite_band(packed: Tensor, spans: _Spans, width: int, height: int, num_
         frag_row = spans.row.index_select(0, owner)
         frag_gauss = spans.gauss.index_select(0, owner)
         pixel = frag_row * width + frag_x
+        if live is not None:
+            keep = live.index_select(0, pixel).nonzero()[:, 0]
+            frag_gauss, frag_x, frag_row, pixel = torch.stack([frag_gauss, frag_x, frag_row, pixel]).index_select(1, keep)
         # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
-        key = pixel.int() if num_pixels < 2**31 else pixel
+        key = pixel.int() if log_t.shape[0] < 2**31 else pixel
         order = torch.sort(key, stable=True).indices
         frag_gauss, frag_x, frag_row, pixel = torch.stack([frag_gauss, frag_x, frag_row, pixel]).index_select(1, order)
         is_first = torch.ones_like(pixel, dtype=torch.bool)
@@ -187,9 +246,10 @@ def _composite_band(packed: Tensor, spans: _Spans, width: int, height: int, num_
     log_keep = torch.log1p(-alpha).double()
     before = log_keep.cumsum(0) - log_keep  # sum of log(1 - alpha) of everything earlier
     segment_offset = before.index_select(0, first_index).repeat_interleave(run_lengths)
-    trans_before = torch.exp(before - segment_offset).to(alpha.dtype)
+    log_before = before - segment_offset + log_t.index_select(0, pixel)
+    trans_before = torch.exp(log_before).to(alpha.dtype)
     with torch.no_grad():
         contributes = trans_before * (1 - alpha) >= TRANSMITTANCE_MIN
     weight = alpha * trans_before * contributes
     values = weight[:, None] * features
-    return values.new_zeros(num_pixels, values.shape[1]).index_add(0, pixel, values)
+    return values.new_zeros(log_t.shape[0], values.shape[1]).index_add(0, pixel, values), log_keep, pixel
