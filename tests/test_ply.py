@@ -208,3 +208,20 @@ def test_cloud_is_a_dataclass_with_base_colours(tmp_path):
     cloud = read_ply(write_ply(tmp_path / "c.ply", **g))
     assert isinstance(cloud, GaussianCloud)
     np.testing.assert_allclose(cloud.colors, np.clip(0.28209479177387814 * g["sh"][:, 0] + 0.5, 0, 1), atol=1e-6)
+
+
+def test_formats_import_without_torch(tmp_path):
+    """Blender uses these modules without torch: importing torch here must not happen."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['torch'] = None\n"  # any 'import torch' now raises ImportError
+            "from yonosplat.io.ply import read_ply, write_ply\n"
+            "from yonosplat.io.cameras import read_transforms, write_camera_files\n"
+            "import numpy as np\n"
+            f"write_ply({str(tmp_path / 'x.ply')!r}, means=np.zeros((2, 3)), scales=np.ones((2, 3)),"
+            " rotations=np.tile([1.0, 0, 0, 0], (2, 1)), opacities=np.full(2, 0.5), sh=np.zeros((2, 1, 3)))\n"
+            f"print(read_ply({str(tmp_path / 'x.ply')!r}).num_gaussians)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "2"

@@ -1,10 +1,11 @@
 """Front-to-back alpha compositing of projected Gaussians, vectorised over pixels.
 
 Work is organised per *fragment*: one (Gaussian, pixel) pair where the Gaussian's alpha
-reaches 1/255; each Gaussian's fragments are found row by row by solving its ellipse
-q <= 2 ln(255 o) for the pixel span, so no pixel outside it is evaluated. Fragments are sorted by (pixel, depth), and the
-transmittance in front of each fragment is a segmented cumulative product, computed as
-a cumulative sum of log(1 - alpha) in float64. This gives exactly the 3DGS rule
+reaches 1/255. Each Gaussian's fragments are found row by row by solving its ellipse
+q <= 2 ln(255 o) for the pixel span, so no pixel outside it is evaluated. Fragments are
+sorted by (pixel, depth), and the transmittance in front of each fragment is a segmented
+cumulative product, computed as a cumulative sum of log(1 - alpha) in float64. This
+gives exactly the 3DGS rule
 
     for each Gaussian of a pixel, nearest first:
         alpha = min(0.99, o * exp(-q / 2));  skip if alpha < 1/255
@@ -15,9 +16,12 @@ without a Python loop over Gaussians or pixels: since T only decreases, "stop at
 first Gaussian that would push T below 1e-4" equals "drop every fragment whose
 T-after is below 1e-4".
 
-Image rows are grouped into bands of whole 16-pixel tile rows so that the fragments of
-one band fit a memory budget; with gradients enabled each band is checkpointed, so
-backward memory is one band's worth, not the whole image's.
+Two loops keep memory and work down, neither over Gaussians or pixels:
+  * image rows are grouped into bands of whole 16-pixel tile rows so that one band's
+    fragments fit a memory budget; with gradients on, each band is checkpointed, so
+    backward memory is one band's worth, not the whole image's;
+  * within a band, Gaussians are taken in depth slabs, and fragments on pixels whose
+    transmittance already fell below 1e-4 are dropped (3DGS's early termination).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tens
     """Composite C cameras' projected Gaussians.
 
     means2d (C,N,2), conics (C,N,3), opacities (N,), features (C,N,F), depths (C,N)
-    (sort order only), visible (C,N), cov2d (C,N,3) (bounding boxes only).
+    (sort order only), visible (C,N), cov2d (C,N,3) (row extents only).
     Returns accumulated features (C,H,W,F) and alpha (C,H,W).
     """
     num_cams, num_gauss = visible.shape
