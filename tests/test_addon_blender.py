@@ -551,6 +551,7 @@ if __name__ != "__main__":
         assert r["splat_is_marked"] and r["splat_points"] > 0
         assert r["render"] == [80, 60]  # the input images' size
         assert f"{r['splat_points']:,} Gaussians from 2 views" in r["summary"]
+        assert "model: tiny" in r["summary"] and "UNTRAINED" in r["summary"]  # the tiny preset is untrained
 
     def test_reconstruct_from_video_packs_the_frames_as_backgrounds(results):
         r = scenario(results, "reconstruct_video")

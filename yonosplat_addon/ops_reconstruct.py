@@ -144,11 +144,14 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
             return {"CANCELLED"}
         recon = outcome.reconstruction
         s.progress = 1.0
+        untrained = recon.info.get("model_trained") is False
         s.last_summary = (
             f"{recon.num_gaussians:,} Gaussians from {recon.num_views} views in {job.elapsed:.1f} s "
-            f"-> collection '{collection.name}'"
+            f"-> collection '{collection.name}'; model: {recon.info.get('model', 'unknown')}"
+            + (" - UNTRAINED, the result is meaningless: download the official weights or choose a checkpoint"
+               if untrained else "")
         )
-        self.report({"INFO"}, f"YoNoSplat: {s.last_summary}")
+        self.report({"WARNING" if untrained else "INFO"}, f"YoNoSplat: {s.last_summary}")
         return {"FINISHED"}
 
     def _start(self, context) -> jobs.ReconstructionJob:
