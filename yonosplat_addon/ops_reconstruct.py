@@ -44,7 +44,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
     checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Empty: the default model")
     device: EnumProperty(name="Device", items=properties.DEVICES, default="auto")
     prune_threshold: FloatProperty(name="Prune Below", min=0.0, max=1.0, default=0.005, precision=4)
-    preview_density: FloatProperty(name="Preview Density", min=0.001, max=1.0, default=1.0)
+    preview_density: FloatProperty(name="Preview Density", min=0.001, max=1.0, default=0.2)
     z_up: BoolProperty(name="Z-Up", default=True)
     model_preset: StringProperty(name="Model Preset", options={"HIDDEN", "SKIP_SAVE"})
 

@@ -49,7 +49,7 @@ class YONOSPLAT_PG_settings(bpy.types.PropertyGroup):
         description="Drop Gaussians whose opacity is below this value",
     )
     preview_density: FloatProperty(
-        name="Preview Density", default=1.0, min=0.001, max=1.0, subtype="FACTOR",
+        name="Preview Density", default=0.2, min=0.001, max=1.0, subtype="FACTOR",
         description="Fraction of splats drawn in the viewport; renders always use all of them",
     )
     z_up: BoolProperty(
