@@ -60,11 +60,16 @@ class Splats:
         return int(round(self.sh.shape[1] ** 0.5)) - 1
 
 
+DEFAULT_DEPTH_RANGE = (0.01, 1e10)
+
+
 def render_splats(splats: Splats, c2w: Tensor, K: Tensor, width: int, height: int, means: Tensor | None = None,
-                  sh: Tensor | None = None, background: Tensor | None = None) -> Tensor:
+                  sh: Tensor | None = None, background: Tensor | None = None,
+                  depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE) -> Tensor:
     """(C, H, W, 3) images of ``splats`` seen by c2w (C, 4, 4) cameras with pixel K (C, 3, 3).
 
-    ``means``/``sh`` override the stored ones (the tensors being optimised).
+    ``means``/``sh`` override the stored ones (the tensors being optimised); Gaussians
+    outside ``depth_range`` (near, far) in camera z are not drawn.
     """
     from ..render import rasterize
 
@@ -76,7 +81,8 @@ def render_splats(splats: Splats, c2w: Tensor, K: Tensor, width: int, height: in
         colors, degree = sh, splats.sh_degree
     backgrounds = None if background is None else background.expand(c2w.shape[0], 3)
     rendered, _, _ = rasterize(means, splats.quats, splats.scales, splats.opacities, colors, invert_rigid(c2w), K,
-                               int(width), int(height), sh_degree=degree, backgrounds=backgrounds)
+                               int(width), int(height), sh_degree=degree, backgrounds=backgrounds,
+                               near_plane=float(depth_range[0]), far_plane=float(depth_range[1]))
     return rendered
 
 
@@ -127,8 +133,8 @@ class AlignResult:
 
 def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, lr: float = 0.005,
                        lpips_weight: float = 0.0, lpips_model=None, final_lr_fraction: float = 1.0,
-                       background: Tensor | None = None, progress: Progress | None = None,
-                       cancel=None) -> AlignResult:
+                       background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
+                       progress: Progress | None = None, cancel=None) -> AlignResult:
     """Fit each target camera's pose to its image with the Gaussians held fixed.
 
     target_c2w_init (T, 4, 4) OpenCV c2w in the Gaussians' frame; K (T, 3, 3) pixels of
@@ -154,7 +160,8 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     for step in range(steps + 1):
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation, translation)
-        rendered = render_splats(splats, c2w, intrinsics, width, height, background=background)
+        rendered = render_splats(splats, c2w, intrinsics, width, height, background=background,
+                                 depth_range=depth_range)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:  # the last pass only measures the final loss
@@ -181,7 +188,7 @@ class PostOptResult:
 def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: float = 0.005,
                   lr_means: float = 1.6e-3, lr_colors: float = 2.5e-3, scene_scale: float = 1.0,
                   fix_first_pose: bool = True, lpips_weight: float = 0.0, lpips_model=None,
-                  background: Tensor | None = None,
+                  background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
                   progress: Progress | None = None, cancel=None) -> PostOptResult:
     """Jointly refine context camera corrections, Gaussian means and SH colours.
 
@@ -216,7 +223,8 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
     for step in range(steps + 1):
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation * free, translation * free)
-        rendered = render_splats(splats, c2w, intrinsics, width, height, means=means, sh=sh, background=background)
+        rendered = render_splats(splats, c2w, intrinsics, width, height, means=means, sh=sh, background=background,
+                                 depth_range=depth_range)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:

@@ -42,6 +42,8 @@ from .refine import Splats, align_target_poses, post_optimize, render_splats
 
 Progress = Callable[[str, float], None]
 METRICS_FILE = "metrics.json"
+# Near and far planes in the dataset's units (RE10K convention of pixelSplat and its successors).
+DATASET_DEPTH_RANGE = (0.1, 100.0)
 TABLE_FILE = "table.md"
 
 
@@ -121,11 +123,26 @@ def _target_start_poses(gt_context: np.ndarray, gt_targets: np.ndarray,
     relative = torch.linalg.inv(scaled[0]) @ scaled
     if predicted_context is None:
         return relative[len(gt_context):].numpy()
-    predicted_scale = float(max_pairwise_distance(torch.from_numpy(predicted_context).double()))
-    if not math.isfinite(predicted_scale) or predicted_scale < 1e-8:
-        predicted_scale = 1.0
+    predicted_scale = _predicted_scale(predicted_context)
     relative[:, :3, 3] *= predicted_scale
     return relative[len(gt_context):].numpy()
+
+
+def _predicted_scale(predicted_context: np.ndarray) -> float:
+    """The predicted context baseline (largest camera distance); 1 when degenerate."""
+    scale = float(max_pairwise_distance(torch.from_numpy(predicted_context).double()))
+    return scale if math.isfinite(scale) and scale > 1e-8 else 1.0
+
+
+def _scene_depth_range(settings: EvalSettings, gt_context: np.ndarray, predicted_context: np.ndarray):
+    """The dataset's near/far planes in the frame the scene is rendered in."""
+    if not settings.pose_free:
+        return DATASET_DEPTH_RANGE
+    _, scale = normalize_poses(torch.from_numpy(gt_context).double())
+    factor = 1.0 / float(scale)
+    if settings.rescale_targets:
+        factor *= _predicted_scale(predicted_context)
+    return (DATASET_DEPTH_RANGE[0] * factor, DATASET_DEPTH_RANGE[1] * factor)
 
 
 def _save_png(path: Path, image: np.ndarray) -> None:
@@ -177,12 +194,14 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
 
     splats = Splats.from_any(scene, device)
     context_c2w = torch.from_numpy(scene.c2w).float().to(device)
+    depth_range = _scene_depth_range(settings, record.c2w[context], scene.c2w.astype(np.float64))
     if settings.post_opt_steps > 0:
         t = time.perf_counter()
         scale = float(max_pairwise_distance(context_c2w)) if len(context) > 1 else 1.0
         optimised = post_optimize(splats, context_c2w, torch.from_numpy(scene.model_intrinsics).float().to(device),
                                   scene.images, steps=settings.post_opt_steps, scene_scale=max(scale, 1e-6),
-                                  lpips_weight=lpips_weight, lpips_model=lpips.model, cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
+                                  lpips_weight=lpips_weight, lpips_model=lpips.model, depth_range=depth_range,
+                                  cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
         splats, context_c2w = optimised.splats, optimised.c2w
         times["post_opt_s"] = optimised.seconds
 
@@ -196,6 +215,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
             aligned = align_target_poses(splats, start_poses, K, ground_truth.permute(0, 2, 3, 1),
                                          steps=settings.align_steps, lr=settings.align_lr,
                                          lpips_weight=lpips_weight, lpips_model=lpips.model,
+                                         depth_range=depth_range,
                                          cancel=cancel,
                                          progress=lambda s, f: report(s, 0.7 + 0.2 * f))
             target_c2w = aligned.c2w
@@ -212,7 +232,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         raise Cancelled("evaluation cancelled")
     t = time.perf_counter()
     with torch.no_grad():
-        rendered = render_splats(splats, target_c2w, K, width, height).clamp(0, 1)
+        rendered = render_splats(splats, target_c2w, K, width, height, depth_range=depth_range).clamp(0, 1)
     times["render_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -228,6 +248,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
     }
     entry["gaussians"] = scene.num_gaussians
     entry["refine_lpips_weight"] = lpips_weight
+    entry["depth_range"] = [float(d) for d in depth_range]
     times["total_s"] = time.perf_counter() - start
     entry["times"] = times
     report("scene done", 1.0)
