@@ -149,3 +149,31 @@ def test_alignment_with_an_lpips_term(tmp_path):
     start = true_c2w @ pose_delta(torch.tensor([[0.02, 0.0, 0.0]]), torch.tensor([[0.05, 0.0, 0.0]]))
     result = align_target_poses(splats, start, K, image, steps=3, lpips_weight=0.5, lpips_model=metric)
     assert result.losses[-1] < result.losses[0]
+
+
+def test_refine_a_real_reconstruction_from_the_network():
+    """The path `yonosplat reconstruct --refine` takes: a network's Reconstruction, posed in
+    the caller's frame and units, refined against its own input crops."""
+    import dataclasses as dc
+
+    from yonosplat import reconstruct
+    from yonosplat.model import YoNoSplat, get_preset
+
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = YoNoSplat(dc.replace(get_preset("tiny"), image_size=(28, 42))).eval()
+    truth = _scene(4, count=200)
+    c2w = torch.stack([torch.eye(4), torch.eye(4)])
+    c2w[1, :3, 3] = torch.tensor([0.5, 0.0, 0.0])
+    K = torch.tensor([[38.0, 0, 21], [0, 38.0, 14], [0, 0, 1]]).expand(2, 3, 3)
+    with torch.no_grad():
+        images = (render_splats(truth, c2w, K, 42, 28).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    # Caller units ten times larger than the renders': the rates must follow the scale.
+    poses = c2w.double().numpy()
+    poses[:, :3, 3] *= 10
+    scene = reconstruct(model, list(images), intrinsics=K.double().numpy(), c2w=poses)
+    refined = refine_reconstruction(scene, steps=5)
+    report = refined.info["refine"]
+    assert report["context_psnr_after"] > report["context_psnr_before"]
+    assert refined.num_gaussians == scene.num_gaussians
+    np.testing.assert_allclose(refined.c2w[0], scene.c2w[0])  # view 0 anchors the frame
