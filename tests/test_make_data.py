@@ -118,6 +118,19 @@ def test_bad_arguments_get_clear_errors(tmp_path):
     assert "--scenes must be at least 1" in result.stderr and "--frames must be at least 2" in result.stderr
 
 
+def test_python_without_bpy_gets_clear_error(tmp_path, monkeypatch, capsys):
+    # Stand in for an interpreter without the bpy wheel: only the lookup of bpy fails.
+    import importlib.util
+
+    from yonosplat import cli
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "bpy" else real_find_spec(name, *a))
+    assert cli.main(["make-data", "--out", str(tmp_path / "x"), "--scenes", "1"]) == 2
+    assert "bpy is not importable in" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_extending_with_other_settings_is_refused(tiny_dataset):
     out, _ = tiny_dataset
     result = _run(["--out", str(out), *TINY[:2], "--frames", "6", *TINY[4:]], timeout=60)
