@@ -242,10 +242,13 @@ def main() -> None:
     machine = f"{platform.node()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     new = {}
     if not args.skip_transfer:
-        for k in (1, 16):
-            entry = bench_transfer(1_000_000, k, args.repeats)
+        # 1M Gaussians at SH degree 0 (the model's output) and 3; and 6 views x 224 x 224,
+        # the size of the overhead case's result, to compare with its run time.
+        for count, k, name in ((1_000_000, 1, "transfer_1M_sh1"), (1_000_000, 16, "transfer_1M_sh16"),
+                               (6 * 224 * 224, 1, "transfer_6_views_224")):
+            entry = bench_transfer(count, k, args.repeats)
             entry["machine"] = machine
-            new[f"transfer_1M_sh{k}{args.tag}"] = entry
+            new[f"{name}{args.tag}"] = entry
             print(json.dumps(entry, indent=1))
     if not args.skip_overhead:
         with tempfile.TemporaryDirectory() as folder:
