@@ -98,9 +98,12 @@ def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
     arrays = dict(means=means, opacities=opacities, sh=sh)
     write_scale_rot = timed(lambda: write_ply(path, scales=scales, rotations=quats, **arrays), repeats)
     write_cov = timed(lambda: write_ply(path, covariances=covs, **arrays), repeats)
+    # A Reconstruction carries both: covariances checked against its scales/rotations.
+    write_rec = timed(lambda: write_ply(path, covariances=covs, scales=scales, rotations=quats, **arrays), repeats)
     read = timed(lambda: read_ply(path), repeats)
     return {"gaussians": n, "sh_degree": degree, "file_mb": round(path.stat().st_size / 2**20, 1),
-            "write_from_scales_rotations_s": write_scale_rot, "write_from_covariances_s": write_cov, "read_s": read}
+            "write_from_scales_rotations_s": write_scale_rot, "write_from_covariances_s": write_cov,
+            "write_reconstruction_s": write_rec, "read_s": read}
 
 
 def bench_render_command(n: int, size: int, frames: int, folder: Path) -> dict:
@@ -175,11 +178,13 @@ def to_markdown(r: dict) -> str:
         lines.append(f"| {row['gaussians']:,} | {row['forward_s']:.2f} | {row['forward_backward_s']:.2f} | "
                      f"{row['mean_alpha']:.3f} |")
     lines += ["", "## PLY, 1M Gaussians (target: read and write < 1 s each)", "",
-              "| SH degree | file (MB) | write from scales+rotations (s) | write from covariances (s) | read (s) |",
-              "|---|---|---|---|---|"]
+              "| SH degree | file (MB) | write, scales+rotations (s) | write, covariances only (eigh) (s) | "
+              "write, Reconstruction (covariances checked against its rotations) (s) | read (s) |",
+              "|---|---|---|---|---|---|"]
     for row in r["ply"]:
         lines.append(f"| {row['sh_degree']} | {row['file_mb']} | {row['write_from_scales_rotations_s']:.2f} | "
-                     f"{row['write_from_covariances_s']:.2f} | {row['read_s']:.2f} |")
+                     f"{row['write_from_covariances_s']:.2f} | {row['write_reconstruction_s']:.2f} | "
+                     f"{row['read_s']:.2f} |")
     c = r["render_command"]
     lines += ["", f"## yonosplat render frame loop: {c['gaussians']:,} Gaussians at {c['width']}x{c['height']}", "",
               f"{c['frames']} frames in {c['render_and_write_s']:.2f} s = **{c['frames_per_s']:.3f} frames/s** "

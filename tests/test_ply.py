@@ -81,6 +81,18 @@ def test_reconstruction_rotations_come_from_world_covariance(tmp_path):
     assert not np.allclose(cloud.rotations, rec.rotations)
 
 
+def test_consistent_rotations_are_kept_and_wrong_ones_recomputed(tmp_path):
+    g = random_gaussians(100, 0, seed=6)
+    cov = covariances_of(g["scales"], g["rotations"])
+    rotations = g["rotations"].copy()
+    rotations[::2] = [1, 0, 0, 0]  # half of them disagree with the covariance
+    cloud = read_ply(write_ply(tmp_path / "m.ply", means=g["means"], covariances=cov, scales=g["scales"],
+                               rotations=rotations, opacities=g["opacities"], sh=g["sh"]))
+    np.testing.assert_allclose(cloud.covariances(), cov, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
+    np.testing.assert_array_equal(cloud.rotations[1::2], g["rotations"][1::2])  # the consistent ones, as given
+    assert not np.allclose(cloud.rotations[::2], [1, 0, 0, 0])
+
+
 def test_numpy_rotation_helpers_invert_each_other():
     rng = np.random.default_rng(1)
     q = rng.normal(size=(1000, 4))

@@ -73,10 +73,11 @@ def write_ply(path: str | os.PathLike, data=None, *, means=None, scales=None, ro
               opacities=None, sh=None, extra: dict[str, np.ndarray] | None = None) -> Path:
     """Write Gaussians as a binary 3DGS PLY (atomically) and return the path.
 
-    ``data`` may be a `Reconstruction` (rotations and scales are then recomputed from its
-    world covariances) or a `GaussianCloud`; otherwise pass arrays: means (N,3),
-    opacities (N,) in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and either
-    covariances (N,3,3) or scales (N,3) + rotations (N,4) wxyz in the world frame.
+    ``data`` may be a `Reconstruction` (its world covariances decide the stored scales and
+    rotations) or a `GaussianCloud`; otherwise pass arrays: means (N,3), opacities (N,)
+    in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and covariances (N,3,3) and/or
+    scales (N,3) + rotations (N,4) wxyz in the world frame. With both, the covariances win:
+    rows whose scales/rotations do not reproduce them are eigen-decomposed.
     """
     if data is not None:
         if isinstance(data, GaussianCloud):
@@ -84,6 +85,8 @@ def write_ply(path: str | os.PathLike, data=None, *, means=None, scales=None, ro
             extra = dict(data.extra) if extra is None else extra
         elif hasattr(data, "covariances") and hasattr(data, "view_index"):  # a Reconstruction
             means, covariances, opacities, sh = data.means, data.covariances, data.opacities, data.sh
+            # Its world-frame scales/rotations are only used where they reproduce the covariance.
+            scales, rotations = data.scales, data.rotations
         else:
             raise InputError(f"write_ply({path}): expected a Reconstruction or GaussianCloud, got {type(data).__name__}")
     table = _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra or {})
@@ -122,7 +125,7 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
             fail(f"covariances must be ({n}, 3, 3), got {covariances.shape}")
         if not np.isfinite(covariances).all():
             fail("covariances contain NaN or infinite values")
-        scales, rotations = covariance_to_scale_rotation(covariances)
+        scales, rotations = _scales_rotations_of(covariances, scales, rotations)
     elif scales is None or rotations is None:
         fail("pass covariances, or both scales and rotations")
     scales = np.asarray(scales, dtype=np.float64)
@@ -168,6 +171,29 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
     for name, values in extra_columns:
         full[name] = values
     return full
+
+
+def _scales_rotations_of(covariances: np.ndarray, scales, rotations) -> tuple[np.ndarray, np.ndarray]:
+    """Scales and world rotations that reproduce ``covariances``.
+
+    Candidate scales/rotations (a Reconstruction carries both) are kept for the rows where
+    R diag(s^2) R^T matches the covariance to 1e-4 relative; every other row is
+    eigen-decomposed. The covariance is the authority either way; the check just avoids
+    a million-row eigen-decomposition when the answer is already known.
+    """
+    n = covariances.shape[0]
+    if scales is None or rotations is None or np.shape(scales) != (n, 3) or np.shape(rotations) != (n, 4):
+        return covariance_to_scale_rotation(covariances)
+    scales = np.asarray(scales, dtype=np.float64)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    rs = quat_to_matrix(rotations) * scales[:, None, :]
+    rebuilt = rs @ np.swapaxes(rs, -1, -2)
+    size = np.abs(covariances).max(axis=(1, 2))
+    bad = ~(np.abs(rebuilt - covariances).max(axis=(1, 2)) <= 1e-4 * size + 1e-30)
+    if bad.any():
+        scales, rotations = scales.copy(), rotations.copy()
+        scales[bad], rotations[bad] = covariance_to_scale_rotation(covariances[bad])
+    return scales, rotations
 
 
 def _unit_quaternions(quats: np.ndarray) -> np.ndarray:
