@@ -119,7 +119,7 @@ def test_not_json_is_a_clear_error(tmp_path):
 
 def test_colmap_text_round_trip(tmp_path):
     c2w, Ks, sizes = random_cameras(4, seed=3)
-    names = ["b.png", "a.png", "d.png", "c.png"]
+    names = ["b.png", "a.png", "d 2.png", "c.png"]
     points = np.random.default_rng(0).normal(size=(50, 3))
     colors = np.random.default_rng(1).uniform(size=(50, 3))
     folder = write_colmap_text(tmp_path / "sparse" / "0", c2w, Ks, sizes, names, points, colors)

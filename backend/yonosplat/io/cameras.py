@@ -182,8 +182,9 @@ def write_colmap_text(folder: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray
     w2c = np.linalg.inv(c2w)
     qvecs = matrix_to_quat(w2c[:, :3, :3])
     for i, name in enumerate(image_names):
-        if any(ch.isspace() for ch in str(name)):
-            raise InputError(f"{folder}: COLMAP image names cannot contain spaces: {name!r}")
+        if "\n" in str(name) or "\r" in str(name) or not str(name).strip():
+            raise InputError(f"{folder}: COLMAP image name {name!r} is empty or holds a line break")
+        # Names with spaces are written as they are (the name is the rest of the line).
         K, (w, h) = Ks[i], sizes[i]
         cam_lines.append(f"{i + 1} PINHOLE {int(w)} {int(h)} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}")
         q, t = qvecs[i], w2c[i, :3, 3]
