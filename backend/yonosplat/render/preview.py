@@ -12,7 +12,7 @@ from PIL import Image
 from ..io.atomic import atomic_write
 
 
-def render_preview(reconstruction, path: str | os.PathLike, max_views: int = 4, tile_size: int = 384,
+def render_preview(reconstruction, path: str | os.PathLike, max_views: int = 3, tile_size: int = 256,
                    background=(0.0, 0.0, 0.0)) -> Path:
     """Render the first ``max_views`` input views of ``reconstruction`` (at most
     ``tile_size`` pixels on the longer side each), place them in a row and write a PNG.
