@@ -120,6 +120,7 @@ def test_corrupt_chunk_raises_error_naming_the_file(tmp_path):
         re10k.read_chunk(garbage)
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # torch notes the foreign pickle's protocol
 def test_chunk_with_arbitrary_pickled_objects_is_refused(tmp_path):
     # A plain pickle of a class instance: loading it would import and construct foreign code.
     path = tmp_path / "evil.torch"

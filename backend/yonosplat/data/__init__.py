@@ -5,6 +5,7 @@
     scenes.py      SceneRecord, the representation both readers return
     sampling.py    farthest-point context sampling within a frame gap, target choice
     dataset.py     the torch Dataset for training (layout detection, crops, normalisation, flips)
+    procedural.py  fast ray-cast training scenes in torch (the lead's; written as RE10K chunks)
 
 Synthetic data comes from ``yonosplat make-data`` (commands/make_data.py), which renders
 with Blender in a child process (yonosplat_addon/datagen) and writes both formats.
