@@ -22,8 +22,19 @@ ADDON = REPO / "yonosplat_addon"
 CLI = [sys.executable, "-m", "yonosplat.cli", "make-data"]
 TINY = ["--scenes", "1", "--frames", "4", "--size", "64", "--samples", "4", "--seed", "3", "--test-fraction", "0"]
 
-sys.path.insert(0, str(ADDON))
-from datagen import camera_paths  # noqa: E402  (numpy only: no bpy in this process)
+
+
+def _load_camera_paths():
+    """datagen/camera_paths.py by file (numpy only), without putting yonosplat_addon/ on sys.path."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("datagen_camera_paths", ADDON / "datagen" / "camera_paths.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+camera_paths = _load_camera_paths()
 
 
 def _run(args, timeout=300):
