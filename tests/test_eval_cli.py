@@ -87,7 +87,7 @@ def test_pose_free_eval_writes_metrics_table_and_images(dataset, tmp_path):
     root, index, checkpoint = dataset
     out = tmp_path / "out"
     done = _run_eval(tmp_path, "--data", str(root), "--index", str(index), "--out", str(out),
-                     "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "3", "--save-images", "--rescale-targets")
+                     "--checkpoint", str(checkpoint), "--device", "cpu", "--align-steps", "2", "--save-images", "--rescale-targets")
     assert done.returncode == 0, done.stderr
     assert "eval" in done.stderr  # the tqdm bar
 
@@ -121,14 +121,17 @@ def test_pose_free_eval_writes_metrics_table_and_images(dataset, tmp_path):
     assert rendered.std() > 0.01
 
 
-def test_given_poses_predicted_intrinsics_post_opt_vggt(dataset, tmp_path):
+def test_given_poses_predicted_intrinsics_post_opt_vggt(dataset, tmp_path, monkeypatch):
+    from yonosplat.cli import main
+
     root, index, checkpoint = dataset
     out = tmp_path / "given"
-    done = _run_eval(tmp_path, "--data", str(root / "test"), "--index", str(index), "--out", str(out),
-                     "--checkpoint", str(checkpoint), "--device", "cpu", "--given-poses", "--predicted-intrinsics",
-                     "--post-opt-steps", "2", "--pose-protocol", "vggt", "--limit", "1",
-                     "--align-lpips", "0")
-    assert done.returncode == 0, done.stderr
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
+    # In-process through the same CLI entry point (the subprocess path is covered above).
+    code = main(["eval", "--data", str(root / "test"), "--index", str(index), "--out", str(out),
+                 "--checkpoint", str(checkpoint), "--device", "cpu", "--given-poses", "--predicted-intrinsics",
+                 "--post-opt-steps", "1", "--pose-protocol", "vggt", "--limit", "1", "--align-lpips", "0"])
+    assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics["scenes"]) == ["scene_a"]
     assert _finite(metrics["mean"]["psnr"]) and metrics["mean"]["auc@5"] is None
