@@ -252,10 +252,8 @@ def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras:
     width, height = prepared.model_size
     focal_model = out.focal[0].double().cpu().numpy() * [width, height]
     model_K = prepared.model_intrinsics
-    if model_K is None:  # the predicted focal with a centred principal point
-        model_K = np.zeros((views, 3, 3))
-        model_K[:, 0, 0], model_K[:, 1, 1] = focal_model[:, 0], focal_model[:, 1]
-        model_K[:, 0, 2], model_K[:, 1, 2], model_K[:, 2, 2] = width / 2, height / 2, 1
+    if model_K is None:  # the K that conditioned the network: predicted focal, centred principal point
+        model_K = out.intrinsics_used[0].double().cpu().numpy() * np.array([[width], [height], [1.0]])
     original_K = np.stack([prepared.k_to_original(model_K[i], i) for i in range(views)])
     focal_original = np.stack([[focal_model[i, 0] / c.scale_x, focal_model[i, 1] / c.scale_y]
                                for i, c in enumerate(prepared.crops)])

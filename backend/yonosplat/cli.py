@@ -11,6 +11,7 @@ import importlib
 import sys
 
 from . import __version__
+from .errors import Cancelled, YoNoSplatError
 
 # Order is the order shown in --help.
 COMMAND_MODULES = [
@@ -43,7 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UserError, FileNotFoundError, ValueError, PermissionError) as exc:
+    except Cancelled:
+        print(f"yonosplat {args.command}: cancelled", file=sys.stderr)
+        return 130
+    except (UserError, YoNoSplatError, FileNotFoundError, ValueError, PermissionError) as exc:
         print(f"yonosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
