@@ -37,7 +37,7 @@ from ..geometry import max_pairwise_distance, normalize_poses
 from ..io.atomic import atomic_write
 from . import pose as pose_metrics
 from .lpips import LPIPSStatus, load_lpips
-from .metrics import finite_or_none, psnr, ssim, to_batch
+from .metrics import finite_or_none, psnr, ssim
 from .refine import Splats, align_target_poses, post_optimize, render_splats
 
 Progress = Callable[[str, float], None]
