@@ -1,7 +1,7 @@
 """The splat material: emission of the 3DGS colour, mixed with transparency by the
 Gaussian falloff alpha = min(0.99, opacity * exp(-r^2 / 2)), as the 3DGS rasterizer does.
 
-r^2 comes from the quad's `splat_uv` (sigma units, set by the node tree); opacity and
+r^2 comes from the splat's `splat_uv` times its `splat_extent` (sigma units); opacity and
 `splat_color` (SH evaluated towards the active camera by the node tree) come from the
 instance, i.e. the point the quad was instanced on.
 """
@@ -40,8 +40,9 @@ def _build(tree: bpy.types.NodeTree) -> None:
     opacity = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.OPACITY).outputs["Fac"]
     colour = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SPLAT_COLOR).outputs["Vector"]
 
+    extent = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SPLAT_EXTENT).outputs["Fac"]
     u, v, _ = g.separate_xyz(uv)
-    radius_sq = g.add(g.mul(u, u), g.mul(v, v))
+    radius_sq = g.mul(g.add(g.mul(u, u), g.mul(v, v)), g.mul(extent, extent))  # in sigma^2
     falloff = g.math("EXPONENT", g.mul(radius_sq, -0.5))
     alpha = g.math("MINIMUM", g.mul(opacity, falloff), MAX_ALPHA)
     visible = g.math("GREATER_THAN", alpha, MIN_ALPHA - 1e-7)

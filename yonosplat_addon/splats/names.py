@@ -15,17 +15,19 @@ OPACITY = "opacity"  # FLOAT in [0, 1]
 SH_DC = "f_dc"  # FLOAT_VECTOR, SH band 0 per RGB channel (colour = SH_C0 * f_dc + 0.5)
 SH_REST_PREFIX = "sh_rest_"  # sh_rest_0 .. sh_rest_{K-2}: FLOAT_VECTOR, SH coefficient k+1 per channel
 
-# Attribute of the instanced quad: its corner position in units of the Gaussian's sigma.
+# Attribute of the instanced octagon: its position in units of the splat's extent.
 SPLAT_UV = "splat_uv"
 # Instance attribute written by the node tree: the 3DGS colour seen from the active camera.
 SPLAT_COLOR = "splat_color"
+# Instance attribute: how many sigma the splat's unit coordinates stand for.
+SPLAT_EXTENT = "splat_extent"
 
 MODIFIER_NAME = "YoNoSplat Splats"
 NODE_GROUP_NAME = "YoNoSplat Splats"
 MATERIAL_NAME = "YoNoSplat Splat"
 # Bumped whenever the node tree or the material changes, so that an old one saved in a
 # .blend file is rebuilt instead of silently reused.
-SHADING_VERSION = 3
+SHADING_VERSION = 4
 VERSION_PROPERTY = "yonosplat_shading_version"
 
 # Real spherical harmonics normalisation constants (3DGS sign convention: -y, +z, -x ...).

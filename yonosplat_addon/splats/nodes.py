@@ -2,12 +2,12 @@
 
 Per point (as an instance, never realised) it does what a 3DGS rasterizer does:
 project the 3D covariance through the Jacobian of the active camera's perspective
-projection, add 0.3 px^2 of dilation, and place a quad in the plane through the
-Gaussian's mean parallel to the image plane. Offsets in that plane map linearly to
-pixel offsets, so a quad whose local corners are (+-E, +-E) in units of sigma,
-stretched by a square root (Cholesky factor) of the 2D covariance, shows the same
-ellipse the rasterizer draws. The material turns the quad's `splat_uv` into
-alpha = min(0.99, o * exp(-r^2 / 2)).
+projection, add 0.3 px^2 of dilation, and place a flat octagon in the plane through
+the Gaussian's mean parallel to the image plane. Offsets in that plane map linearly
+to pixel offsets, so an octagon around the disc of radius E sigma (E = Extent, or
+less where the splat fades below 1/255 sooner), stretched by a square root (Cholesky
+factor) of the 2D covariance, covers the ellipse the rasterizer draws. The material
+turns the octagon's `splat_uv` into alpha = min(0.99, o * exp(-r^2 / 2)).
 
 Inputs of the modifier:
 - Preview Density: fraction of splats shown in the viewport (a stable random subset).
@@ -30,6 +30,8 @@ fraction of that.
 """
 
 from __future__ import annotations
+
+import math
 
 import bpy
 
@@ -115,10 +117,20 @@ def _build_main(g: NodeGraph, param, out, material) -> None:
     has_camera = g.node("FunctionNodeCompare", {"A": lens.outputs["Focal Length"], "B": 0.0},
                         data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
 
+    # How far (in sigma) a splat is visible: alpha = o exp(-r^2/2) falls below 1/255 at
+    # r^2 = 2 ln(255 o). Trimming each quad there saves Cycles a transparent bounce for
+    # every ray that would only have hit its invisible rim.
+    opacity = _named_attribute(g, names.OPACITY, "FLOAT")
+    visible_radius_sq = g.mul(g.math("LOGARITHM", g.math("MAXIMUM", g.mul(opacity, 255.0), 1e-6), 2.718281828459045),
+                              2.0)
+    extent = g.math("MINIMUM", param["Extent"], g.math("SQRT", g.math("MAXIMUM", visible_radius_sq, 0.0)))
+    ever_visible = g.node("FunctionNodeCompare", {"A": visible_radius_sq, "B": 0.0},
+                          data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
+
     camera_quad = _call(g, _camera_quad_group(), {
         "Object To World": object_to_world, "World To Object": world_to_object, "Camera To World": camera_to_world,
-        "Focal X": fx, "Focal Y": fy, "Dilation": param["Dilation"]})
-    oriented = _call(g, _oriented_quad_group(), {})
+        "Focal X": fx, "Focal Y": fy, "Dilation": param["Dilation"], "Extent": extent})
+    oriented = _call(g, _oriented_quad_group(), {"Extent": extent})
     facing = g.node("FunctionNodeBooleanMath", {0: param["Face Camera"], 1: has_camera}, operation="AND").outputs[0]
     quad_transform = g.node("GeometryNodeSwitch", {"Switch": facing, "False": oriented.outputs["Transform"],
                                                    "True": camera_quad.outputs["Transform"]},
@@ -138,14 +150,16 @@ def _build_main(g: NodeGraph, param, out, material) -> None:
                       data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
     not_facing = g.node("FunctionNodeBooleanMath", {0: facing}, operation="NOT").outputs[0]
     drawable = g.node("FunctionNodeBooleanMath", {0: in_front, 1: not_facing}, operation="OR").outputs[0]
+    drawable = g.node("FunctionNodeBooleanMath", {0: drawable, 1: ever_visible}, operation="AND").outputs[0]
     selected = g.node("FunctionNodeBooleanMath", {0: density_keep, 1: drawable}, operation="AND").outputs[0]
     unselected = g.node("FunctionNodeBooleanMath", {0: selected}, operation="NOT").outputs[0]
 
-    # The quad: corners at (+-Extent, +-Extent), which are also its sigma coordinates.
-    extent_twice = g.mul(param["Extent"], 2.0)
-    grid = g.node("GeometryNodeMeshGrid", {"Size X": extent_twice, "Size Y": extent_twice,
-                                           "Vertices X": 2, "Vertices Y": 2})
-    quad = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": grid.outputs["Mesh"], "Name": names.SPLAT_UV,
+    # The splat shape: an octagon around the unit disc (a square would waste a fifth of
+    # its area, and every ray through it a transparent bounce). Its coordinates are in
+    # units of the splat's extent; the material scales them to sigma.
+    octagon = g.node("GeometryNodeMeshCircle", {"Vertices": 8, "Radius": 1.0 / math.cos(math.pi / 8)},
+                     fill_type="NGON")
+    quad = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": octagon.outputs["Mesh"], "Name": names.SPLAT_UV,
                                                       "Value": g.node("GeometryNodeInputPosition").outputs[0]},
                   data_type="FLOAT_VECTOR", domain="POINT")
     quad = g.node("GeometryNodeSetMaterial", {"Geometry": quad.outputs[0], "Material": material})
@@ -162,7 +176,8 @@ def _build_main(g: NodeGraph, param, out, material) -> None:
                   domain="POINT", mode="ALL")
     coloured = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": kept.outputs[0], "Name": names.SPLAT_COLOR,
                                                           "Value": colour}, data_type="FLOAT_VECTOR", domain="POINT")
-    slim = coloured
+    slim = g.node("GeometryNodeStoreNamedAttribute", {"Geometry": coloured.outputs[0], "Name": names.SPLAT_EXTENT,
+                                                      "Value": extent}, data_type="FLOAT", domain="POINT")
     for pattern in (names.SH_REST_PREFIX + "*", names.SH_DC):
         slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": slim.outputs[0], "Name": pattern})
         slim.inputs["Pattern Mode"].default_value = "Wildcard"
@@ -177,7 +192,7 @@ def _camera_quad_group() -> bpy.types.NodeTree:
     matrix, value = "NodeSocketMatrix", "NodeSocketFloat"
     return _group("YoNoSplat Camera Quad",
                   [("Object To World", matrix), ("World To Object", matrix), ("Camera To World", matrix),
-                   ("Focal X", value), ("Focal Y", value), ("Dilation", value)],
+                   ("Focal X", value), ("Focal Y", value), ("Dilation", value), ("Extent", value)],
                   [("Transform", matrix), ("Depth", value)], _build_camera_quad)
 
 
@@ -218,9 +233,11 @@ def _build_camera_quad(g: NodeGraph, param, out) -> None:
     l21 = g.div(cov_b, l11)
     l22 = g.math("SQRT", g.math("MAXIMUM", g.sub(cov_c, g.mul(l21, l21)), 1e-12))
 
-    # Quad frame in the camera: a pixel offset (dx, dy) at depth D is (dx D / fx, dy D / fy, 0).
+    # Quad frame in the camera: a pixel offset (dx, dy) at depth D is (dx D / fx, dy D / fy, 0);
+    # the quad's unit coordinates stand for Extent sigma.
     metres_per_px_x = g.div(depth, fx)
     metres_per_px_y = g.div(depth, fy)
+    l11, l21, l22 = (g.mul(entry, param["Extent"]) for entry in (l11, l21, l22))
     quad_in_camera = g.node("FunctionNodeCombineMatrix")
     columns = (
         (g.mul(l11, metres_per_px_x), g.mul(l21, metres_per_px_y), 0.0, 0.0),
@@ -237,12 +254,14 @@ def _build_camera_quad(g: NodeGraph, param, out) -> None:
 
 
 def _oriented_quad_group() -> bpy.types.NodeTree:
-    return _group("YoNoSplat Oriented Quad", [], [("Transform", "NodeSocketMatrix")], _build_oriented_quad)
+    return _group("YoNoSplat Oriented Quad", [("Extent", "NodeSocketFloat")], [("Transform", "NodeSocketMatrix")],
+                  _build_oriented_quad)
 
 
 def _build_oriented_quad(g: NodeGraph, param, out) -> None:
-    """Object-space quad transform spanning the Gaussian's two largest axes (in sigma units)."""
-    scale = _named_attribute(g, names.SCALE, "FLOAT_VECTOR")
+    """Object-space quad transform spanning the Gaussian's two largest axes (Extent sigma)."""
+    scale = g.vector_math("SCALE", _named_attribute(g, names.SCALE, "FLOAT_VECTOR"))
+    g.feed(scale.node.inputs["Scale"], param["Extent"])
     gaussian_axes = g.node("FunctionNodeCombineTransform", {
         "Translation": (0.0, 0.0, 0.0), "Rotation": _named_attribute(g, names.ROTATION, "QUATERNION"),
         "Scale": scale}).outputs[0]
