@@ -165,8 +165,10 @@ def _sample(surface: Surface, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(surface.texture[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
 
 
-def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1) -> np.ndarray:
-    """uint8 (H, W, 3) image of the scene from one camera."""
+def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1,
+           return_hits: bool = False):
+    """uint8 (H, W, 3) image of the scene from one camera; with `return_hits` also the
+    (H*W*s*s, 3) world points that the (supersampled) pixel rays hit."""
     w, h = width * supersample, height * supersample
     xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w
     ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h
@@ -261,7 +263,8 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
     shade = scene.ambient + (1 - scene.ambient) * lambert * falloff * 1.3
     image = (colour * shade[:, None]).clamp(0, 1).reshape(h, w, 3).permute(2, 0, 1)
     image = F.avg_pool2d(image[None], supersample)[0].permute(1, 2, 0)
-    return (image.numpy() * 255 + 0.5).astype(np.uint8)
+    pixels = (image.numpy() * 255 + 0.5).astype(np.uint8)
+    return (pixels, points.numpy()) if return_hits else pixels
 
 
 # -- datasets -----------------------------------------------------------------------------
