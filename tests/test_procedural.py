@@ -59,3 +59,17 @@ def test_dataset_is_readable_as_re10k_chunks(tmp_path):
     records = list(re10k.iter_scenes(tmp_path, "train"))
     assert len(records) == 2 and records[0].num_frames == 3
     assert records[0].images([0])[0].shape == (14, 20, 3)
+
+
+def test_make_data_raycast_engine_writes_a_training_dataset(tmp_path):
+    import subprocess
+    import sys
+
+    from yonosplat.data.dataset import detect_layout
+
+    done = subprocess.run([sys.executable, "-m", "yonosplat.cli", "make-data", "--engine", "raycast", "--out",
+                           str(tmp_path), "--scenes", "3", "--frames", "3", "--size", "28", "--format", "re10k",
+                           "--test-fraction", "0.34"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert len(list(re10k.iter_scenes(tmp_path / "re10k", "train"))) == 2
+    assert detect_layout(tmp_path)[0] == "re10k"

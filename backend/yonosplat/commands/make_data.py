@@ -70,6 +70,10 @@ def register(subparsers) -> None:
     p.add_argument("--test-fraction", type=float, default=0.1, help="share of scenes in the test split")
     p.add_argument("--chunk-size", type=int, default=8, help="scenes per RE10K chunk file (default 8)")
     p.add_argument("--image-format", choices=["png", "jpeg"], default="png", help="image encoding in RE10K chunks")
+    p.add_argument("--engine", choices=["blender", "raycast"], default="blender",
+                   help="blender: Cycles scenes (rich, seconds per frame); raycast: the fast procedural ray caster of "
+                        "yonosplat.data.procedural (textured rooms with boxes and spheres, milliseconds per frame; "
+                        "RE10K chunks only)")
     p.set_defaults(func=run)
 
 
@@ -94,6 +98,8 @@ def _validate(args) -> tuple[int, int]:
 
 def run(args) -> int:
     width, height = _validate(args)
+    if args.engine == "raycast":
+        return _run_raycast(args, width, height)
     if importlib.util.find_spec("bpy") is None:
         raise InputError(f"bpy is not importable in {sys.executable}; make-data renders with Blender's Python "
                         "module: install it into this environment (pip install bpy==5.0.1, Python 3.11)")
@@ -287,3 +293,22 @@ def _write_summary(out: Path, args, width, height, formats, rendered, seconds, d
     }
     with atomic_write(out / "make_data.json", "w") as handle:
         json.dump(summary, handle, indent=1)
+
+
+def _run_raycast(args, width: int, height: int) -> int:
+    """The procedural ray caster: no bpy, RE10K chunks under OUT/re10k/{train,test}."""
+    from tqdm import tqdm
+
+    from ..data.procedural import write_procedural_dataset
+
+    if args.format == "nerfstudio":
+        raise InputError("--engine raycast writes RE10K chunks only; use --format re10k")
+    out = Path(args.out) / "re10k"
+    started = time.perf_counter()
+    with tqdm(total=args.scenes, desc="scenes", unit="scene", file=sys.stderr) as bar:
+        counts = write_procedural_dataset(out, args.scenes, args.frames, (width, height), args.seed,
+                                          args.test_fraction, args.chunk_size,
+                                          progress=lambda stage, fraction: bar.update(1))
+    seconds = time.perf_counter() - started
+    print(f"make-data: {args.scenes} ray-cast scenes ({counts}) in {seconds:.0f} s -> {out}", file=sys.stderr)
+    return 0
