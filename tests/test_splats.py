@@ -378,9 +378,9 @@ def test_without_camera_splats_span_their_two_largest_axes(instanced):
     assert len(transforms) == 2000  # nothing is culled without a camera
     # foreach_get gives each 4x4 column by column; transpose to rows.
     matrices = np.swapaxes(transforms, 1, 2).astype(np.float64)
-    # Columns: the Gaussian's axes times sigma times the splat's extent, 3 sigma or less
+    # Columns: the Gaussian's axes times sigma times the splat's extent, 3.33 sigma or less
     # where alpha = o exp(-r^2/2) falls below 1/255 sooner.
-    extent = np.minimum(3.0, np.sqrt(2 * np.log(255 * data["opacities"].astype(np.float64))))
+    extent = np.minimum(3.33, np.sqrt(2 * np.log(255 * data["opacities"].astype(np.float64))))
     axes = quat_to_matrix(data["rotations"]) * (data["scales"] * extent[:, None])[:, None, :]
     for index in range(7, 2000, 97):
         largest_two = np.argsort(data["scales"][index])[1:]

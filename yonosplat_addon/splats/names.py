@@ -27,7 +27,7 @@ NODE_GROUP_NAME = "YoNoSplat Splats"
 MATERIAL_NAME = "YoNoSplat Splat"
 # Bumped whenever the node tree or the material changes, so that an old one saved in a
 # .blend file is rebuilt instead of silently reused.
-SHADING_VERSION = 4
+SHADING_VERSION = 5
 VERSION_PROPERTY = "yonosplat_shading_version"
 
 # Real spherical harmonics normalisation constants (3DGS sign convention: -y, +z, -x ...).

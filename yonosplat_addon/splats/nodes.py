@@ -46,7 +46,8 @@ INPUTS = (
     ("Resolution X", "NodeSocketInt", 1920, 1, 65536),
     ("Resolution Y", "NodeSocketInt", 1080, 1, 65536),
     ("Dilation", "NodeSocketFloat", 0.3, 0.0, 100.0),
-    ("Extent", "NodeSocketFloat", 3.0, 0.5, 10.0),
+    # sqrt(2 ln 255): where even an opaque splat fades below 1/255, so nothing visible is cut.
+    ("Extent", "NodeSocketFloat", 3.33, 0.5, 10.0),
     ("Seed", "NodeSocketInt", 0, None, None),
     ("Near Clip", "NodeSocketFloat", 0.01, 0.0, 1e6),
     ("SH Degree", "NodeSocketInt", 0, 0, 3),
