@@ -326,7 +326,12 @@ def markdown(results: dict) -> str:
                   f"({OFFICIAL_3_VIEWS_GFLOP:.0f} GFLOP)."]
         for dtype, run in sorted(three.items()):
             lines.append(f"- ours {dtype}, 3 views: {run['best_s']} s = {OFFICIAL_FP32_3_VIEWS_S / run['best_s']:.2f}x "
-                         f"the official fp32 speed, {run['gflop']} GFLOP counted")
+                         f"the official fp32 speed, {run['gflop']} GFLOP counted, load average "
+                         f"{run['load_average_1min_at_start']}")
+        official_per_cpu_s = OFFICIAL_3_VIEWS_GFLOP / (2 * OFFICIAL_FP32_3_VIEWS_S)
+        lines.append(f"- the official figure is from an idle machine (2 threads busy: about "
+                     f"{official_per_cpu_s:.0f} GFLOP per CPU second); wall times from a loaded machine "
+                     "(load average well above the 2 cores) are not comparable with it.")
     comparisons = results.get("render_comparisons", [])
     if comparisons:
         lines += ["", "## bf16 against fp32 (renders from the fp32-predicted poses, pinhole fx = width)", "",
