@@ -234,7 +234,7 @@ def _backend_psnr(reference, rendered, means, scene, w2c, K, directions):
     return reference.psnr(rendered, image[0].numpy().astype(np.float64))
 
 
-def bench_render(count: int, folder: Path, width: int = 128, height: int = 96, samples: int = 16) -> dict:
+def bench_render(count: int, folder: Path, width: int = 128, height: int = 96, samples: int = 1) -> dict:
     """A Cycles render of many random splats (opt-in: slow on two cores)."""
     from yonosplat_addon.splats import apply_splat_render_settings
 
