@@ -1,0 +1,37 @@
+"""Copy a training run's weights into the package as the default model, with provenance.
+
+    .venv/bin/python tools/bundle_default_model.py RUN_DIR
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from yonosplat.checkpoint import load_checkpoint, save_checkpoint
+
+TARGET = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "weights" / "default.safetensors"
+
+
+def main(run: Path) -> None:
+    model, meta = load_checkpoint(run)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
+    step = meta.get("step", rows[-1].get("step") if rows else None)
+    provenance = {
+        "name": f"yonosplat-{model.cfg.name}-procedural (default, {step} steps)",
+        "trained": True,
+        "step": step,
+        "data": "200 procedural ray-cast scenes (yonosplat.data.procedural, seed 0), 112x112",
+        "training_seconds": sum(r.get("seconds", 0.0) for r in rows) if rows else None,
+        "recipe": {k: settings.get(k) for k in ("lr", "min_views", "max_views", "targets", "dtype", "image_size",
+                                                 "t_start", "t_end", "gt_final") if k in settings},
+        "license": "MIT (trained by the YoNoSplat-for-Blender developers; no third-party weights)",
+    }
+    save_checkpoint(model, TARGET, meta=provenance)
+    print(f"{TARGET} ({TARGET.stat().st_size / 1e6:.1f} MB): {provenance['name']}")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
