@@ -11,8 +11,7 @@ turns the octagon's `splat_uv` into alpha = min(0.99, o * exp(-r^2 / 2)).
 
 Inputs of the modifier:
 - Preview Density: fraction of splats shown in the viewport (a stable random subset).
-- Preview In Render: apply the density in renders too (draft renders, and tests,
-  since background Blender never counts as a viewport).
+- Preview In Render: apply the density in renders too (quick draft renders).
 - Resolution X / Y: the render size in pixels (driven from the scene), for the
   dilation, which is defined in pixels.
 - Face Camera: on (default), splats are exact from the scene's active camera; off, or
