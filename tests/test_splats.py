@@ -235,10 +235,25 @@ def scenario_instances(folder: Path):
     bpy.context.view_layer.update()
     counts["resolution_x_input"] = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).modifiers[0][
         identifier["Resolution X"]]
+    # Renders draw every splat whatever the preview density, unless Preview In Render is on.
+    from yonosplat_addon.splats import apply_splat_render_settings
+
+    scene.render.engine = "CYCLES"
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
+    apply_splat_render_settings(scene)
+    modifier[identifier["Preview Density"]] = 0.0
+    obj.update_tag()
+    evaluate("viewport_none")
+    for preview_in_render in (False, True):
+        modifier[input_identifier(modifier.node_group, "Preview In Render")] = preview_in_render
+        scene.render.filepath = str(folder / f"render_preview_{preview_in_render}.png")
+        bpy.ops.render.render(write_still=True)
     (folder / "counts.json").write_text(json.dumps(counts))
 
     # Without a scene camera the splats fall back to flat ellipses across their two largest axes.
     scene.camera = None
+    modifier[identifier["Preview Density"]] = 1.0
+    obj.update_tag()
     depsgraph = bpy.context.evaluated_depsgraph_get()
     geometry = obj.evaluated_get(depsgraph).evaluated_geometry()  # keep it alive while reading
     instances = geometry.instances_pointcloud()
@@ -367,6 +382,14 @@ def test_points_are_instanced_not_realised_and_density_thins_the_viewport(instan
     expected, spread = 0.25 * visible, 5 * np.sqrt(visible * 0.25 * 0.75)
     assert abs(counts["viewport_default"] - expected) < spread, counts
     assert counts["resolution_x_input"] == 320  # driven: 640 px at 50 %
+    assert counts["viewport_none"] == 0
+
+
+def test_renders_draw_every_splat_whatever_the_preview_density(instanced):
+    full = _read_png(instanced / "render_preview_False.png")  # density 0, preview only in the viewport
+    thinned = _read_png(instanced / "render_preview_True.png")  # density 0 applied to the render too
+    assert full.mean() > 0.02
+    assert thinned.max() == 0.0
 
 
 def test_without_camera_splats_span_their_two_largest_axes(instanced):
