@@ -39,7 +39,6 @@ def _build(tree: bpy.types.NodeTree) -> None:
     uv = g.node("ShaderNodeAttribute", attribute_type="GEOMETRY", attribute_name=names.SPLAT_UV).outputs["Vector"]
     opacity = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.OPACITY).outputs["Fac"]
     colour = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SPLAT_COLOR).outputs["Vector"]
-
     extent = g.node("ShaderNodeAttribute", attribute_type="INSTANCER", attribute_name=names.SPLAT_EXTENT).outputs["Fac"]
     u, v, _ = g.separate_xyz(uv)
     radius_sq = g.mul(g.add(g.mul(u, u), g.mul(v, v)), g.mul(extent, extent))  # in sigma^2
