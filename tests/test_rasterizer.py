@@ -3,18 +3,15 @@ gradient checks, and the `yonosplat render` command run as a real subprocess."""
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from yonosplat.geometry import build_covariance, quat_to_matrix
+from yonosplat.geometry import build_covariance
 from yonosplat.render import rasterize
 
 SH_C0 = 0.28209479177387814

@@ -3,7 +3,6 @@ and `render_preview` (a PNG of a reconstruction seen from its input cameras)."""
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from ..geometry import build_covariance

@@ -8,8 +8,8 @@ opacities, colours/SH and the world-to-camera matrices through ordinary autograd
 
 from __future__ import annotations
 
-from torch import Tensor
 import torch
+from torch import Tensor
 
 from .projection import project
 from .sh import evaluate_sh
