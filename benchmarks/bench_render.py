@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_render.py            # full run (a few minutes on 2 cores)
     .venv/bin/python benchmarks/bench_render.py --quick    # smaller sizes, for a smoke test
 
-Writes benchmarks/results/render.json and render.md. Measures:
+Writes benchmarks/results/render[.threadsN].json and .md. Measures:
   * rasterize at 224x224, one camera, 50k and 300k Gaussians: forward, and forward+backward
     (gradients for means, scales, quats, opacities, SH);
   * PLY write and read of 1M Gaussians (SH degree 0 as YoNoSplat outputs, and degree 3);
@@ -156,7 +156,7 @@ def main() -> int:
         results["render_command"] = bench_render_command(int(1_000_000 * scale), 512, args.frames, Path(tmp))
         print(results["render_command"], flush=True)
     results["machine"]["load_average_after"] = os.getloadavg()
-    name = ("render_quick" if args.quick else "render") + (f"_threads{args.threads}" if args.threads else "")
+    name = ("render.quick" if args.quick else "render") + (f".threads{args.threads}" if args.threads else "")
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{name}.json").write_text(json.dumps(results, indent=2))
     (RESULTS / f"{name}.md").write_text(to_markdown(results))
