@@ -6,6 +6,8 @@
 Runs in bpy (module or ``blender -b``) without the add-on being registered. The render
 is Cycles on the CPU from the first input camera, small and with few samples, under
 the splat render settings (view transform 'Raw', box filter; see splats.render_settings).
+Defaults are small (64 px wide, 16 samples): on 2 CPU cores a 128 px, 32-sample render
+of the 300k splats of an untrained model took over 5 minutes.
 When the backend's rasterizer is available, the same view is rasterized too and the
 PSNR between the two is written to demo.json.
 """
@@ -16,6 +18,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +31,7 @@ def samples_dir() -> Path:
 
 
 def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None = None, preset: str | None = None,
-               device: str = "auto", render_width: int = 128, samples: int = 32, views: int | None = None) -> dict:
+               device: str = "auto", render_width: int = 64, samples: int = 16, views: int | None = None) -> dict:
     """Reconstruct the samples into a fresh scene; returns the paths written and a few figures."""
     import bpy
 
@@ -55,7 +58,9 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
     request = runner.ReconstructionRequest(inputs=[str(inputs)], views=views, known_cameras=known,
                                            use_known_intrinsics=bool(known),
                                            checkpoint=checkpoint, preset=preset, device=device)
+    started = time.perf_counter()
     outcome = jobs.ReconstructionJob(request).run_sync()
+    reconstruct_s = time.perf_counter() - started
     collection = scene_builder.build_result(scene, outcome, "scene", z_up=True, preview_density=0.2)
     camera = next(o for o in collection.objects if o.type == "CAMERA")
     scene.camera = camera
@@ -74,7 +79,9 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
     blend_path = out / "scene.blend"
     with tempfile.TemporaryDirectory(dir=out) as tmp:
         scene.render.filepath = os.path.join(tmp, "render.png")
+        started = time.perf_counter()
         bpy.ops.render.render(write_still=True)
+        render_s = time.perf_counter() - started
         shutil.move(os.path.join(tmp, "render.png"), render_path)  # same folder: a rename
     save_blend(str(blend_path))
 
@@ -86,6 +93,8 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
         "render_size": [scene.render.resolution_x * scene.render.resolution_percentage // 100,
                         scene.render.resolution_y * scene.render.resolution_percentage // 100],
         "cycles_samples": samples,
+        "reconstruct_s": round(reconstruct_s, 2),
+        "render_s": round(render_s, 2),
     }
     summary.update(_fidelity(render_path, recon, summary["render_size"]))
     from yonosplat.io.atomic import atomic_write
