@@ -158,7 +158,8 @@ def test_test_split_is_spread_and_stable_when_extending():
 
 def test_ctrl_c_stops_the_renderer_and_leaves_consistent_files(tmp_path):
     out = tmp_path / "data"
-    args = ["--out", str(out), "--scenes", "4", "--frames", "3", "--size", "48", "--samples", "2",
+    # Far more scenes than can render before the interrupt, even on an idle machine.
+    args = ["--out", str(out), "--scenes", "60", "--frames", "3", "--size", "48", "--samples", "2",
             "--chunk-size", "1", "--test-fraction", "0", "--format", "re10k"]
     process = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     index = out / "re10k" / "train" / "index.json"
@@ -172,7 +173,7 @@ def test_ctrl_c_stops_the_renderer_and_leaves_consistent_files(tmp_path):
     assert "cancelled" in stderr
     mapping = re10k.read_index(out / "re10k" / "train")
     chunks = sorted(p.name for p in (out / "re10k" / "train").glob("*.torch"))
-    assert 1 <= len(mapping) < 4 and sorted(set(mapping.values())) == chunks
+    assert 1 <= len(mapping) < 60 and sorted(set(mapping.values())) == chunks
     for name in chunks:
         re10k.read_chunk(out / "re10k" / "train" / name)  # every chunk complete
     assert not list(out.rglob("*.tmp")) and not (out / ".renders").exists()
