@@ -280,6 +280,7 @@ def merge(entries: list[dict], new: dict, key_fields: tuple[str, ...]) -> list[d
     return sorted(kept + [new], key=lambda e: tuple(str(e.get(k)).zfill(8) for k in key_fields))
 
 
+DEFAULT_VIEWS = [2, 3, 8, 32, 100]
 RUN_KEY = ("preset", "width", "height", "views", "dtype")
 COMPARE_KEY = ("preset", "width", "height", "views")
 
@@ -343,13 +344,16 @@ def markdown(results: dict) -> str:
                          f"{c['psnr_min_db']} | {c['psnr_fp32_vs_black_db']} | {c['mean_alpha_fp32']} | "
                          f"{c['max_pose_rotation_diff_deg']} | {c['max_focal_diff_rel_to_largest']} | "
                          f"{c['median_mean_position_diff']} |")
-    lines += ["", "Not measured / failed: " + (", ".join(results.get("failed", [])) or "none"), ""]
+    present = {(r["views"], r["dtype"]) for r in results.get("runs", []) if r["preset"] == "official"}
+    missing = [f"{v} views {d}" for v in DEFAULT_VIEWS for d in ("fp32", "bf16") if (v, d) not in present]
+    lines += ["", "Failed: " + (", ".join(results.get("failed", [])) or "none"),
+              "", "Not run yet (official preset): " + (", ".join(missing) or "none"), ""]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--views", type=int, nargs="+", default=[2, 3, 8, 32, 100])
+    parser.add_argument("--views", type=int, nargs="+", default=DEFAULT_VIEWS)
     parser.add_argument("--dtypes", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"])
     parser.add_argument("--preset", default="official")
     parser.add_argument("--checkpoint", default=None, help="trained weights (default: random weights of --preset)")
