@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -16,6 +17,9 @@ TARGET = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "weight
 
 def main(run: Path) -> None:
     model, meta = load_checkpoint(run)
+    settings_early = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
+    if settings_early.get("image_size"):  # runs before the loop recorded it kept the preset's size
+        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(settings_early["image_size"]))
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
     step = meta.get("step", rows[-1].get("step") if rows else None)

@@ -10,6 +10,8 @@ RUN/metrics.jsonl, RUN/loss.png, RUN/val/step_XXXXXX.png, RUN/settings.json, RUN
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import time
@@ -261,6 +263,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             detect_layout(folder, "train")
     torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
     model, checkpoint_step = _build_model(s, run_dir, log)
+    if s.image_size:  # the saved config records the resolution the network was trained at
+        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(s.image_size))
     model = model.to(device)
     model.train()
     if s.checkpointing:
