@@ -15,8 +15,28 @@ import numpy as np
 SH_C0 = 0.28209479177387814
 
 
+class GaussianArrays:
+    """What every set of Gaussians with ``means`` (N, 3) and ``sh`` (N, K, 3) can tell."""
+
+    means: np.ndarray
+    sh: np.ndarray
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(np.sqrt(self.sh.shape[1]))) - 1
+
+    @property
+    def colors(self) -> np.ndarray:
+        """(N, 3) base colour in [0, 1] (the view-independent SH band)."""
+        return np.clip(SH_C0 * self.sh[:, 0] + 0.5, 0.0, 1.0).astype(np.float32)
+
+
 @dataclass
-class Reconstruction:
+class Reconstruction(GaussianArrays):
     """Gaussians in world space (OpenCV-axes world; the caller's frame when poses were given).
 
     Shapes: N Gaussians, V views, K = (sh_degree + 1) ** 2 SH coefficients.
@@ -42,21 +62,8 @@ class Reconstruction:
     info: dict[str, Any] = field(default_factory=dict)  # model, device, dtype, timings...
 
     @property
-    def num_gaussians(self) -> int:
-        return int(self.means.shape[0])
-
-    @property
     def num_views(self) -> int:
         return int(self.c2w.shape[0])
-
-    @property
-    def sh_degree(self) -> int:
-        return int(round(np.sqrt(self.sh.shape[1]))) - 1
-
-    @property
-    def colors(self) -> np.ndarray:
-        """(N, 3) base colour in [0, 1] (the view-independent SH band)."""
-        return np.clip(SH_C0 * self.sh[:, 0] + 0.5, 0.0, 1.0).astype(np.float32)
 
     def w2c(self) -> np.ndarray:
         return np.linalg.inv(self.c2w.astype(np.float64)).astype(np.float32)

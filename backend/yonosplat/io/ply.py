@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..reconstruction import SH_C0, GaussianArrays
 from .atomic import atomic_write
 from .rotations import covariance_to_scale_rotation, quat_to_matrix
 
-SH_C0 = 0.28209479177387814
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
 _HEADER_LIMIT = 1 << 20  # no real header is anywhere near 1 MiB
 _PLY_TYPES = {
@@ -36,7 +36,7 @@ _NORMALS = ("nx", "ny", "nz")
 
 
 @dataclass
-class GaussianCloud:
+class GaussianCloud(GaussianArrays):
     """Gaussians read from a PLY, with activations applied."""
 
     means: np.ndarray  # (N, 3) float32
@@ -45,19 +45,6 @@ class GaussianCloud:
     opacities: np.ndarray  # (N,) float32 in [0, 1] (sigmoid of the stored logits)
     sh: np.ndarray  # (N, K, 3) float32
     extra: dict[str, np.ndarray] = field(default_factory=dict)  # other vertex properties, by name
-
-    @property
-    def num_gaussians(self) -> int:
-        return int(self.means.shape[0])
-
-    @property
-    def sh_degree(self) -> int:
-        return int(round(np.sqrt(self.sh.shape[1]))) - 1
-
-    @property
-    def colors(self) -> np.ndarray:
-        """(N, 3) base colour in [0, 1] (the view-independent SH band)."""
-        return np.clip(SH_C0 * self.sh[:, 0] + 0.5, 0.0, 1.0).astype(np.float32)
 
     def covariances(self) -> np.ndarray:
         """(N, 3, 3) float32 world covariances R diag(s^2) R^T."""
