@@ -19,7 +19,7 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .errors import Cancelled, InputError
-from .geometry import check_rigid, normalize_poses
+from .geometry import check_rigid, matrix_to_quat, normalize_poses, quat_to_matrix
 from .io.images import load_images, prepare_views
 from .model import YoNoSplat, get_preset, to_world
 from .reconstruction import Reconstruction
@@ -246,7 +246,6 @@ def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras:
     cov = (scale**2) * (rot @ cov @ rot.T)
     rotations = gaussians.rotations[0].double()
     if not np.allclose(rot, np.eye(3)):
-        from .geometry import matrix_to_quat, quat_to_matrix
         rotations = matrix_to_quat(torch.from_numpy(rot) @ quat_to_matrix(rotations))
     views, pixels = out.local_means.shape[1:3]
     width, height = prepared.model_size
