@@ -161,7 +161,10 @@ def test_ctrl_c_stops_the_renderer_and_leaves_consistent_files(tmp_path):
     # Far more scenes than can render before the interrupt, even on an idle machine.
     args = ["--out", str(out), "--scenes", "60", "--frames", "3", "--size", "48", "--samples", "2",
             "--chunk-size", "1", "--test-fraction", "0", "--format", "re10k"]
-    process = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell that runs the suite in the background leaves SIGINT ignored, and children inherit
+    # that; give the CLI the default disposition so Ctrl-C reaches it as it would from a terminal.
+    process = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     index = out / "re10k" / "train" / "index.json"
     deadline = time.monotonic() + 240
     while not index.exists() and process.poll() is None and time.monotonic() < deadline:
