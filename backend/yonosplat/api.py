@@ -149,7 +149,7 @@ def reconstruct(
         raise InputError("no images given")
     height, width = model.cfg.image_size
     prepared = prepare_views(arrays, size=(width, height), intrinsics=intrinsics, names=names)
-    poses = _validate_poses(c2w, views)
+    poses, normalized, pose_scale = _validate_poses(c2w, views)
     timings["load_s"] = time.perf_counter() - t0
     _check_cancel(cancel)
 
@@ -175,9 +175,8 @@ def reconstruct(
     report("building the scene", 0.92)
 
     if poses is not None:
-        normalized, scale = normalize_poses(torch.from_numpy(poses).double())
         gaussians = to_world(out, normalized.float()[None].to(device))
-        to_caller = poses[0].astype(np.float64) @ np.diag([float(scale), float(scale), float(scale), 1.0])
+        to_caller = poses[0].astype(np.float64) @ np.diag([pose_scale, pose_scale, pose_scale, 1.0])
         cameras = poses.astype(np.float32)
     else:
         gaussians = to_world(out, out.c2w)
@@ -222,19 +221,22 @@ def _load(images: Sequence[str | Path | np.ndarray]) -> tuple[list[np.ndarray], 
     return load_images(list(images))
 
 
-def _validate_poses(c2w, views: int) -> np.ndarray | None:
+def _validate_poses(c2w, views: int) -> tuple[np.ndarray | None, torch.Tensor | None, float]:
+    """(the caller's poses, the poses normalised as in training, their scale), checked
+    before the network runs; (None, None, 1.0) without poses."""
     if c2w is None:
-        return None
+        return None, None, 1.0
     poses = np.asarray(c2w, dtype=np.float64)
     if poses.shape != (views, 4, 4):
         raise InputError(f"c2w has shape {poses.shape}; give one 4x4 camera-to-world matrix per image ({views}, 4, 4)")
     try:
         check_rigid(torch.from_numpy(poses), what="c2w pose")
-        if views > 1:
-            normalize_poses(torch.from_numpy(poses))
+        if views == 1:  # a single camera has no baseline to normalise by
+            return poses, torch.eye(4, dtype=torch.float64)[None], 1.0
+        normalized, scale = normalize_poses(torch.from_numpy(poses))
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    return poses
+    return poses, normalized, float(scale)
 
 
 def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras: np.ndarray) -> Reconstruction:
