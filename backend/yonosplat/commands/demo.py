@@ -26,15 +26,17 @@ def run(args: argparse.Namespace) -> int:
     from .. import api
     from ..io.images import collect_inputs, load_images
     from ._progress import progress_bar
-    from .reconstruct import write_outputs
+    from .reconstruct import match_cameras, write_outputs
 
     model = api.load_model(args.checkpoint, device=args.device)
     trained = model.info.get("trained", False)
     print(f"model: {model.info['name']}" + ("" if trained else "  (UNTRAINED: the demo shows the pipeline, "
                                                                "not a real reconstruction)"))
     images, names = load_images(collect_inputs([SAMPLES]))
+    # Calibrated but pose-free: the samples' true intrinsics, the network predicts the poses.
+    _, intrinsics = match_cameras(SAMPLES / "transforms.json", names)
     with progress_bar("demo") as update:
-        scene = api.reconstruct(model, images, names=names, progress=update)
+        scene = api.reconstruct(model, images, intrinsics=intrinsics, names=names, progress=update)
     write_outputs(scene, args.out)
     print(f"{scene.num_gaussians} Gaussians from {scene.num_views} views -> {args.out}/gaussians.ply")
 
