@@ -112,6 +112,16 @@ def _images_tensor(images, device, what: str, count: int, width: int | None = No
     return tensor.to(device, torch.float32)
 
 
+def _optimisation_inputs(gaussians, c2w, K, images, what: str):
+    """Splats, float32 poses and pixel K on the splats' device, and the images as (V, H, W, 3)
+    float, checked against the number of poses -- the common start of every refinement."""
+    splats = Splats.from_any(gaussians)
+    device = splats.means.device
+    poses = torch.as_tensor(c2w, dtype=torch.float32).to(device)
+    intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
+    return splats, poses, intrinsics, _images_tensor(images, device, what, poses.shape[0])
+
+
 def _check_cancel(cancel) -> None:
     if cancel is not None and cancel.is_set():
         raise Cancelled("refinement cancelled")
@@ -144,12 +154,9 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     fraction decays it exponentially, which settles closer to the optimum in few steps.
     """
     start = time.perf_counter()
-    splats = Splats.from_any(gaussians)
+    splats, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, target_c2w_init, K, images, "target images")
     device = splats.means.device
-    c2w_init = torch.as_tensor(target_c2w_init, dtype=torch.float32).to(device)
-    intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
     num_targets = c2w_init.shape[0]
-    target = _images_tensor(images, device, "target images", num_targets)
     height, width = target.shape[1:3]
 
     rotation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
@@ -198,12 +205,9 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
     The loss is MSE (+ lpips_weight * LPIPS when a model is given).
     """
     start = time.perf_counter()
-    splats = Splats.from_any(gaussians)
+    splats, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, context_c2w, K, images, "context images")
     device = splats.means.device
-    c2w_init = torch.as_tensor(context_c2w, dtype=torch.float32).to(device)
-    intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
     num_views = c2w_init.shape[0]
-    target = _images_tensor(images, device, "context images", num_views)
     height, width = target.shape[1:3]
 
     means = splats.means.clone().requires_grad_(True)
