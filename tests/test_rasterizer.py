@@ -250,8 +250,8 @@ def test_bad_shapes_give_clear_errors():
         rasterize(means, quats, scales, opacities, sh, torch.eye(4)[None], K.expand(2, 3, 3), 8, 8, sh_degree=1)
 
 
-def test_banded_rendering_equals_single_band(monkeypatch):
-    """The memory budget splits the image into bands; the picture must not change."""
+def test_capped_slabs_equal_one_slab(monkeypatch):
+    """A slab-size cap bounds the memory of a big render; the picture must not change."""
     from yonosplat.render import splatting
 
     means, quats, scales, opacities, sh = random_scene(300, 2, 5)
@@ -259,10 +259,11 @@ def test_banded_rendering_equals_single_band(monkeypatch):
     K = torch.tensor([[[60.0, 0, 32.0], [0, 60.0, 24.0], [0, 0, 1]]])
     args = (means, quats, scales, opacities, sh, viewmat, K, 64, 48)
     whole = rasterize(*args, sh_degree=2)
-    monkeypatch.setattr(splatting, "DEFAULT_BAND_BUDGET", 2000)
-    monkeypatch.setattr(splatting.composite, "__defaults__", (2000,))
-    banded = rasterize(*args, sh_degree=2)
-    for a, b in zip(whole, banded):
+    monkeypatch.setattr(splatting, "_FIRST_SLAB_FRAGMENTS", 64)
+    monkeypatch.setattr(splatting, "MAX_SLAB_FRAGMENTS", 500)
+    assert len(splatting._depth_slabs(torch.full((300,), 10))) > 5
+    capped = rasterize(*args, sh_degree=2)
+    for a, b in zip(whole, capped):
         np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6, rtol=1e-5)
 
 

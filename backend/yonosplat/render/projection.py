@@ -37,7 +37,7 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     trans = viewmats[:, :3, 3]
     p_cam = torch.einsum("cij,nj->cni", rot, means) + trans[:, None, :]
     x, y, z = p_cam.unbind(-1)
-    cov_cam = rot[:, None] @ covars[None] @ rot.transpose(-1, -2)[:, None]
+    cov_cam = _rotate_covariances(covars, rot)
 
     fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
     cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
@@ -53,14 +53,15 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
     tx = z_safe * torch.maximum(torch.minimum(x / z_safe, lim_x_pos), -lim_x_neg)
     ty = z_safe * torch.maximum(torch.minimum(y / z_safe, lim_y_pos), -lim_y_neg)
-    zeros = torch.zeros_like(z_safe)
-    jac = torch.stack(
-        [fx / z_safe, zeros, -fx * tx / z_safe**2, zeros, fy / z_safe, -fy * ty / z_safe**2], dim=-1
-    ).reshape(*z.shape, 2, 3)
-    cov2 = jac @ cov_cam @ jac.transpose(-1, -2)
-    cxx = cov2[..., 0, 0] + DILATION_PX2
-    cxy = cov2[..., 0, 1]
-    cyy = cov2[..., 1, 1] + DILATION_PX2
+    # J Sigma J^T with the EWA Jacobian J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]],
+    # written out: its zeros make this a few elementwise products instead of batched 3x3 matmuls.
+    j00, j02 = fx / z_safe, -fx * tx / z_safe**2
+    j11, j12 = fy / z_safe, -fy * ty / z_safe**2
+    s00, s01, s02 = cov_cam[..., 0, 0], cov_cam[..., 0, 1], cov_cam[..., 0, 2]
+    s11, s12, s22 = cov_cam[..., 1, 1], cov_cam[..., 1, 2], cov_cam[..., 2, 2]
+    cxx = j00 * j00 * s00 + 2 * j00 * j02 * s02 + j02 * j02 * s22 + DILATION_PX2
+    cxy = j00 * j11 * s01 + j00 * j12 * s02 + j02 * j11 * s12 + j02 * j12 * s22
+    cyy = j11 * j11 * s11 + 2 * j11 * j12 * s12 + j12 * j12 * s22 + DILATION_PX2
     det = cxx * cyy - cxy * cxy
     visible = visible & (det > 0)
     det_safe = torch.where(visible, det, torch.ones_like(det))
@@ -68,3 +69,17 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
     cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
     return Projected(means2d, conics, z, torch.stack([cxx, cxy, cyy], -1), visible, cam_centres)
+
+
+def _rotate_covariances(covars: Tensor, rot: Tensor) -> Tensor:
+    """R Sigma R^T for every camera rotation (C,3,3) and covariance (N,3,3) -> (C,N,3,3).
+
+    Done as two (3N x 3) @ (3 x 3) matrix products per camera: one large GEMM is far
+    faster on CPU than N batched 3x3 products."""
+    num = covars.shape[0]
+    out = []
+    for r in rot:
+        half = (covars.reshape(3 * num, 3) @ r.t()).reshape(num, 3, 3)  # Sigma R^T
+        # R (Sigma R^T) = ((Sigma R^T)^T R^T)^T
+        out.append((half.transpose(1, 2).reshape(3 * num, 3) @ r.t()).reshape(num, 3, 3).transpose(1, 2))
+    return torch.stack(out)

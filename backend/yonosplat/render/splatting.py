@@ -3,9 +3,9 @@
 Work is organised per *fragment*: one (Gaussian, pixel) pair where the Gaussian's alpha
 reaches 1/255. Each Gaussian's fragments are found row by row by solving its ellipse
 q <= 2 ln(255 o) for the pixel span, so no pixel outside it is evaluated. Fragments are
-sorted by (pixel, depth), and the transmittance in front of each fragment is a segmented
-cumulative product, computed as a cumulative sum of log(1 - alpha) in float64. This
-gives exactly the 3DGS rule
+sorted by pixel (stably, so each pixel's fragments stay nearest first), and the
+transmittance in front of each fragment is a segmented cumulative product, computed as
+a cumulative sum of log(1 - alpha) in float64. This gives exactly the 3DGS rule
 
     for each Gaussian of a pixel, nearest first:
         alpha = min(0.99, o * exp(-q / 2));  skip if alpha < 1/255
@@ -14,246 +14,292 @@ gives exactly the 3DGS rule
 
 without a Python loop over Gaussians or pixels: since T only decreases, "stop at the
 first Gaussian that would push T below 1e-4" equals "drop every fragment whose
-T-after is below 1e-4".
+T-after is below 1e-4", so the kept fragments of a pixel are always a prefix of its list.
 
-Two loops keep memory and work down, neither over Gaussians or pixels:
-  * image rows are grouped into bands of whole 16-pixel tile rows so that one band's
-    fragments fit a memory budget; with gradients on, each band is checkpointed, so
-    backward memory is one band's worth, not the whole image's;
-  * within a band, Gaussians are taken in depth slabs, and fragments on pixels whose
-    transmittance already fell below 1e-4 are dropped (3DGS's early termination).
+Gaussians are taken in depth slabs (runs of the depth-sorted spans of growing size), and
+fragments on pixels whose transmittance already fell below 1e-4 are never generated:
+the vectorised form of 3DGS's early termination. The only Python loop is over slabs.
+
+The backward pass is written by hand (`_Composite`), as in the CUDA rasterizers:
+forward keeps only each contributing fragment's Gaussian, pixel, alpha and
+transmittance (16 bytes), and backward uses
+
+    dC/dalpha_i = T_i c_i - (sum over later fragments j of the pixel of w_j c_j) / (1 - alpha_i)
+
+with w = alpha T, instead of recording an autograd graph over millions of fragments.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
 
 from .projection import ALPHA_MAX, ALPHA_MIN
 
-TILE_SIZE = 16
 TRANSMITTANCE_MIN = 1e-4
-# Fragments per band: about 150 bytes each while a band's backward graph is held.
-DEFAULT_BAND_BUDGET = 4_000_000
+_LOG_T_MIN = float(torch.log(torch.tensor(TRANSMITTANCE_MIN, dtype=torch.float64)))
+# Depth slabs start small (the nearest layer already finishes many pixels) and double up to
+# a cap that bounds the memory of one slab's temporaries (about 100 bytes per fragment).
+_FIRST_SLAB_FRAGMENTS = 1 << 18
+MAX_SLAB_FRAGMENTS = 1 << 19
 
 
 def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
-              visible: Tensor, cov2d: Tensor, width: int, height: int,
-              band_budget: int = DEFAULT_BAND_BUDGET) -> tuple[Tensor, Tensor]:
+              visible: Tensor, cov2d: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
     """Composite C cameras' projected Gaussians.
 
     means2d (C,N,2), conics (C,N,3), opacities (N,), features (C,N,F), depths (C,N)
-    (sort order only), visible (C,N), cov2d (C,N,3) (row extents only).
+    (sort order only), visible (C,N), cov2d (C,N,3) (extents only).
     Returns accumulated features (C,H,W,F) and alpha (C,H,W).
     """
     num_cams, num_gauss = visible.shape
-    feat_dim = features.shape[-1]
-    # Everything a fragment needs from its Gaussian, in one row, so that one gather (whose
-    # backward is one index_add) serves all of it: mean (2), conic (3), opacity, features,
-    # and a 1 that accumulates alpha (the sum of weights) alongside the features.
-    packed = torch.cat([
-        means2d, conics, opacities.expand(num_cams, num_gauss)[..., None], features,
-        torch.ones_like(features[..., :1]),
-    ], dim=-1).reshape(num_cams * num_gauss, 6 + feat_dim + 1)
-    total = packed.new_zeros(num_cams * height * width, feat_dim + 1)
+    # Everything a fragment needs from its Gaussian, in one row, so one gather serves it:
+    # mean (2), conic (3), opacity and features.
+    packed = torch.cat([means2d, conics, opacities.expand(num_cams, num_gauss)[..., None], features],
+                       dim=-1).reshape(num_cams * num_gauss, 6 + features.shape[-1])
     with torch.no_grad():
-        spans = _row_spans(means2d.detach(), conics.detach(), cov2d.detach(), opacities.detach(),
-                           depths.detach(), visible, width, height)
-    if spans is None:
-        return _unflatten(total + 0 * packed.sum(), num_cams, height, width)
-
-    bands = _plan_bands(spans, num_cams * height, band_budget)
-    use_checkpoint = torch.is_grad_enabled() and packed.requires_grad and len(bands) > 1
-    for band_start, band_stop in bands:
-        band_spans = spans.in_rows(band_start, band_stop)
-        if band_spans.count == 0:
-            continue
-
-        def run_band(rows, _spans=band_spans):
-            return _composite_band(rows, _spans, width, height, total.shape[0])
-
-        if use_checkpoint:
-            total = total + checkpoint(run_band, packed, use_reentrant=False)
-        else:
-            total = total + run_band(packed)
-    return _unflatten(total, num_cams, height, width)
-
-
-def _unflatten(total: Tensor, num_cams: int, height: int, width: int) -> tuple[Tensor, Tensor]:
+        footprints = _Footprints.of(means2d.detach(), cov2d.detach(), opacities.detach(), depths.detach(),
+                                    visible, width, height)
+    if footprints is None:
+        total = packed.new_zeros(num_cams * height * width, features.shape[-1] + 1) + 0 * packed.sum()
+    else:
+        total = _Composite.apply(packed, footprints, width, height, num_cams * height * width)
     image = total.reshape(num_cams, height, width, -1)
     return image[..., :-1], image[..., -1]
 
 
-class _Spans:
-    """Row spans of the Gaussians: for one Gaussian and one image row, the inclusive
-    pixel range [x0, x1] where its alpha reaches 1/255 (the ellipse q <= 2 ln(255 o)).
+class _Footprints:
+    """The Gaussians that reach alpha 1/255 somewhere in the image, nearest first, with the
+    pixel box of their alpha ellipse q <= q_max = 2 ln(255 o).
 
-    Rows are global: camera c's row y is c * H + y, so all cameras share one row axis.
-    ``gauss`` are flat ids into the (C*N) projected arrays. Spans are listed nearest
-    Gaussian first, so fragments generated from them come out in depth order.
+    Rows are global (camera c's row y is c * H + y), so all cameras share one pixel axis;
+    ``gauss`` are flat ids into the (C*N) projected arrays. ``fragments`` estimates each
+    one's pixel count (the ellipse's area), to size the depth slabs.
     """
 
-    def __init__(self, gauss, row, x0, x1):
-        self.gauss, self.row, self.x0, self.x1 = gauss, row, x0, x1
+    def __init__(self, gauss, q_max, x0, x1, y0, y1, fragments):
+        self.gauss, self.q_max, self.x0, self.x1, self.y0, self.y1 = gauss, q_max, x0, x1, y0, y1
+        self.fragments = fragments
 
-    @property
-    def count(self) -> int:
-        return int(self.gauss.shape[0])
+    @classmethod
+    def of(cls, means2d, cov2d, opacities, depths, visible, width, height) -> "_Footprints | None":
+        num_cams, num_gauss = visible.shape
+        q_max = (2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))).clamp_min(0.0).expand(visible.shape)
+        ext_x = torch.sqrt(q_max * cov2d[..., 0].clamp_min(0))
+        ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
+        mx, my = means2d.unbind(-1)
+        # Pixels whose centre (x + 0.5, y + 0.5) lies within the ellipse's bounding box.
+        x0 = torch.ceil(mx - ext_x - 0.5).clamp(0, width)
+        x1 = torch.floor(mx + ext_x - 0.5).clamp(-1, width - 1)
+        y0 = torch.ceil(my - ext_y - 0.5).clamp(0, height)
+        y1 = torch.floor(my + ext_y - 0.5).clamp(-1, height - 1)
+        keep = visible & (q_max > 0) & torch.isfinite(means2d).all(-1) & (x0 <= x1) & (y0 <= y1)
+        gauss = keep.reshape(-1).nonzero()[:, 0]
+        if gauss.numel() == 0:
+            return None
+        gauss = gauss[torch.argsort(depths.reshape(-1)[gauss], stable=True)]
+        # int32 ids halve the memory traffic of every later gather and make sorting faster.
+        index_type = torch.int32 if num_cams * max(num_gauss, height * width) < 2**31 else torch.int64
+        camera_row = (torch.arange(num_cams, device=gauss.device) * height)[:, None].expand(num_cams, num_gauss)
+        x0, x1, y0, y1 = (t.reshape(-1)[gauss].to(index_type) for t in (x0, x1, y0 + camera_row, y1 + camera_row))
+        det = (cov2d[..., 0] * cov2d[..., 2] - cov2d[..., 1] ** 2).clamp_min(0)
+        area = (torch.pi * q_max * det.sqrt()).reshape(-1)[gauss] + (y1 - y0 + 1)
+        return cls(gauss.to(index_type), q_max.reshape(-1)[gauss], x0, x1, y0, y1, area)
 
-    def in_rows(self, start: int, stop: int) -> "_Spans":
-        inside = ((self.row >= start) & (self.row < stop)).nonzero()[:, 0]
-        return self.take(inside)
+    def slice(self, begin: int, end: int) -> "_Footprints":
+        return _Footprints(*(t[begin:end] for t in self._columns()))
 
-    def take(self, index: Tensor) -> "_Spans":
-        # One gather of the four stacked columns (index_select is much faster than [] on CPU).
-        return _Spans(*torch.stack([self.gauss, self.row, self.x0, self.x1]).index_select(1, index))
+    def take(self, index: Tensor) -> "_Footprints":
+        return _Footprints(*(t.index_select(0, index) for t in self._columns()))
 
+    def _columns(self):
+        return self.gauss, self.q_max, self.x0, self.x1, self.y0, self.y1, self.fragments
 
-def _row_spans(means2d, conics, cov2d, opacities, depths, visible, width, height) -> _Spans | None:
-    num_gauss = visible.shape[1]
-    q_max = (2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))).clamp_min(0.0).expand(visible.shape)
-    ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
-    my = means2d[..., 1]
-    # Rows whose pixel centre y + 0.5 lies within [my - ext_y, my + ext_y].
-    y0 = torch.ceil(my - ext_y - 0.5).clamp(0, height)
-    y1 = torch.floor(my + ext_y - 0.5).clamp(-1, height - 1)
-    keep = visible & (q_max > 0) & torch.isfinite(means2d).all(-1) & (y0 <= y1)
-    keep = keep & (means2d[..., 0] + torch.sqrt(q_max * cov2d[..., 0].clamp_min(0)) > 0)
-    keep = keep & (means2d[..., 0] - torch.sqrt(q_max * cov2d[..., 0].clamp_min(0)) < width)
-    gauss = keep.reshape(-1).nonzero()[:, 0]
-    if gauss.numel() == 0:
-        return None
-    gauss = gauss[torch.argsort(depths.reshape(-1)[gauss], stable=True)]
-    y0 = y0.reshape(-1)[gauss].long()
-    counts = y1.reshape(-1)[gauss].long() - y0 + 1
-    owner = torch.repeat_interleave(gauss, counts)
-    first = torch.repeat_interleave(counts.cumsum(0) - counts, counts)
-    y = y0.repeat_interleave(counts) + torch.arange(owner.shape[0], device=owner.device) - first
-    # Solve a dx^2 + 2 b dx dy + c dy^2 <= q_max for dx on this row.
-    a, b, c = conics.reshape(-1, 3).index_select(0, owner).unbind(-1)
-    mx, my = means2d.reshape(-1, 2).index_select(0, owner).unbind(-1)
-    dy = y.to(mx.dtype) + 0.5 - my
-    disc = (a * q_max.reshape(-1).index_select(0, owner) - dy * dy * (a * c - b * b)).clamp_min(0)
-    centre = mx - b * dy / a
-    half = torch.sqrt(disc) / a
-    x0 = torch.ceil(centre - half - 0.5).clamp(0, width).long()
-    x1 = torch.floor(centre + half - 0.5).clamp(-1, width - 1).long()
-    row = y + (owner // num_gauss) * height
-    return _Spans(owner, row, x0, x1).take((x0 <= x1).nonzero()[:, 0])
+    def drop_finished(self, live: Tensor, width: int) -> "_Footprints":
+        """Remove the Gaussians whose whole box lies on finished pixels (T < 1e-4)."""
+        table = torch.nn.functional.pad(live.reshape(-1, width).to(torch.int32).cumsum(0).cumsum(1), (1, 0, 1, 0))
+        flat = table.reshape(-1)
+        stride = width + 1
+        top, bottom = self.y0 * stride, (self.y1 + 1) * stride
+        left, right = self.x0, self.x1 + 1
+        live_count = (flat.index_select(0, bottom + right) - flat.index_select(0, top + right)
+                      - flat.index_select(0, bottom + left) + flat.index_select(0, top + left))
+        return self.take((live_count > 0).nonzero()[:, 0])
 
-
-def _plan_bands(spans: _Spans, num_rows: int, budget: int) -> list[tuple[int, int]]:
-    """Split the stacked image rows into bands of whole tile rows, each holding at most
-    ``budget`` fragments (a single tile row may exceed it)."""
-    per_row = torch.zeros(num_rows, dtype=torch.int64, device=spans.row.device)
-    per_row.index_add_(0, spans.row, spans.x1 - spans.x0 + 1)
-    padded = torch.nn.functional.pad(per_row, (0, (-num_rows) % TILE_SIZE))
-    per_tile_row = padded.reshape(-1, TILE_SIZE).sum(1).tolist()
-    bands, start, acc = [], 0, 0
-    for index, count in enumerate(per_tile_row):
-        if acc and acc + count > budget:
-            bands.append((start, index * TILE_SIZE))
-            start, acc = index * TILE_SIZE, 0
-        acc += count
-    bands.append((start, num_rows))
-    return bands
-
-
-def _composite_band(packed: Tensor, spans: _Spans, width: int, height: int, num_pixels: int) -> Tensor:
-    """(num_pixels, F+1) weighted feature sums (last column: alpha) of one band.
-
-    The band's spans are taken in depth slabs (contiguous runs of the depth-sorted spans,
-    each slab twice the fragments of the previous one). The log-transmittance after each
-    slab is carried to the next, and fragments on pixels already below the 1e-4
-    transmittance are dropped before any work is done on them: the vectorised form of
-    3DGS's early termination, exact because such fragments could never contribute.
-    """
-    log_t = packed.new_zeros(num_pixels, dtype=torch.float64)  # log transmittance so far
-    out = packed.new_zeros(num_pixels, packed.shape[1] - 6)
-    widths = spans.x1 - spans.x0 + 1
-    for start, stop in _depth_slabs(widths):
-        slab = _Spans(spans.gauss[start:stop], spans.row[start:stop], spans.x0[start:stop], spans.x1[start:stop])
-        if start > 0:
-            with torch.no_grad():
-                slab, live = _drop_finished(slab, log_t.detach(), width)
-            if slab.count == 0:
-                break
-        else:
-            live = None
-        contribution, slab_log_keep, pixel = _composite_slab(packed, slab, live, log_t, width, height)
-        out = out + contribution
-        log_t = log_t.index_add(0, pixel, slab_log_keep)
-    return out
+    def row_spans(self, packed: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
+        """(gauss, start, length): for each Gaussian and row of its box, the pixel run
+        [start, start + length) (flat pixel ids) inside its alpha ellipse; nearest first."""
+        counts = self.y1 - self.y0 + 1
+        total = int(counts.sum())
+        first = counts.cumsum(0) - counts
+        owner = torch.repeat_interleave(torch.arange(counts.shape[0], device=counts.device), counts,
+                                        output_size=total)
+        row = torch.repeat_interleave(self.y0 - first, counts, output_size=total)
+        row += torch.arange(total, dtype=row.dtype, device=row.device)
+        gauss = self.gauss.index_select(0, owner)
+        # Solve a dx^2 + 2 b dx dy + c dy^2 <= q_max for dx on this row.
+        mx, my, a, b, c = packed[:, :5].index_select(0, gauss).unbind(-1)
+        dy = (row % height).to(mx.dtype) + 0.5 - my
+        disc = (a * self.q_max.index_select(0, owner) - dy * dy * (a * c - b * b)).clamp_min(0)
+        centre = mx - b * dy / a
+        half = torch.sqrt(disc) / a
+        x0 = torch.ceil(centre - half - 0.5).clamp(0, width).to(row.dtype)
+        x1 = torch.floor(centre + half - 0.5).clamp(-1, width - 1).to(row.dtype)
+        nonempty = (x0 <= x1).nonzero()[:, 0]
+        start = row * width + x0
+        return gauss.index_select(0, nonempty), start.index_select(0, nonempty), (x1 - x0 + 1).index_select(0, nonempty)
 
 
-_LOG_T_MIN = float(torch.log(torch.tensor(TRANSMITTANCE_MIN, dtype=torch.float64)))
-_FIRST_SLAB_FRAGMENTS = 1 << 18
-
-
-def _depth_slabs(widths: Tensor) -> list[tuple[int, int]]:
-    """Split depth-ordered spans into runs of growing fragment counts."""
-    ends = widths.cumsum(0)
-    total = int(ends[-1]) if ends.numel() else 0
+def _depth_slabs(fragments: Tensor) -> list[tuple[int, int]]:
+    """Split depth-ordered Gaussians into runs of growing (estimated) fragment counts, capped."""
+    ends = fragments.cumsum(0)
     slabs, start, target = [], 0, _FIRST_SLAB_FRAGMENTS
-    while start < widths.shape[0]:
-        done_before = int(ends[start - 1]) if start > 0 else 0
-        stop = int(torch.searchsorted(ends, done_before + target, right=True))
-        stop = min(max(stop, start + 1), widths.shape[0])
+    while start < fragments.shape[0]:
+        done_before = float(ends[start - 1]) if start > 0 else 0.0
+        stop = int(torch.searchsorted(ends, torch.tensor(done_before + target, dtype=ends.dtype), right=True))
+        stop = min(max(stop, start + 1), fragments.shape[0])
         slabs.append((start, stop))
-        start, target = stop, target * 2
-    return slabs if total else []
+        start, target = stop, min(2 * target, MAX_SLAB_FRAGMENTS)
+    return slabs
 
 
-def _drop_finished(slab: _Spans, log_t: Tensor, width: int) -> tuple[_Spans, Tensor]:
-    """Remove spans all of whose pixels are finished (T < 1e-4); return the live mask too."""
-    live = log_t >= _LOG_T_MIN
+class _Composite(torch.autograd.Function):
+    """packed (C*N, 6+F) Gaussian rows -> (P, F+1) weighted feature sums (last column: alpha)."""
+
+    @staticmethod
+    def forward(ctx, packed: Tensor, footprints: _Footprints, width: int, height: int, num_pixels: int) -> Tensor:
+        log_t = torch.zeros(num_pixels, dtype=torch.float64, device=packed.device)  # log T so far, per pixel
+        num_features = packed.shape[1] - 6
+        total = packed.new_zeros(num_features + 1, num_pixels)  # column-major: one index_add per column
+        kept = []  # per slab: (gauss, pixel, alpha, transmittance) of its contributing fragments
+        for begin, end in _depth_slabs(footprints.fragments):
+            slab = footprints.slice(begin, end)
+            live = None
+            if begin > 0:
+                live = log_t >= _LOG_T_MIN
+                slab = slab.drop_finished(live, width)
+                if slab.gauss.shape[0] == 0:
+                    if not bool(live.any()):
+                        break
+                    continue
+            fragments = _slab_fragments(packed, slab.row_spans(packed, width, height), live, log_t, width, height)
+            if fragments is None:
+                continue
+            gauss, pixel, alpha, trans, log_keep = fragments
+            # Every fragment darkens its pixel's log_t, so finished pixels show as finished;
+            # only those that leave T >= 1e-4 behind are drawn (a prefix of each pixel's list).
+            log_t.index_add_(0, pixel, log_keep)
+            contributes = (trans * (1 - alpha) >= TRANSMITTANCE_MIN).nonzero()[:, 0]
+            if contributes.shape[0] < pixel.shape[0]:
+                gauss, pixel = gauss.index_select(0, contributes), pixel.index_select(0, contributes)
+                alpha, trans = alpha.index_select(0, contributes), trans.index_select(0, contributes)
+            weight = alpha * trans
+            features = packed[:, 6:].index_select(0, gauss)
+            for column in range(num_features):
+                total[column].index_add_(0, pixel, features[:, column] * weight)
+            total[num_features].index_add_(0, pixel, weight)
+            kept.append((gauss, pixel, alpha, trans))
+        ctx.kept, ctx.width, ctx.height = kept, width, height
+        ctx.save_for_backward(packed)
+        return total.t()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_total: Tensor):
+        packed, = ctx.saved_tensors
+        # Column-major gradient rows (one index_add per column is several times faster than
+        # a row-wise index_add on CPU): mx, my, conic a, b, c, opacity, then the features.
+        grad_packed = torch.zeros_like(packed.t())
+        grad_total = grad_total.contiguous()
+        # Sum of w_j (c_j . g) over the fragments of later slabs, per pixel.
+        later = torch.zeros(grad_total.shape[0], dtype=torch.float64, device=packed.device)
+        for gauss, pixel, alpha, trans in reversed(ctx.kept):
+            rows = packed.index_select(0, gauss)
+            grad_pixel = grad_total.index_select(0, pixel)
+            features = rows[:, 6:]
+            grad_colour = (features * grad_pixel[:, :-1]).sum(1) + grad_pixel[:, -1]  # c_i . g
+            weight = alpha * trans
+            contribution = (weight * grad_colour).double()
+            # Exclusive suffix sum of contributions within each pixel's run of this slab.
+            inclusive = contribution.cumsum(0)
+            after = inclusive.index_select(0, _run_ends(pixel)) - inclusive + later.index_select(0, pixel)
+            later.index_add_(0, pixel, contribution)
+            grad_alpha = trans * grad_colour - after.to(alpha.dtype) / (1 - alpha)
+            grad_alpha = grad_alpha * (alpha < ALPHA_MAX)  # the cap has no gradient
+            # alpha = o G with G = exp(-q / 2), q = a dx^2 + 2 b dx dy + c dy^2, dx = x - mx.
+            mx, my, ca, cb, cc, opacity = rows[:, :6].unbind(-1)
+            dx, dy = _pixel_offsets(pixel, mx, my, ctx.width, ctx.height)
+            grad_q = -0.5 * grad_alpha * alpha
+            columns = [-2 * grad_q * (ca * dx + cb * dy), -2 * grad_q * (cb * dx + cc * dy),
+                       grad_q * dx * dx, 2 * grad_q * dx * dy, grad_q * dy * dy, grad_alpha * alpha / opacity]
+            columns += [weight * grad_pixel[:, k] for k in range(features.shape[1])]
+            for index, column in enumerate(columns):
+                grad_packed[index].index_add_(0, gauss, column)
+        return grad_packed.t(), None, None, None, None
+
+
+def _drop_finished_spans(spans, live: Tensor):
+    """Remove the spans all of whose pixels are finished (T < 1e-4)."""
+    gauss, start, length = spans
     live_before = torch.nn.functional.pad(live.to(torch.int32).cumsum(0), (1, 0))
-    first = slab.row * width + slab.x0
-    live_count = live_before.index_select(0, slab.row * width + slab.x1 + 1) - live_before.index_select(0, first)
-    return slab.take((live_count > 0).nonzero()[:, 0]), live
+    live_count = live_before.index_select(0, start + length) - live_before.index_select(0, start)
+    keep = (live_count > 0).nonzero()[:, 0]
+    return gauss.index_select(0, keep), start.index_select(0, keep), length.index_select(0, keep)
 
 
-def _composite_slab(packed, spans: _Spans, live, log_t, width, height):
-    with torch.no_grad():
-        widths = spans.x1 - spans.x0 + 1
-        owner = torch.repeat_interleave(torch.arange(spans.count, device=widths.device), widths)
-        first = torch.repeat_interleave(widths.cumsum(0) - widths, widths)
-        frag_x = spans.x0.index_select(0, owner) + torch.arange(owner.shape[0], device=owner.device) - first
-        frag_row = spans.row.index_select(0, owner)
-        frag_gauss = spans.gauss.index_select(0, owner)
-        pixel = frag_row * width + frag_x
-        if live is not None:
-            keep = live.index_select(0, pixel).nonzero()[:, 0]
-            frag_gauss, frag_x, frag_row, pixel = torch.stack([frag_gauss, frag_x, frag_row, pixel]).index_select(1, keep)
-        # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
-        key = pixel.int() if log_t.shape[0] < 2**31 else pixel
-        order = torch.sort(key, stable=True).indices
-        frag_gauss, frag_x, frag_row, pixel = torch.stack([frag_gauss, frag_x, frag_row, pixel]).index_select(1, order)
-        is_first = torch.ones_like(pixel, dtype=torch.bool)
-        is_first[1:] = pixel[1:] != pixel[:-1]
-        first_index = is_first.nonzero()[:, 0]
-        run_lengths = torch.diff(first_index, append=first_index.new_tensor([pixel.shape[0]]))
-        # Pixel centres; rows are camera-stacked, so the image row is row mod height.
-        pixel_x = frag_x.to(packed.dtype) + 0.5
-        pixel_y = (frag_row % height).to(packed.dtype) + 0.5
-
-    rows = packed.index_select(0, frag_gauss)
-    mx, my, ca, cb, cc, opacity = rows[:, :6].unbind(-1)
-    features = rows[:, 6:]
-    dx = pixel_x - mx
-    dy = pixel_y - my
-    q = ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy
-    alpha = (opacity * torch.exp(-0.5 * q)).clamp_max(ALPHA_MAX)
-    # Rounding at span ends may admit a fragment a hair under 1/255: skip it, as 3DGS does.
-    alpha = alpha * (alpha.detach() >= ALPHA_MIN)
-    log_keep = torch.log1p(-alpha).double()
+def _slab_fragments(packed, spans, live, log_t, width, height):
+    """Expand a slab's row spans into fragments with alpha >= 1/255 on live pixels, sorted by
+    pixel (nearest first within a pixel): (gauss, pixel, alpha, transmittance in front,
+    log(1 - alpha)), or None when there are none."""
+    if live is not None:
+        spans = _drop_finished_spans(spans, live)
+    span_gauss, span_start, span_length = spans
+    total = int(span_length.sum())
+    if total == 0:
+        return None
+    run_first = span_length.cumsum(0) - span_length
+    gauss = torch.repeat_interleave(span_gauss, span_length, output_size=total)
+    pixel = torch.repeat_interleave(span_start - run_first, span_length, output_size=total)
+    pixel += torch.arange(total, dtype=pixel.dtype, device=pixel.device)
+    if live is not None:
+        on_live = live.index_select(0, pixel).nonzero()[:, 0]
+        gauss, pixel = gauss.index_select(0, on_live), pixel.index_select(0, on_live)
+    if pixel.shape[0] == 0:
+        return None
+    # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
+    pixel, order = torch.sort(pixel, stable=True)
+    gauss = gauss.index_select(0, order)
+    mx, my, ca, cb, cc, opacity = packed[:, :6].index_select(0, gauss).unbind(-1)
+    dx, dy = _pixel_offsets(pixel, mx, my, width, height)
+    alpha = (opacity * torch.exp(-0.5 * (ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy))).clamp_max(ALPHA_MAX)
+    # Rounding at span ends may admit a fragment a hair under 1/255: skip it, as 3DGS does
+    # (an alpha of 0 has no effect on the pixel and gets no gradient).
+    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
+    log_keep = torch.log1p(-alpha.double())
     before = log_keep.cumsum(0) - log_keep  # sum of log(1 - alpha) of everything earlier
-    segment_offset = before.index_select(0, first_index).repeat_interleave(run_lengths)
-    log_before = before - segment_offset + log_t.index_select(0, pixel)
-    trans_before = torch.exp(log_before).to(alpha.dtype)
-    with torch.no_grad():
-        contributes = trans_before * (1 - alpha) >= TRANSMITTANCE_MIN
-    weight = alpha * trans_before * contributes
-    values = weight[:, None] * features
-    return values.new_zeros(log_t.shape[0], values.shape[1]).index_add(0, pixel, values), log_keep, pixel
+    run_start = _run_starts(pixel)
+    log_before = before - before.index_select(0, run_start) + log_t.index_select(0, pixel)
+    return gauss, pixel, alpha, torch.exp(log_before).to(alpha.dtype), log_keep
+
+
+def _pixel_offsets(pixel: Tensor, mx: Tensor, my: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """Pixel centre minus the Gaussian's mean; rows are camera-stacked, so y is row mod height."""
+    row = torch.div(pixel, width, rounding_mode="floor")
+    dx = (pixel - row * width).to(mx.dtype) + 0.5 - mx
+    dy = (row % height).to(my.dtype) + 0.5 - my
+    return dx, dy
+
+
+def _run_starts(sorted_keys: Tensor) -> Tensor:
+    """For each element of a sorted array, the index of the first element with its key."""
+    is_first = torch.ones_like(sorted_keys, dtype=torch.bool)
+    is_first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    index = torch.arange(sorted_keys.shape[0], dtype=sorted_keys.dtype, device=sorted_keys.device)
+    return torch.cummax(torch.where(is_first, index, 0), 0).values
+
+
+def _run_ends(sorted_keys: Tensor) -> Tensor:
+    """For each element of a sorted array, the index of the last element with its key."""
+    count = sorted_keys.shape[0]
+    return count - 1 - _run_starts(sorted_keys.flip(0)).flip(0)
+
