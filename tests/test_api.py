@@ -189,3 +189,13 @@ def test_official_ckpt_of_the_wrong_layout_is_rejected(tmp_path):
     torch.save({"state_dict": {"decoder.x": torch.zeros(1)}}, tmp_path / "y.ckpt")
     with pytest.raises(CheckpointError, match="not a YoNoSplat checkpoint"):
         load_checkpoint(tmp_path / "y.ckpt")
+
+
+def test_bf16_loaded_model_runs_in_bf16_and_refuses_fp32(images):
+    model = yonosplat.load_model(preset="tiny", device="cpu", dtype="bf16")
+    assert model.matmul_dtype == torch.bfloat16
+    result = yonosplat.reconstruct(model, images[:2], prune_threshold=0)
+    assert result.info["dtype"] == "bfloat16"
+    assert np.isfinite(result.means).all()
+    with pytest.raises(InputError, match="load it again with dtype=.fp32."):
+        yonosplat.reconstruct(model, images[:2], dtype="fp32")

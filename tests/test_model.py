@@ -123,3 +123,27 @@ def test_given_intrinsics_condition_the_network(tiny):
 def test_image_size_must_be_a_multiple_of_the_patch(tiny):
     with pytest.raises(ValueError, match="multiple of the patch size"):
         tiny(torch.rand(1, 1, 3, 50, 56))
+
+
+def test_bf16_weight_storage_matches_autocast_and_keeps_outputs_fp32(tiny):
+    """store_matmul_weights(bf16) is the fast inference path: the transformers' matmul weights
+    live in bf16, everything else (norms, layer scales, output layers) stays fp32, and the
+    result equals plain bf16 autocast of the fp32 model up to rounding."""
+    import copy
+
+    images = torch.rand(1, 2, 3, 56, 56, generator=torch.Generator().manual_seed(3))
+    stored = copy.deepcopy(tiny).store_matmul_weights(torch.bfloat16)
+    assert stored.matmul_dtype == torch.bfloat16
+    assert stored.backbone.decoder[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert stored.backbone.decoder[0].norm1.weight.dtype == torch.float32
+    assert stored.point_head.proj.weight.dtype == torch.float32
+    bf16_bytes = sum(p.numel() * p.element_size() for p in stored.parameters())
+    assert bf16_bytes < 0.6 * sum(p.numel() * p.element_size() for p in tiny.parameters())
+    with torch.no_grad():
+        autocast = tiny(images, autocast_dtype=torch.bfloat16)
+        fast = stored(images)  # turns bf16 autocast on by itself
+    assert fast.local_means.dtype == torch.float32
+    rel = (fast.local_means - autocast.local_means).norm() / autocast.local_means.norm()
+    assert float(rel) < 1e-2
+    with pytest.raises(ValueError, match="stores its weights in torch.bfloat16"):
+        stored(images, autocast_dtype=torch.float16)

@@ -61,6 +61,7 @@ def load_model(
     device: str | torch.device = "auto",
     preset: str | None = None,
     trust_checkpoint: bool = False,
+    dtype: str | torch.dtype | None = None,
 ) -> YoNoSplat:
     """Load a network ready for `reconstruct`.
 
@@ -70,6 +71,9 @@ def load_model(
     preset: with no checkpoint, a freshly initialised (seeded, untrained) network of that
         size -- for tests; with an official .ckpt, the layout to build (default official).
     trust_checkpoint: allow full unpickling of .ckpt files (runs code from the file).
+    dtype: "fp32" (default) or "bf16": bf16 stores the transformers' weights in bfloat16
+        (half the memory; `reconstruct` then always runs in bf16 autocast, the fast path on
+        CPUs with AMX and on GPUs). An fp32 model can still run in bf16 through autocast.
 
     The returned module has an ``info`` dict: name, trained, source.
     """
@@ -89,7 +93,10 @@ def load_model(
                       "meaningless. Pass a checkpoint (see `yonosplat download-weights`).", stacklevel=2)
         return load_model(device=device, preset="tiny")
     model.info = info
-    return model.eval().to(resolve_device(device))
+    model = model.eval().to(resolve_device(device))
+    if resolve_dtype(dtype) != torch.float32:
+        model.store_matmul_weights(resolve_dtype(dtype))
+    return model
 
 
 def _progress_hooks(model: YoNoSplat, progress: ProgressFn | None, cancel: CancelFlag | None, start: float, span: float):
@@ -154,7 +161,12 @@ def reconstruct(
     _check_cancel(cancel)
 
     device = next(model.parameters()).device
+    if dtype is None and model.matmul_dtype != torch.float32:
+        dtype = model.matmul_dtype  # a model loaded with bf16 weights runs in bf16
     autocast = resolve_dtype(dtype)
+    if model.matmul_dtype not in (torch.float32, autocast):
+        raise InputError(f"the model was loaded with {str(model.matmul_dtype).replace('torch.', '')} weights and "
+                         f"cannot run in {str(autocast).replace('torch.', '')}; load it again with dtype='fp32'")
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
     K_norm = prepared.normalized_model_intrinsics()
     K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)

@@ -124,6 +124,29 @@ class YoNoSplat(nn.Module):
         ids = {id(p) for p in pretrained}
         return {"pretrained": pretrained, "heads": [p for p in self.parameters() if id(p) not in ids]}
 
+    # -- reduced-precision inference -----------------------------------------------------
+    def transformer_matmul_modules(self) -> list[nn.Module]:
+        """The Linear and Conv2d layers of the transformers (encoder, decoder, head decoders,
+        RGB skip): the bulk of the weights and of the work. The intrinsic, pixel and camera
+        output layers are not among them; they always run in float32."""
+        roots = [self.backbone.encoder, self.backbone.decoder, self.backbone.intrinsics_embed_layer,
+                 self.point_decoder, self.gaussian_decoder, self.camera_decoder, self.rgb_embed]
+        return [m for root in roots for m in root.modules() if isinstance(m, (nn.Linear, nn.Conv2d))]
+
+    def store_matmul_weights(self, dtype: torch.dtype) -> "YoNoSplat":
+        """Keep the transformers' Linear/Conv weights in ``dtype`` (torch.bfloat16 for fast
+        inference): half the memory, and autocast no longer converts about a gigabyte of
+        weights on every forward pass. LayerNorms, LayerScales and output layers stay float32,
+        so the residual stream and the outputs keep full precision. Such a model runs only
+        under autocast of that dtype; `forward` turns it on by itself."""
+        for module in self.transformer_matmul_modules():
+            module.to(dtype)
+        return self
+
+    @property
+    def matmul_dtype(self) -> torch.dtype:
+        return self.backbone.encoder.patch_embed.proj.weight.dtype
+
     def set_gradient_checkpointing(self, enabled: bool = True) -> None:
         for module in self.modules():
             if hasattr(module, "gradient_checkpointing"):
@@ -145,6 +168,11 @@ class YoNoSplat(nn.Module):
         """
         b, v, _, h, w = images.shape
         p = self.cfg.patch_size
+        if self.matmul_dtype != torch.float32:
+            if autocast_dtype not in (None, self.matmul_dtype):
+                raise ValueError(f"this model stores its weights in {self.matmul_dtype}; it cannot run in "
+                                 f"{autocast_dtype} (load it again in float32 for that)")
+            autocast_dtype = self.matmul_dtype
         if h % p or w % p:
             raise ValueError(f"image size {w}x{h} is not a multiple of the patch size {p}")
         rows, cols = h // p, w // p
