@@ -48,28 +48,51 @@ class PatchEmbed(nn.Module):
         return self.norm(self.proj(x).flatten(2).transpose(1, 2))
 
 
+class RotaryPositions:
+    """Integer (row, col) token positions (B, N, 2), with a cache for the RoPE tables built
+    from them: every block that attends over the same tokens shares one set of tables."""
+
+    def __init__(self, positions: Tensor):
+        self.positions = positions
+        self._tables: dict = {}
+
+    def cached(self, key, build):
+        if key not in self._tables:
+            self._tables[key] = build()
+        return self._tables[key]
+
+    def reshape(self, batch: int, tokens: int) -> "RotaryPositions":
+        """The same positions grouped differently, e.g. all views of a scene for global attention."""
+        return RotaryPositions(self.positions.reshape(batch, tokens, 2))
+
+
 class RoPE2D(nn.Module):
     """2D rotary position embedding: half of each head's channels rotate with the token's
-    row, the other half with its column. Positions are integer (row, col) pairs."""
+    row, the other half with its column (each half as two quarters, CroCo-style)."""
 
     def __init__(self, frequency: float = 100.0):
         super().__init__()
         self.frequency = frequency
 
-    def _rotate(self, x: Tensor, pos: Tensor) -> Tensor:
-        dim = x.shape[-1]
-        inv_freq = 1.0 / (self.frequency ** (torch.arange(0, dim, 2, device=x.device, dtype=torch.float32) / dim))
-        angles = pos.to(torch.float32)[..., None] * inv_freq  # (B, N, dim/2)
-        angles = torch.cat([angles, angles], dim=-1)[:, None]  # (B, 1, N, dim)
-        cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
-        first, second = x.chunk(2, dim=-1)
-        rotated_half = torch.cat([-second, first], dim=-1)
-        return x * cos + rotated_half * sin
+    def _tables(self, positions: Tensor, head_dim: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """cos and signed sin (B, 1, N, head_dim) such that rope(x) = x cos + swap(x) sin."""
+        quarter = head_dim // 4
+        inv_freq = 1.0 / (self.frequency ** (torch.arange(0, 2 * quarter, 2, device=positions.device,
+                                                           dtype=torch.float32) / (2 * quarter)))
+        rows, cols = (positions[..., axis].to(torch.float32)[..., None] * inv_freq for axis in (0, 1))
+        cos = torch.cat([rows.cos(), rows.cos(), cols.cos(), cols.cos()], dim=-1)[:, None]
+        sin = torch.cat([-rows.sin(), rows.sin(), -cols.sin(), cols.sin()], dim=-1)[:, None]
+        return cos.to(dtype), sin.to(dtype)
 
-    def forward(self, x: Tensor, positions: Tensor) -> Tensor:
-        """x: (B, heads, N, head_dim); positions: (B, N, 2) as (row, col)."""
-        rows, cols = x.chunk(2, dim=-1)
-        return torch.cat([self._rotate(rows, positions[..., 0]), self._rotate(cols, positions[..., 1])], dim=-1)
+    def forward(self, x: Tensor, positions: Tensor | RotaryPositions) -> Tensor:
+        """x: (B, heads, N, head_dim); positions: (B, N, 2) as (row, col), or RotaryPositions."""
+        if not isinstance(positions, RotaryPositions):
+            positions = RotaryPositions(positions)
+        head_dim = x.shape[-1]
+        cos, sin = positions.cached((self.frequency, head_dim, x.dtype, x.device),
+                                    lambda: self._tables(positions.positions, head_dim, x.dtype))
+        q0, q1, q2, q3 = x.chunk(4, dim=-1)
+        return x * cos + torch.cat([q1, q0, q3, q2], dim=-1) * sin
 
 
 class Attention(nn.Module):

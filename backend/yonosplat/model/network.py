@@ -22,7 +22,7 @@ from .config import ModelConfig
 from .encoder import DinoEncoder
 from .heads import CameraHead, PixelHead, TokenDecoder
 from .ice import intrinsic_embedding
-from .layers import Block, Mlp, PatchEmbed, RoPE2D, grid_positions, with_special_positions
+from .layers import Block, Mlp, PatchEmbed, RoPE2D, RotaryPositions, grid_positions, with_special_positions
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -81,8 +81,9 @@ class Backbone(nn.Module):
         registers = self.register_token.expand(b * v, -1, -1, -1).reshape(b * v, -1, tokens.shape[-1])
         x = torch.cat([registers, tokens], dim=1)
         n = x.shape[1]
-        pos = with_special_positions(grid_positions(b * v, rows, cols, x.device, offset=1), registers.shape[1])
-        pos_global = pos.reshape(b, v * n, 2)
+        pos = RotaryPositions(with_special_positions(grid_positions(b * v, rows, cols, x.device, offset=1),
+                                                     registers.shape[1]))
+        pos_global = pos.reshape(b, v * n)
         last_two = []
         for i, block in enumerate(self.decoder):
             if i % 2 == 0:  # frame attention: tokens of one view
@@ -93,7 +94,7 @@ class Backbone(nn.Module):
                 last_two.append(x.reshape(b * v, n, -1))
         return torch.cat(last_two, dim=-1), pos
 
-    def _run(self, block: nn.Module, x: Tensor, pos: Tensor) -> Tensor:
+    def _run(self, block: nn.Module, x: Tensor, pos: RotaryPositions) -> Tensor:
         if self.gradient_checkpointing and self.training:
             return torch.utils.checkpoint.checkpoint(block, x, pos, use_reentrant=False)
         return block(x, pos)
@@ -202,7 +203,8 @@ class YoNoSplat(nn.Module):
             grid = patches.transpose(1, 2).reshape(patches.shape[0], -1, rows, cols)
             grid = F.interpolate(grid, scale_factor=up, mode="bilinear", align_corners=False)
             patches = grid.flatten(2).transpose(1, 2)
-            pos = with_special_positions(grid_positions(len(tokens), rows * up, cols * up, tokens.device, 1), r)
+            pos = RotaryPositions(with_special_positions(grid_positions(len(tokens), rows * up, cols * up,
+                                                                        tokens.device, 1), r))
             point_tokens = torch.cat([special, patches], dim=1)
             gaussian_tokens = torch.cat([special, patches + self.rgb_embed(images)], dim=1)
             point_hidden = self.point_decoder(point_tokens, pos)[:, r:]

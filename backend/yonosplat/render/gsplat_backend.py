@@ -3,11 +3,11 @@
 Only imported when CUDA is available and the caller did not ask for the torch backend,
 so CPU runs never import gsplat or trigger its JIT compilation.
 
-Its CUDA kernels are not exercised by the CPU test suite; tests/test_gsplat_reference.py checks
-that the torch backend projects and colours exactly like gsplat's PyTorch reference code. Known
-difference from the torch
-backend: gsplat caps alpha at 0.999 where the torch backend (like the original 3DGS
-rasterizer used by YoNoSplat) caps at 0.99, so nearly opaque splats differ slightly.
+Its CUDA kernels are not exercised by the CPU test suite; tests/test_gsplat_reference.py
+checks that the torch backend projects and colours exactly like gsplat's PyTorch reference
+code. Known difference from the torch backend: gsplat caps alpha at 0.999 where the torch
+backend (like the original 3DGS rasterizer used by YoNoSplat) caps at 0.99, so nearly
+opaque splats differ slightly.
 """
 
 from __future__ import annotations
