@@ -15,6 +15,18 @@ from yonosplat.checkpoint import load_checkpoint, save_checkpoint
 TARGET = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "weights" / "default.safetensors"
 
 
+def _describe_data(settings: dict) -> str:
+    """'N training scenes of DIR at WxH' from the run's settings and the dataset's index."""
+    parts = []
+    for folder in settings.get("data", []):
+        index = Path(folder) / "train" / "index.json"
+        scenes = len(json.loads(index.read_text())) if index.is_file() else None
+        parts.append(f"{scenes if scenes is not None else '?'} training scenes of {Path(folder).name}")
+    size = settings.get("image_size")
+    where = f" at {size[1]}x{size[0]}" if size else ""
+    return "procedural ray-cast scenes (yonosplat.data.procedural, seed 0): " + ", ".join(parts) + where
+
+
 def main(run: Path) -> None:
     model, meta = load_checkpoint(run)
     settings_early = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
@@ -27,7 +39,7 @@ def main(run: Path) -> None:
         "name": f"yonosplat-{model.cfg.name}-procedural (default, {step} steps)",
         "trained": True,
         "step": step,
-        "data": "200 procedural ray-cast scenes (yonosplat.data.procedural, seed 0), 112x112",
+        "data": _describe_data(settings),
         "training_seconds": sum(r.get("seconds", 0.0) for r in rows) if rows else None,
         "recipe": {k: settings.get(k) for k in ("lr", "min_views", "max_views", "targets", "dtype", "image_size",
                                                  "t_start", "t_end", "gt_final") if k in settings},

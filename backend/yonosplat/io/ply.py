@@ -171,12 +171,18 @@ def _scales_rotations_of(covariances: np.ndarray, scales, rotations) -> tuple[np
     n = covariances.shape[0]
     if scales is None or rotations is None or np.shape(scales) != (n, 3) or np.shape(rotations) != (n, 4):
         return covariance_to_scale_rotation(covariances)
+    rs = quat_to_matrix(rotations, dtype=np.float32) * np.asarray(scales, dtype=np.float32)[:, None, :]
+    # The six distinct entries of R diag(s^2) R^T, as row products (much faster than a
+    # million batched 3x3 matmuls in numpy); float32 is ample for a 1e-4 relative check.
+    error = np.zeros(n, dtype=np.float32)
+    for i in range(3):
+        for j in range(i, 3):
+            entry = np.einsum("nk,nk->n", rs[:, i], rs[:, j])
+            np.maximum(error, np.abs(entry - covariances[:, i, j]), out=error)
+    size = np.abs(covariances).max(axis=(1, 2))
+    bad = ~(error <= 1e-4 * size + 1e-30)
     scales = np.asarray(scales, dtype=np.float64)
     rotations = np.asarray(rotations, dtype=np.float64)
-    rs = quat_to_matrix(rotations) * scales[:, None, :]
-    rebuilt = rs @ np.swapaxes(rs, -1, -2)
-    size = np.abs(covariances).max(axis=(1, 2))
-    bad = ~(np.abs(rebuilt - covariances).max(axis=(1, 2)) <= 1e-4 * size + 1e-30)
     if bad.any():
         scales, rotations = scales.copy(), rotations.copy()
         scales[bad], rotations[bad] = covariance_to_scale_rotation(covariances[bad])

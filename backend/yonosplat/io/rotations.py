@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def quat_to_matrix(quats: np.ndarray) -> np.ndarray:
-    """(..., 4) wxyz quaternions (any length) -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(quats, dtype=np.float64)
+def quat_to_matrix(quats: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """(..., 4) wxyz quaternions (any length) -> (..., 3, 3) rotation matrices, computed in ``dtype``."""
+    q = np.asarray(quats, dtype=dtype)
     q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
     w, x, y, z = np.moveaxis(q, -1, 0)
     rows = [

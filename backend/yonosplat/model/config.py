@@ -70,10 +70,15 @@ class ModelConfig:
 
 PRESETS: dict[str, ModelConfig] = {
     "official": ModelConfig(),
-    # ~8M parameters: trains on a CPU in hours, runs in well under a second.
+    # ~16M parameters: trains on a CPU in hours, runs in well under a second.
     "small": ModelConfig(
         name="small", embed_dim=256, encoder_depth=6, encoder_heads=4, pos_embed_size=224,
         decoder_depth=8, decoder_heads=4, head_dim=192, head_depth=2, head_heads=4, camera_dim=128,
+    ),
+    # ~5M parameters (21 MB in float32): the bundled default model, trained on a CPU.
+    "compact": ModelConfig(
+        name="compact", embed_dim=192, encoder_depth=3, encoder_heads=3, pos_embed_size=224,
+        decoder_depth=4, decoder_heads=3, head_dim=96, head_depth=2, head_heads=2, camera_dim=64,
     ),
     # ~1M parameters: for tests.
     "tiny": ModelConfig(
