@@ -160,6 +160,8 @@ def run_config(config: dict) -> dict:
     else:
         model = YoNoSplat(get_preset(config["preset"])).eval()
         make_splats_visible(model)
+    if autocast_dtype is not None:  # the bf16 mode of `--dtype bf16` / load_model(dtype="bf16")
+        model.store_matmul_weights(autocast_dtype)
     build_s = time.perf_counter() - started
     parameters = sum(p.numel() for p in model.parameters())
     images = torch.from_numpy(bench_images(views, width, height))[None]

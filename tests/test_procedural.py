@@ -38,6 +38,18 @@ def test_rays_hit_the_room_walls_where_the_camera_model_says():
     assert np.allclose(hits.reshape(12, 16, 3)[-1, :, 1], -scene.room[1], atol=1e-4)
 
 
+def test_rays_parallel_to_walls_still_hit_the_room():
+    """The centre ray of an odd-sized image along +z has x = y = 0 exactly: it must exit
+    through the far wall (it used to hit nothing and leave a NaN pixel)."""
+    scene = _empty_room(np.random.default_rng(1))
+    c2w = look_at(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    K = np.array([[0.6, 0, 0.5], [0, 0.6, 0.5], [0, 0, 1.0]])
+    image, hits = render(scene, c2w, K, 5, 5, return_hits=True)
+    assert np.isfinite(hits).all()
+    centre = hits.reshape(5, 5, 3)[2, 2]
+    assert np.allclose(centre[:2], 0, atol=1e-5) and np.isclose(abs(centre[2]), scene.room[2], atol=1e-4)
+
+
 def test_scenes_and_cameras_are_reproducible_and_inside_the_room():
     a = make_scene_example(3, seed=5, frames=4, width=24, height=16)
     b = make_scene_example(3, seed=5, frames=4, width=24, height=16)

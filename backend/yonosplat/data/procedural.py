@@ -194,7 +194,11 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
     # Room interior: the exit point through the nearest wall.
     room = torch.from_numpy(scene.room).float()
     sign = torch.where(dirs > 0, 1.0, -1.0).float()
-    t_axes = (sign * room - origin) / dirs.where(dirs.abs() > 1e-12, torch.full_like(dirs, 1e-12))
+    # A ray parallel to a wall pair never meets it: +inf, so that min() picks another wall
+    # (dividing by a tiny stand-in gave a huge negative t that won the min and left the
+    # pixel without a hit: a NaN colour).
+    parallel = dirs.abs() <= 1e-12
+    t_axes = torch.where(parallel, float("inf"), (sign * room - origin) / dirs.where(~parallel, torch.ones_like(dirs)))
     t_room, axis = t_axes.min(dim=-1)
     hit = origin + t_room[:, None] * dirs
     wall = axis * 2 + (sign.gather(1, axis[:, None])[:, 0] > 0).long()
