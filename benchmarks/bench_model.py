@@ -1,6 +1,6 @@
 """Benchmark the YoNoSplat network: speed, peak memory, achieved FLOP/s, fp32 against bf16.
 
-    .venv/bin/python benchmarks/bench_model.py                          # 2 3 8 32 100 views, fp32 and bf16
+    .venv/bin/python benchmarks/bench_model.py                          # 2 8 32 100 views, fp32 and bf16
     .venv/bin/python benchmarks/bench_model.py --views 2 8 --dtypes fp32 bf16
     .venv/bin/python benchmarks/bench_model.py --views 32 --dtypes bf16 --timeout 900
 
@@ -14,8 +14,7 @@ formula added for CPU attention, which the counter does not know.
 
 When both fp32 and bf16 ran for a view count listed in --psnr-views, the Gaussians of the
 two runs are rendered from the fp32-predicted cameras and compared (PSNR of bf16 renders
-against fp32 renders). The 3-view run is the one to hold against the official code's
-measured 14 s (FACTS.md).
+against fp32 renders). bf16 means the `--dtype bf16` mode: matmul weights stored in bf16.
 
 Results merge into benchmarks/results/model.json (keyed by preset, size, views, dtype) and
 benchmarks/results/model.md is rewritten from it, after every configuration.
@@ -282,7 +281,7 @@ def merge(entries: list[dict], new: dict, key_fields: tuple[str, ...]) -> list[d
     return sorted(kept + [new], key=lambda e: tuple(str(e.get(k)).zfill(8) for k in key_fields))
 
 
-DEFAULT_VIEWS = [2, 3, 8, 32, 100]
+DEFAULT_VIEWS = [2, 8, 32, 100]  # 3 views, against the authors' code: bench_official_speed.py
 RUN_KEY = ("preset", "width", "height", "views", "dtype")
 COMPARE_KEY = ("preset", "width", "height", "views")
 
@@ -335,6 +334,9 @@ def markdown(results: dict) -> str:
         lines.append(f"- the official figure is from an idle machine (2 threads busy: about "
                      f"{official_per_cpu_s:.0f} GFLOP per CPU second); wall times from a loaded machine "
                      "(load average well above the 2 cores) are not comparable with it.")
+    if not three:
+        lines += ["", "The 3-view comparison with the authors' implementation is in official_speed.md "
+                      "(benchmarks/bench_official_speed.py)."]
     comparisons = results.get("render_comparisons", [])
     if comparisons:
         lines += ["", "## bf16 against fp32 (renders from the fp32-predicted poses, pinhole fx = width)", "",
