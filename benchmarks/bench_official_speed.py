@@ -28,12 +28,24 @@ OFFICIAL_FP32_SECONDS_3_VIEWS = 14.0  # the authors' code on this machine type (
 
 
 def build() -> YoNoSplat:
+    """The full-size network with random weights of trained-like statistics: norm weights near
+    1, layer scales near 0.1, matrices scaled by 1/sqrt(fan-in). (A blanket N(0, 0.02) for
+    everything, norms included, shrinks activations towards zero and made the bf16 path up to
+    a third slower here, which is not how trained weights behave.)"""
     with torch.device("meta"):
         model = YoNoSplat(get_preset("official"))
     model = model.to_empty(device="cpu")
+    gen = torch.Generator().manual_seed(1)
     with torch.no_grad():
-        for p in model.parameters():
-            p.normal_(0, 0.02)
+        for name, p in model.named_parameters():
+            if name.endswith("gamma"):
+                p.copy_(0.1 + 0.05 * torch.rand(p.shape, generator=gen))
+            elif "norm" in name and name.endswith("weight"):
+                p.copy_(1 + 0.1 * torch.randn(p.shape, generator=gen))
+            elif p.dim() == 1:
+                p.copy_(0.02 * torch.randn(p.shape, generator=gen))
+            else:
+                p.copy_(torch.randn(p.shape, generator=gen) / p[0].numel() ** 0.5)
         model.backbone.image_mean.copy_(torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         model.backbone.image_std.copy_(torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
     return model.eval()
