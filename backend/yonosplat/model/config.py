@@ -75,7 +75,7 @@ PRESETS: dict[str, ModelConfig] = {
         name="small", embed_dim=256, encoder_depth=6, encoder_heads=4, pos_embed_size=224,
         decoder_depth=8, decoder_heads=4, head_dim=192, head_depth=2, head_heads=4, camera_dim=128,
     ),
-    # ~5M parameters (21 MB in float32): the bundled default model, trained on a CPU.
+    # ~5M parameters (21 MB in float32): the largest size that fits a bundled model (25 MB).
     "compact": ModelConfig(
         name="compact", embed_dim=192, encoder_depth=3, encoder_heads=3, pos_embed_size=224,
         decoder_depth=4, decoder_heads=3, head_dim=96, head_depth=2, head_heads=2, camera_dim=64,
