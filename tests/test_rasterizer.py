@@ -403,3 +403,20 @@ def test_render_preview_shows_each_input_view(tmp_path):
     left, right = image[:, :96].astype(float), image[:, 96:].astype(float)
     assert left.mean() > 10 and right.mean() > 10
     assert np.abs(left - right).mean() > 5  # two different viewpoints
+
+
+def test_huge_splats_are_sized_by_their_box_in_the_image():
+    """A splat near the camera can have an alpha ellipse of billions of pixels; the depth
+    slabs must be planned with its clipped box (at most W*H), or each such splat gets a
+    slab (a Python iteration) of its own."""
+    from yonosplat.render import splatting
+    from yonosplat.render.projection import project
+
+    means, quats, scales, opacities, _ = random_scene(200, 0, 7)
+    scales[:20] = 50.0  # enormous, 4 units in front of the camera
+    viewmat = look_at_viewmat([0.0, 0.0, 0.0], [0, 0, 4.0])[None]
+    K = torch.tensor([[[40.0, 0, 20.0], [0, 40.0, 15.0], [0, 0, 1]]])
+    proj = project(means, build_covariance(scales, quats), viewmat, K, 40, 30, 0.01, 1e10)
+    footprints = splatting._Footprints.of(proj.means2d, proj.cov2d, opacities, proj.depths, proj.visible, 40, 30)
+    assert float(footprints.fragments.max()) <= 40 * 30
+    assert len(splatting._depth_slabs(footprints.fragments)) == 1

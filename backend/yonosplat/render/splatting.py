@@ -103,7 +103,11 @@ class _Footprints:
         camera_row = (torch.arange(num_cams, device=gauss.device) * height)[:, None].expand(num_cams, num_gauss)
         x0, x1, y0, y1 = (t.reshape(-1)[gauss].to(index_type) for t in (x0, x1, y0 + camera_row, y1 + camera_row))
         det = (cov2d[..., 0] * cov2d[..., 2] - cov2d[..., 1] ** 2).clamp_min(0)
-        area = (torch.pi * q_max * det.sqrt()).reshape(-1)[gauss] + (y1 - y0 + 1)
+        # The ellipse's area, but never more than its box inside the image: a splat near the
+        # camera can have an ellipse of billions of pixels, and an unclipped estimate gave
+        # each such splat a slab of its own (thousands of slabs, each a Python iteration).
+        rows, cols = (y1 - y0 + 1).to(det.dtype), (x1 - x0 + 1).to(det.dtype)
+        area = torch.minimum((torch.pi * q_max * det.sqrt()).reshape(-1)[gauss] + rows, rows * cols)
         return cls(gauss.to(index_type), q_max.reshape(-1)[gauss], x0, x1, y0, y1, area)
 
     def slice(self, begin: int, end: int) -> "_Footprints":
