@@ -63,7 +63,8 @@ def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tens
     if footprints is None:
         total = packed.new_zeros(num_cams * height * width, features.shape[-1] + 1) + 0 * packed.sum()
     else:
-        total = _Composite.apply(packed, footprints, width, height, num_cams * height * width)
+        keep_for_backward = torch.is_grad_enabled() and packed.requires_grad  # no-grad renders keep nothing
+        total = _Composite.apply(packed, footprints, width, height, num_cams * height * width, keep_for_backward)
     image = total.reshape(num_cams, height, width, -1)
     return image[..., :-1], image[..., -1]
 
@@ -171,7 +172,8 @@ class _Composite(torch.autograd.Function):
     """packed (C*N, 6+F) Gaussian rows -> (P, F+1) weighted feature sums (last column: alpha)."""
 
     @staticmethod
-    def forward(ctx, packed: Tensor, footprints: _Footprints, width: int, height: int, num_pixels: int) -> Tensor:
+    def forward(ctx, packed: Tensor, footprints: _Footprints, width: int, height: int, num_pixels: int,
+                keep_for_backward: bool) -> Tensor:
         log_t = torch.zeros(num_pixels, dtype=torch.float64, device=packed.device)  # log T so far, per pixel
         num_features = packed.shape[1] - 6
         total = packed.new_zeros(num_features + 1, num_pixels)  # column-major: one index_add per column
@@ -202,7 +204,8 @@ class _Composite(torch.autograd.Function):
             for column in range(num_features):
                 total[column].index_add_(0, pixel, features[:, column] * weight)
             total[num_features].index_add_(0, pixel, weight)
-            kept.append((gauss, pixel, alpha, trans))
+            if keep_for_backward:
+                kept.append((gauss, pixel, alpha, trans))
         ctx.kept, ctx.width, ctx.height = kept, width, height
         ctx.save_for_backward(packed)
         return total.t()
@@ -239,7 +242,7 @@ class _Composite(torch.autograd.Function):
             columns += [weight * grad_pixel[:, k] for k in range(features.shape[1])]
             for index, column in enumerate(columns):
                 grad_packed[index].index_add_(0, gauss, column)
-        return grad_packed.t(), None, None, None, None
+        return grad_packed.t(), None, None, None, None, None
 
 
 def _drop_finished_spans(spans, live: Tensor):
