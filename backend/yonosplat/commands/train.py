@@ -29,7 +29,7 @@ def register(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     g = p.add_argument_group("run")
-    g.add_argument("--preset", help="network size for a fresh network (tiny, small, official)")
+    g.add_argument("--preset", help="network size for a fresh network (tiny, compact, small, official)")
     g.add_argument("--data", nargs="+", metavar="DIR", default=[], help="dataset folders (RE10K chunks or transforms.json scenes)")
     g.add_argument("--steps", type=int, required=True, help="total optimizer steps of the run")
     g.add_argument("--out", required=True, metavar="RUN", help="run folder for checkpoints, metrics and renders")
