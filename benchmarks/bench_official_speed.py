@@ -4,7 +4,7 @@ a quick companion to bench_model.py for an otherwise idle machine.
 
     .venv/bin/python benchmarks/bench_official_speed.py [--views 3] [--repeats 2] [--official-s 17.81]
 
-Weights are random (timing does not depend on their values). The ratios are against the
+Weights are random, with trained-like statistics (see build()). The ratios are against the
 authors' implementation in fp32 on 3 views: FACTS.md's 14.0 s (13.7-17.5 s measured on
 these machines), and --official-s when it was measured alongside (same machine, same
 inputs). Writes benchmarks/results/official_speed.json and .md.

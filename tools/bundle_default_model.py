@@ -29,11 +29,10 @@ def _describe_data(settings: dict) -> str:
 
 def main(run: Path) -> None:
     model, meta = load_checkpoint(run)
-    settings_early = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
-    if settings_early.get("image_size"):  # runs before the loop recorded it kept the preset's size
-        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(settings_early["image_size"]))
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
+    if settings.get("image_size"):  # runs before the loop recorded it kept the preset's size
+        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(settings["image_size"]))
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     step = meta.get("step", rows[-1].get("step") if rows else None)
     provenance = {
         "name": f"yonosplat-{model.cfg.name}-procedural (default, {step} steps)",

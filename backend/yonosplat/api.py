@@ -94,8 +94,9 @@ def load_model(
         return load_model(device=device, preset="tiny")
     model.info = info
     model = model.eval().to(resolve_device(device))
-    if resolve_dtype(dtype) != torch.float32:
-        model.store_matmul_weights(resolve_dtype(dtype))
+    weights_dtype = resolve_dtype(dtype)
+    if weights_dtype != torch.float32:
+        model.store_matmul_weights(weights_dtype)
     return model
 
 
@@ -161,12 +162,10 @@ def reconstruct(
     _check_cancel(cancel)
 
     device = next(model.parameters()).device
-    if dtype is None and model.matmul_dtype != torch.float32:
-        dtype = model.matmul_dtype  # a model loaded with bf16 weights runs in bf16
-    autocast = resolve_dtype(dtype)
-    if model.matmul_dtype not in (torch.float32, autocast):
-        raise InputError(f"the model was loaded with {str(model.matmul_dtype).replace('torch.', '')} weights and "
-                         f"cannot run in {str(autocast).replace('torch.', '')}; load it again with dtype='fp32'")
+    try:  # a model loaded with bf16 weights runs in bf16 (and only in bf16)
+        autocast = model.inference_dtype(None if dtype is None else resolve_dtype(dtype)) or torch.float32
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
     K_norm = prepared.normalized_model_intrinsics()
     K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)

@@ -148,6 +148,16 @@ class YoNoSplat(nn.Module):
     def matmul_dtype(self) -> torch.dtype:
         return self.backbone.encoder.patch_embed.proj.weight.dtype
 
+    def inference_dtype(self, requested: torch.dtype | None) -> torch.dtype | None:
+        """The autocast dtype a forward pass runs in (None: float32): the requested one, except
+        that a model storing reduced-precision weights runs in that precision and no other."""
+        if self.matmul_dtype == torch.float32:
+            return requested
+        if requested not in (None, self.matmul_dtype):
+            raise ValueError(f"this model stores its weights in {self.matmul_dtype} and cannot run in {requested}; "
+                             "load it again with dtype='fp32'")
+        return self.matmul_dtype
+
     def set_gradient_checkpointing(self, enabled: bool = True) -> None:
         for module in self.modules():
             if hasattr(module, "gradient_checkpointing"):
@@ -169,11 +179,7 @@ class YoNoSplat(nn.Module):
         """
         b, v, _, h, w = images.shape
         p = self.cfg.patch_size
-        if self.matmul_dtype != torch.float32:
-            if autocast_dtype not in (None, self.matmul_dtype):
-                raise ValueError(f"this model stores its weights in {self.matmul_dtype}; it cannot run in "
-                                 f"{autocast_dtype} (load it again in float32 for that)")
-            autocast_dtype = self.matmul_dtype
+        autocast_dtype = self.inference_dtype(autocast_dtype)
         if h % p or w % p:
             raise ValueError(f"image size {w}x{h} is not a multiple of the patch size {p}")
         rows, cols = h // p, w // p

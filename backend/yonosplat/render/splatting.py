@@ -16,9 +16,10 @@ without a Python loop over Gaussians or pixels: since T only decreases, "stop at
 first Gaussian that would push T below 1e-4" equals "drop every fragment whose
 T-after is below 1e-4", so the kept fragments of a pixel are always a prefix of its list.
 
-Gaussians are taken in depth slabs (runs of the depth-sorted spans of growing size), and
-fragments on pixels whose transmittance already fell below 1e-4 are never generated:
-the vectorised form of 3DGS's early termination. The only Python loop is over slabs.
+Gaussians are taken in depth slabs (runs of the depth-sorted Gaussians of growing size).
+Before a slab is expanded, the Gaussians, then the row spans, then the fragments that lie
+only on pixels whose transmittance already fell below 1e-4 are dropped: the vectorised
+form of 3DGS's early termination. The only Python loop is over slabs.
 
 The backward pass is written by hand (`_Composite`), as in the CUDA rasterizers:
 forward keeps only each contributing fragment's Gaussian, pixel, alpha and
@@ -75,7 +76,7 @@ class _Footprints:
 
     Rows are global (camera c's row y is c * H + y), so all cameras share one pixel axis;
     ``gauss`` are flat ids into the (C*N) projected arrays. ``fragments`` estimates each
-    one's pixel count (the ellipse's area), to size the depth slabs.
+    one's pixel count (the ellipse's area, at most its box in the image), to size the slabs.
     """
 
     def __init__(self, gauss, q_max, x0, x1, y0, y1, fragments):
@@ -183,10 +184,10 @@ class _Composite(torch.autograd.Function):
             live = None
             if begin > 0:
                 live = log_t >= _LOG_T_MIN
+                if not bool(live.any()):  # every pixel is finished: nothing behind can show
+                    break
                 slab = slab.drop_finished(live, width)
                 if slab.gauss.shape[0] == 0:
-                    if not bool(live.any()):
-                        break
                     continue
             fragments = _slab_fragments(packed, slab.row_spans(packed, width, height), live, log_t, width, height)
             if fragments is None:

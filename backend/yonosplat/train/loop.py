@@ -11,7 +11,6 @@ RUN/metrics.jsonl, RUN/loss.png, RUN/val/step_XXXXXX.png, RUN/settings.json, RUN
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import math
 import time
