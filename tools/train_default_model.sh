@@ -1,27 +1,41 @@
 #!/usr/bin/env bash
 # Reproduces the bundled default model and its model-card figures, on a CPU:
-#   1. 200 procedural scenes (180 train, 20 held-out test), 24 frames at 112x112;
-#   2. the `tiny` preset trained on them (bf16 autocast, one thread per process);
-#   3. the quality benchmark on the held-out scenes (benchmarks/results/quality.*);
-#   4. the weights copied to backend/yonosplat/weights/default.{safetensors,json}.
-# Usage: bash tools/train_default_model.sh [STEPS] [WORK_DIR]
+#   1. procedural ray-cast scenes with depth maps, 24 frames at 224x224: 240 scenes of seed 0
+#      (216 train, 24 held-out test) and 240 more training scenes of seed 1;
+#   2. stage 1: the `compact` preset from scratch at 112x112 (bf16 autocast on the CPU),
+#      with the point-map loss on the depth maps besides the paper's losses;
+#   3. stage 2: the same network fine-tuned at 224x224, the resolution it ships at;
+#   4. the weights copied to backend/yonosplat/weights/default.{safetensors,json};
+#   5. the quality benchmark on the held-out scenes (benchmarks/results/quality.*).
+# Usage: bash tools/train_default_model.sh [STAGE1_STEPS] [STAGE2_STEPS] [WORK_DIR]
+# Re-running continues an interrupted stage (--resume) and skips finished ones.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-STEPS="${1:-1200}"
-WORK="${2:-out/default_model}"
+STEPS1="${1:-2600}"
+STEPS2="${2:-150}"
+WORK="${3:-out/default_model}"
 PY=.venv/bin/python
-export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"   # on 2 cores one thread is much faster (no oversubscription)
 
-$PY -c "
-import torch; torch.set_num_threads(1)
-from yonosplat.data.procedural import write_procedural_dataset
-print(write_procedural_dataset('$WORK/data', scenes=200, frames=24, size=(112, 112), seed=0, test_fraction=0.1))"
+if [ ! -f "$WORK/data_extra/train/index.json" ]; then
+  $PY -c "
+import torch; torch.set_num_threads(2)
+from yonosplat.data.procedural import write_procedural_dataset as write
+print(write('$WORK/data', scenes=240, frames=24, size=(224, 224), seed=0, test_fraction=0.1))
+print(write('$WORK/data_extra', scenes=240, frames=24, size=(224, 224), seed=1, test_fraction=0.0))"
+fi
 
-$PY -m yonosplat.cli train --preset tiny --data "$WORK/data" --steps "$STEPS" --out "$WORK/run" \
-    --image-size 112x112 --min-views 2 --max-views 4 --targets 2 --lr 1e-3 --backbone-lr-mult 1.0 \
-    --warmup 100 --t-start "$((STEPS / 2))" --t-end "$((STEPS * 5 / 6))" --log-every 10 --val-every 250 \
-    --save-every 50 --seed 0 $( [ -f "$WORK/run/training_state.pt" ] && echo --resume )
+resume() { [ -f "$1/training_state.pt" ] && echo --resume || true; }
+COMMON=(--data "$WORK/data" "$WORK/data_extra" --min-views 2 --max-views 5 --targets 4 --min-gap 8
+        --backbone-lr-mult 1.0 --depth-weight 0.1 --log-every 10 --save-every 50 --threads 2 --seed 0)
 
-$PY tools/bundle_default_model.py "$WORK/run"
+$PY -m yonosplat.cli train --preset compact --steps "$STEPS1" --out "$WORK/stage1" --image-size 112x112 \
+    --lr 3e-4 --warmup 100 --t-start "$((STEPS1 * 6 / 10))" --t-end "$((STEPS1 * 85 / 100))" --val-every 200 \
+    "${COMMON[@]}" $(resume "$WORK/stage1")
+
+$PY -m yonosplat.cli train --init "$WORK/stage1/model.safetensors" --steps "$STEPS2" --out "$WORK/stage2" \
+    --image-size 224x224 --lr 1e-4 --warmup 10 --t-start 0 --t-end 1 --val-every 50 \
+    "${COMMON[@]}" $(resume "$WORK/stage2")
+
+$PY tools/bundle_default_model.py "$WORK/stage2"
 $PY benchmarks/bench_quality.py --data "$WORK/data" --checkpoint backend/yonosplat/weights/default.safetensors

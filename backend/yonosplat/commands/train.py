@@ -58,6 +58,9 @@ def register(subparsers) -> None:
     g.add_argument("--dtype", choices=["bf16", "fp32"], default="bf16", help="autocast precision of the transformer")
     g.add_argument("--checkpointing", action="store_true", help="gradient checkpointing (saves GPU memory)")
     g.add_argument("--no-lpips", dest="lpips", action="store_false", help="leave out the LPIPS loss even if its weights exist")
+    g.add_argument("--pose-weight", type=float, default=0.1, help="weight of the relative-pose loss")
+    g.add_argument("--depth-weight", type=float, default=0.0,
+                   help="weight of a point-map loss on data with depth maps (not in the paper; 0 = off)")
     g = p.add_argument_group("mix-forcing (ground-truth vs predicted context poses)")
     g.add_argument("--t-start", type=int, default=None, help="step where the ground-truth share starts to fall (default: steps*80/150, as in the paper)")
     g.add_argument("--t-end", type=int, default=None, help="step where it reaches --gt-final (default: steps*100/150)")

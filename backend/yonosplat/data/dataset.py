@@ -8,7 +8,9 @@ Each item is one scene. Sampling follows the paper's recipe (see sampling.py), t
     expressed relative to context view 0 (yonosplat.geometry.normalize_poses); targets
     go through the same transform, so they live in the same frame and scale;
   * with probability ``flip_probability`` the item is mirrored left-right (below);
-  * near/far are 0.1/100 divided by the scale.
+  * near/far are 0.1/100 divided by the scale;
+  * scenes that carry depth maps (synthetic data) also give context_depth/target_depth,
+    cropped like the images and divided by the same scale.
 
 Horizontal flip. Mirroring an image maps the continuous pixel coordinate u to W - u.
 With u = fx * X / Z + cx, the mirrored image is exactly what a camera sees of a world
@@ -36,7 +38,7 @@ from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
 from ..geometry import invert_rigid, normalize_poses
-from ..io.images import prepare_views
+from ..io.images import prepare_depths, prepare_views
 from . import nerfstudio, re10k
 from .sampling import sample_views
 from .scenes import SceneRecord, pixel_k
@@ -224,7 +226,7 @@ def make_sample(scene: SceneRecord, context: np.ndarray, targets: np.ndarray, cf
         k[:, 0, 2] = 1.0 - k[:, 0, 2]
 
     scale_f = float(scale)
-    return {
+    sample = {
         "key": scene.key,
         "context_images": pixels[:n_ctx].contiguous(),
         "context_c2w": all_c2w[:n_ctx].float(),
@@ -239,6 +241,14 @@ def make_sample(scene: SceneRecord, context: np.ndarray, targets: np.ndarray, cf
         "far": torch.tensor(cfg.far / scale_f, dtype=torch.float32),
         "flipped": torch.tensor(flip),
     }
+    if scene.has_depth:
+        # Same crop as the images, the same mirror, and the poses' normalisation scale.
+        depth = torch.from_numpy(prepare_depths(scene.depths(frames), size=(width, height))) / scale_f
+        if flip:
+            depth = depth.flip(-1)
+        sample["context_depth"] = depth[:n_ctx].contiguous()
+        sample["target_depth"] = depth[n_ctx:].contiguous()
+    return sample
 
 
 # ----------------------------------------------------------------- batching
@@ -254,7 +264,8 @@ def collate(samples: list[dict]) -> dict:
         )
     batch = {"key": [s["key"] for s in samples]}
     for name in samples[0]:
-        if name != "key":
+        # Depth maps only when every scene of the batch has them (folders may differ).
+        if name != "key" and all(name in s for s in samples):
             batch[name] = torch.stack([s[name] for s in samples])
     return batch
 

@@ -166,9 +166,11 @@ def _sample(surface: Surface, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1,
-           return_hits: bool = False):
-    """uint8 (H, W, 3) image of the scene from one camera; with `return_hits` also the
-    (H*W*s*s, 3) world points that the (supersampled) pixel rays hit."""
+           return_hits: bool = False, return_depth: bool = False):
+    """uint8 (H, W, 3) image of the scene from one camera. With `return_hits` also the
+    (H*W*s*s, 3) world points that the (supersampled) pixel rays hit; with `return_depth`
+    also the (H, W) float32 z-depth of each pixel in the camera frame (the mean over its
+    supersamples). Extra outputs follow the image in that order."""
     w, h = width * supersample, height * supersample
     xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w
     ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h
@@ -268,7 +270,14 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
     image = (colour * shade[:, None]).clamp(0, 1).reshape(h, w, 3).permute(2, 0, 1)
     image = F.avg_pool2d(image[None], supersample)[0].permute(1, 2, 0)
     pixels = (image.numpy() * 255 + 0.5).astype(np.uint8)
-    return (pixels, points.numpy()) if return_hits else pixels
+    extras = []
+    if return_hits:
+        extras.append(points.numpy())
+    if return_depth:
+        # z = t * (unit ray . camera forward axis): the depth convention of a pinhole camera.
+        z = (best_t * (dirs @ pose[:3, 2])).reshape(1, 1, h, w)
+        extras.append(F.avg_pool2d(z, supersample)[0, 0].numpy())
+    return (pixels, *extras) if extras else pixels
 
 
 # -- datasets -----------------------------------------------------------------------------
@@ -281,8 +290,9 @@ def make_scene_example(index: int, seed: int, frames: int, width: int, height: i
     scene = random_scene(rng)
     poses = camera_path(scene, rng, frames)
     K = random_intrinsics(rng)
-    images = [render(scene, pose, K, width, height) for pose in poses]
-    return make_example(f"procedural_{seed}_{index:05d}", images, poses, np.repeat(K[None], frames, 0), fmt="png")
+    images, depths = zip(*(render(scene, pose, K, width, height, return_depth=True) for pose in poses))
+    return make_example(f"procedural_{seed}_{index:05d}", images, poses, np.repeat(K[None], frames, 0), fmt="png",
+                        depths=np.stack(depths))
 
 
 def write_procedural_dataset(out: str | Path, scenes: int, frames: int = 24, size: tuple[int, int] = (112, 112),

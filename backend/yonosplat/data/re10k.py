@@ -10,6 +10,8 @@ of dicts, one per scene:
     images      list of F uint8 1-D tensors, each an encoded JPEG or PNG file
     cameras     float32 tensor (F, 18): fx/W, fy/H, cx/W, cy/H, 0, 0, then the
                 OpenCV world-to-camera 3x4 matrix, row-major
+    depths      optional float16 tensor (F, H, W): z-depth in the camera frame, in the
+                cameras' units, 0 where unknown (synthetic data; used by the depth loss)
 
 Chunks are read with ``torch.load(weights_only=True)``, which refuses arbitrary pickled
 objects, so a chunk from elsewhere cannot run code.
@@ -91,8 +93,10 @@ def decode_image(data: torch.Tensor | bytes | np.ndarray, what: str = "image") -
 
 
 def make_example(key: str, images: Sequence, c2w: np.ndarray, intrinsics: np.ndarray,
-                 timestamps: Sequence[int] | None = None, url: str = "", fmt: str = "png") -> dict:
-    """One scene dict for a chunk. ``images`` are uint8 arrays or already-encoded bytes."""
+                 timestamps: Sequence[int] | None = None, url: str = "", fmt: str = "png",
+                 depths: np.ndarray | None = None) -> dict:
+    """One scene dict for a chunk. ``images`` are uint8 arrays or already-encoded bytes;
+    ``depths`` (F, H, W), if given, are stored as float16 (non-finite values become 0)."""
     encoded = []
     for image in images:
         if isinstance(image, (bytes, bytearray)):
@@ -105,8 +109,13 @@ def make_example(key: str, images: Sequence, c2w: np.ndarray, intrinsics: np.nda
     if len(encoded) != cameras.shape[0]:
         raise InputError(f"scene {key}: {len(encoded)} images but {cameras.shape[0]} cameras")
     stamps = np.arange(len(encoded)) if timestamps is None else np.asarray(timestamps)
-    return {"key": str(key), "url": str(url), "timestamps": torch.as_tensor(stamps, dtype=torch.int64),
-            "images": encoded, "cameras": cameras}
+    example = {"key": str(key), "url": str(url), "timestamps": torch.as_tensor(stamps, dtype=torch.int64),
+               "images": encoded, "cameras": cameras}
+    if depths is not None:
+        depths = np.asarray(depths, dtype=np.float32)
+        depths = np.where(np.isfinite(depths) & (depths > 0) & (depths < 65000), depths, 0.0)  # float16 range
+        example["depths"] = torch.from_numpy(depths.astype(np.float16))
+    return example
 
 
 # ----------------------------------------------------------------- chunk files
@@ -152,15 +161,23 @@ def _validate_example(example, where: str) -> None:
             f"RE10K chunk {where}: scene {example['key']!r} has {frames} images, cameras of shape "
             f"{tuple(example['cameras'].shape)} and {example['timestamps'].shape[0]} timestamps; they must agree"
         )
+    depths = example.get("depths")
+    if depths is not None and (not isinstance(depths, torch.Tensor) or depths.ndim != 3 or depths.shape[0] != frames):
+        raise InputError(
+            f"RE10K chunk {where}: scene {example['key']!r} has {frames} images but depths of shape "
+            f"{tuple(getattr(depths, 'shape', ()))}; expected ({frames}, H, W)"
+        )
 
 
 def record_from_example(example: dict, source: str = "") -> SceneRecord:
     c2w, k = decode_cameras(example["cameras"])
     images = example["images"]
     key = example["key"]
+    depths = example.get("depths")
     return SceneRecord(
         key=key, c2w=c2w, intrinsics=k, timestamps=example["timestamps"].numpy().astype(np.int64),
         load_image=lambda i: decode_image(images[i], f"{source}: scene {key} frame {i}"), source=source,
+        load_depth=None if depths is None else (lambda i: depths[i].float().numpy()),
     )
 
 

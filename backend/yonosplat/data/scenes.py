@@ -21,6 +21,8 @@ class SceneRecord:
     timestamps: np.ndarray  # (F,) int64, increasing along the sequence
     load_image: Callable[[int], np.ndarray] = field(repr=False)  # frame index -> uint8 (H, W, 3) RGB
     source: str = ""  # file or folder the scene came from, for error messages
+    # frame index -> float32 (H, W) z-depth in the scene's units, 0 where unknown; None: no depth
+    load_depth: Callable[[int], np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def num_frames(self) -> int:
@@ -28,6 +30,13 @@ class SceneRecord:
 
     def images(self, indices) -> list[np.ndarray]:
         return [self.load_image(int(i)) for i in indices]
+
+    @property
+    def has_depth(self) -> bool:
+        return self.load_depth is not None
+
+    def depths(self, indices) -> list[np.ndarray]:
+        return [self.load_depth(int(i)) for i in indices]
 
 
 def normalized_k(fx: float, fy: float, cx: float, cy: float, width: float, height: float) -> np.ndarray:

@@ -442,6 +442,32 @@ def crop_transform(width: int, height: int, target_width: int, target_height: in
     return transform, (resized_w, resized_h)
 
 
+def _cover_and_crop(array: np.ndarray, target_w: int, target_h: int, smooth: bool) -> tuple[CropTransform, np.ndarray]:
+    """Resize ``array`` (H, W[, C]) to cover (target_w, target_h) and centre-crop it.
+
+    ``smooth`` picks INTER_AREA to shrink and INTER_CUBIC to enlarge (images); otherwise
+    INTER_NEAREST, so that a depth map never blends a foreground and a background depth
+    into a surface that is not there."""
+    height, width = array.shape[:2]
+    transform, (resized_w, resized_h) = crop_transform(width, height, target_w, target_h)
+    if (resized_w, resized_h) != (width, height):
+        if smooth:
+            interpolation = cv2.INTER_AREA if resized_w * resized_h < width * height else cv2.INTER_CUBIC
+        else:
+            interpolation = cv2.INTER_NEAREST
+        array = cv2.resize(array, (resized_w, resized_h), interpolation=interpolation)
+    left, top = int(-transform.offset_x), int(-transform.offset_y)
+    return transform, array[top : top + target_h, left : left + target_w]
+
+
+def prepare_depths(depths: Sequence[np.ndarray], size: tuple[int, int] = (224, 224)) -> np.ndarray:
+    """(V, H, W) float32 depth maps cropped exactly as `prepare_views` crops their images
+    (``size`` = (width, height)); nearest-neighbour resampling, 0 stays "unknown"."""
+    target_w, target_h = int(size[0]), int(size[1])
+    return np.stack([_cover_and_crop(np.asarray(d, dtype=np.float32), target_w, target_h, smooth=False)[1]
+                     for d in depths])
+
+
 def validate_intrinsics(k: np.ndarray, name: str) -> np.ndarray:
     """A pixel K as float64 3x3, or InputError naming the view and what is wrong."""
     try:
@@ -491,13 +517,7 @@ def prepare_views(
     for view, (image, name) in enumerate(zip(images, names)):
         rgb = as_rgb8(image, name)
         height, width = rgb.shape[:2]
-        transform, (resized_w, resized_h) = crop_transform(width, height, target_w, target_h)
-        if (resized_w, resized_h) != (width, height):
-            shrinking = resized_w * resized_h < width * height
-            interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_CUBIC
-            rgb = cv2.resize(rgb, (resized_w, resized_h), interpolation=interpolation)
-        left, top = int(-transform.offset_x), int(-transform.offset_y)
-        crop = rgb[top : top + target_h, left : left + target_w]
+        transform, crop = _cover_and_crop(rgb, target_w, target_h, smooth=True)
         pixels[view] = crop.transpose(2, 0, 1).astype(np.float32) / 255.0
         crops.append(transform)
         image_sizes.append((width, height))

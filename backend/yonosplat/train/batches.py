@@ -35,13 +35,16 @@ def sampling_config(s, image_size: tuple[int, int]) -> SamplingConfig:
 def nest(batch: dict) -> dict:
     """Flat dataset batch -> {"context": {...}, "target": {...}} as objective.py reads it."""
     def views(prefix: str) -> dict:
-        return {
+        nested = {
             "image": batch[f"{prefix}_images"],
             "extrinsics": batch[f"{prefix}_c2w"],
             "intrinsics": batch[f"{prefix}_K"],
             "near": batch["near"][:, None].expand(-1, batch[f"{prefix}_images"].shape[1]),
             "far": batch["far"][:, None].expand(-1, batch[f"{prefix}_images"].shape[1]),
         }
+        if f"{prefix}_depth" in batch:
+            nested["depth"] = batch[f"{prefix}_depth"]
+        return nested
 
     return {"context": views("context"), "target": views("target"), "key": batch.get("key")}
 

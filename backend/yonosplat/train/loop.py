@@ -70,6 +70,8 @@ class TrainSettings:
     workers: int = 0
     threads: int | None = None  # torch CPU threads of this process (None = torch's choice)
     lpips: bool = True  # use LPIPS when its weights are present
+    pose_weight: float = LossWeights.pose
+    depth_weight: float = 0.0  # point-map loss on data with depth maps (not in the paper)
 
     def resolved_mix_forcing(self) -> tuple[int, int]:
         t_start = self.t_start if self.t_start is not None else round(self.steps * 80 / 150)
@@ -306,7 +308,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             model, device_ids=[device.index] if device.type == "cuda" else None)
     stream = (batches or default_batches)(s, image_size, ctx.rank, ctx.world_size, start_step)
     val_batch = _to_device(validation_batch(s, image_size), device) if ctx.is_main and batches is None else None
-    weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0)
+    weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0,
+                          pose=s.pose_weight, depth=s.depth_weight)
     dtype = autocast_dtype(s.dtype)
     t_start, t_end = s.resolved_mix_forcing()
     params = [p for group in split_parameters(model) for p in group]
@@ -325,11 +328,16 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     window_start = run_start
     step = start_step
     last_row: dict = {}
+    warned_no_depth = False
     try:
         while step < s.steps:
             if cancel is not None and cancel.is_set():
                 raise Cancelled(f"training cancelled at step {step}")
             batch = _to_device(next(stream), device)
+            if s.depth_weight > 0 and "depth" not in batch["context"] and not warned_no_depth:
+                warned_no_depth = True
+                log(f"--depth-weight {s.depth_weight}: step {step + 1} has no depth maps (only synthetic data "
+                    "carries them); the point-map loss is left out wherever depth is missing")
             if val_batch is None and ctx.is_main:
                 val_batch = batch  # batches from elsewhere: watch the first one improve
             p_gt = gt_pose_probability(step, t_start, t_end, s.gt_final)

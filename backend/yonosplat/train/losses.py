@@ -3,6 +3,11 @@
 Weights (FACTS.md, "Training recipe"): MSE 1.0, LPIPS 0.05 (only when real VGG weights are
 available), opacity 0.01, intrinsics 0.5, pose 0.1 with translation weighted 100 inside.
 Every loss is computed in float32, whatever autocast did to its inputs.
+
+One addition that is not in the paper: a point-map loss on the context views' local
+Gaussian centres, for data that carries depth maps (our synthetic scenes). It is off by
+default (weight 0); direct geometric supervision makes a small network learn geometry in
+far fewer steps than the photometric loss alone, which is what a CPU budget needs.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ class LossWeights:
     pose: float = 0.1
     pose_translation: float = 100.0  # alpha inside the pose loss
     huber_delta: float = 0.1
+    depth: float = 0.0  # the point-map loss (not in the paper; needs depth maps)
 
 
 def mse_loss(rendered: Tensor, target: Tensor) -> Tensor:
@@ -76,6 +82,38 @@ def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, weights: LossWeights = LossWeigh
     rotation = geodesic_angle(pred_rel[..., :3, :3], gt_rel[..., :3, :3]).mean()
     translation = F.huber_loss(pred_rel[..., :3, 3], gt_rel[..., :3, 3], delta=weights.huber_delta)
     return rotation + weights.pose_translation * translation, rotation, translation
+
+
+def pixel_rays(intrinsics: Tensor, height: int, width: int) -> Tensor:
+    """(..., 3, 3) normalised K -> (..., H*W, 2) camera-plane (x/z, y/z) of the pixel centres,
+    row-major: the order of the network's per-pixel Gaussians."""
+    ys = (torch.arange(height, device=intrinsics.device, dtype=torch.float32) + 0.5) / height
+    xs = (torch.arange(width, device=intrinsics.device, dtype=torch.float32) + 0.5) / width
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    k = intrinsics.float()[..., None, :, :]
+    x = (grid_x.reshape(-1) - k[..., 0, 2]) / k[..., 0, 0]
+    y = (grid_y.reshape(-1) - k[..., 1, 2]) / k[..., 1, 1]
+    return torch.stack([x, y], dim=-1)
+
+
+def pointmap_loss(local_means: Tensor, depth: Tensor, intrinsics: Tensor) -> Tensor:
+    """Point-map loss of the predicted camera-frame centres (B, V, H*W, 3) against
+    ground-truth depth (B, V, H, W), over the pixels whose depth is known (> 0).
+
+    In the centre head's own parametrisation, (x/z, y/z, log z): the L1 error of log depth
+    plus that of the camera-plane position against the pixel's ray. Log depth weighs near
+    and far surfaces alike and keeps its gradient when a prediction is far off (a
+    relative error in linear depth has almost none while the prediction is too near)."""
+    height, width = depth.shape[-2:]
+    z = depth.float().reshape(*depth.shape[:-2], height * width)
+    valid = z > 0
+    if not bool(valid.any()):
+        return local_means.sum() * 0
+    means = local_means.float()
+    pred_z = means[..., 2].clamp_min(1e-6)
+    depth_error = (pred_z.log() - z.clamp_min(1e-6).log()).abs()
+    ray_error = (means[..., :2] / pred_z[..., None] - pixel_rays(intrinsics, height, width)).abs().sum(-1)
+    return (depth_error + ray_error)[valid].mean()
 
 
 def psnr(rendered: Tensor, target: Tensor) -> Tensor:

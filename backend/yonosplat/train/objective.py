@@ -5,7 +5,8 @@ A batch is a dict with "context" and "target", each holding
     image       (B, V, 3, H, W) float in [0, 1]
     extrinsics  (B, V, 4, 4) camera-to-world, OpenCV axes, normalised poses
     intrinsics  (B, V, 3, 3) normalised K (first row / W, second row / H)
-and optionally "near"/"far" (B, V) in the same normalised units.
+and optionally "near"/"far" (B, V) in the same normalised units, and "depth" (B, V, H, W)
+z-depth in those units (0 = unknown) for the point-map loss.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import denormalize_intrinsics, invert_rigid
-from .losses import LossWeights, intrinsics_loss, mse_loss, opacity_loss, pose_loss, psnr
+from .losses import LossWeights, intrinsics_loss, mse_loss, opacity_loss, pointmap_loss, pose_loss, psnr
 from .mix_forcing import targets_in_predicted_frame
 
 
@@ -90,6 +91,8 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     parts["loss_intrinsics"] = weights.intrinsics * intrinsics_loss(out.focal, ctx["intrinsics"])
     pose_total, rot_err, trans_err = pose_loss(out.c2w, gt_context, weights)
     parts["loss_pose"] = weights.pose * pose_total
+    if weights.depth > 0 and "depth" in ctx:
+        parts["loss_depth"] = weights.depth * pointmap_loss(out.local_means, ctx["depth"], ctx["intrinsics"])
     total = sum(parts.values())
 
     logged = {k: float(v.detach()) for k, v in parts.items()}

@@ -1,0 +1,124 @@
+"""Depth maps from the synthetic data engine, through the dataset, into the point-map loss."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from yonosplat.data import re10k
+from yonosplat.data.dataset import SamplingConfig, ViewDataset
+from yonosplat.data.procedural import camera_path, random_intrinsics, random_scene, render, write_procedural_dataset
+from yonosplat.errors import InputError
+from yonosplat.train.losses import pixel_rays, pointmap_loss
+
+
+def test_ray_cast_depth_is_the_camera_z_of_the_hit_points():
+    rng = np.random.default_rng(3)
+    scene = random_scene(rng)
+    pose = camera_path(scene, rng, 4)[1]
+    K = random_intrinsics(rng)
+    _, hits, depth = render(scene, pose, K, 16, 12, return_hits=True, return_depth=True)
+    w2c = np.linalg.inv(pose)
+    camera_z = (hits @ w2c[:3, :3].T + w2c[:3, 3])[:, 2].reshape(12, 16)
+    assert depth.shape == (12, 16) and depth.min() > 0
+    np.testing.assert_allclose(depth, camera_z, rtol=1e-5, atol=1e-5)
+
+
+def test_chunks_keep_depths_and_refuse_misshaped_ones(tmp_path):
+    write_procedural_dataset(tmp_path, scenes=1, frames=3, size=(20, 14), seed=4, test_fraction=0.0)
+    record = next(re10k.iter_scenes(tmp_path, "train"))
+    assert record.has_depth
+    depth = record.depths([2])[0]
+    assert depth.shape == (14, 20) and depth.dtype == np.float32 and depth.min() > 0
+
+    example = re10k.read_chunk(next((tmp_path / "train").glob("*.torch")))[0]
+    example["depths"] = example["depths"][:2]  # one map short
+    with pytest.raises(InputError, match="depths of shape"):
+        re10k.write_chunk(tmp_path / "bad.torch", [example])
+
+    no_depth = re10k.make_example("plain", [np.zeros((4, 4, 3), np.uint8)], np.eye(4)[None], np.eye(3)[None])
+    assert "depths" not in no_depth and not re10k.record_from_example(no_depth).has_depth
+
+
+def _back_project(depth: torch.Tensor, K_norm: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
+    h, w = depth.shape
+    rays = pixel_rays(K_norm, h, w)
+    z = depth.reshape(-1, 1)
+    local = torch.cat([rays * z, z], dim=-1)
+    return local @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def _depth_seen_from(points: torch.Tensor, K_norm: torch.Tensor, c2w: torch.Tensor, depth: torch.Tensor):
+    """(projected z, depth map at the nearest pixel) for the points that land inside the view."""
+    h, w = depth.shape
+    w2c = torch.linalg.inv(c2w)
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    u = (K_norm[0, 0] * cam[:, 0] / cam[:, 2] + K_norm[0, 2]) * w
+    v = (K_norm[1, 1] * cam[:, 1] / cam[:, 2] + K_norm[1, 2]) * h
+    inside = (cam[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    sampled = depth[v[inside].long(), u[inside].long()]
+    return cam[inside, 2], sampled
+
+
+@pytest.mark.parametrize("flip", [0.0, 1.0])
+def test_sampled_depths_agree_between_views_after_crop_scale_and_flip(tmp_path, flip):
+    """Points that one context view's depth puts in the normalised world project into
+    another view at the depth that view's own map records: crop, scale and mirror of the
+    depth maps match those of the images and cameras."""
+    write_procedural_dataset(tmp_path, scenes=1, frames=8, size=(40, 30), seed=6, test_fraction=0.0)
+    config = SamplingConfig(image_size=(24, 24), min_context=2, max_context=2, num_targets=1, min_frame_gap=2,
+                            max_frame_gap=4, flip_probability=flip)
+    sample = ViewDataset(tmp_path, config)[0]
+    assert bool(sample["flipped"]) == (flip == 1.0)
+    depth, K, c2w = sample["context_depth"], sample["context_K"], sample["context_c2w"]
+    assert depth.shape == (2, 24, 24)
+    points = _back_project(depth[1], K[1], c2w[1])
+    projected, recorded = _depth_seen_from(points, K[0], c2w[0], depth[0])
+    assert projected.numel() > 100
+    relative = ((projected - recorded).abs() / recorded).median()
+    assert relative < 0.03, f"median relative depth disagreement {float(relative):.3f}"
+
+    # The loss is ~0 for centres made from the depth itself, and the network's layout matches.
+    local = torch.cat([pixel_rays(K, 24, 24) * depth.reshape(2, -1, 1), depth.reshape(2, -1, 1)], dim=-1)
+    assert float(pointmap_loss(local[None], depth[None], K[None])) < 1e-6
+
+
+def test_pointmap_loss_measures_relative_error_and_skips_unknown_pixels():
+    K = torch.tensor([[[0.8, 0, 0.5], [0, 0.8, 0.5], [0, 0, 1.0]]])
+    depth = torch.full((1, 1, 4, 5), 2.0)
+    truth = torch.cat([pixel_rays(K, 4, 5) * 2.0, torch.full((1, 20, 1), 2.0)], dim=-1)[None]
+    assert float(pointmap_loss(truth, depth, K)) == pytest.approx(0.0, abs=1e-7)
+    farther = truth * 1.1  # 10 % too far along every ray: only the log-depth term counts
+    assert float(pointmap_loss(farther, depth, K)) == pytest.approx(np.log(1.1), rel=1e-5)
+    shifted = truth.clone()
+    shifted[..., 0] += 0.2 * 2.0  # x/z off by 0.2 at depth 2
+    assert float(pointmap_loss(shifted, depth, K)) == pytest.approx(0.2, rel=1e-5)
+    # Pixels without depth (0) do not count, however wrong their prediction.
+    depth_holes = depth.clone()
+    depth_holes[..., 0, :] = 0
+    wrong_where_unknown = truth.clone()
+    wrong_where_unknown[..., :5, :] = 100.0
+    assert float(pointmap_loss(wrong_where_unknown, depth_holes, K)) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_training_with_the_depth_weight_logs_and_lowers_the_point_map_loss(tmp_path):
+    from yonosplat.train.loop import TrainSettings, train
+
+    data = tmp_path / "data"
+    write_procedural_dataset(data, scenes=2, frames=8, size=(56, 56), seed=8, test_fraction=0.0)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        settings = TrainSettings(out=str(tmp_path / "run"), data=[str(data)], steps=16, preset="tiny",
+                                 image_size=(56, 56), min_views=2, max_views=2, targets=1, min_gap=2, lr=2e-3,
+                                 warmup=2, log_every=1, save_every=0, dtype="fp32", depth_weight=1.0)
+        train(settings, progress=False)
+    finally:
+        torch.set_num_threads(before)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    losses = [row["loss_depth"] for row in rows if "loss_depth" in row]
+    assert len(losses) == 16
+    assert np.mean(losses[-4:]) < 0.8 * np.mean(losses[:4])
