@@ -12,9 +12,13 @@ torch's allocations. FLOPs are counted once per configuration with
 torch.utils.flop_counter.FlopCounterMode on fake tensors (no arithmetic is done), with a
 formula added for CPU attention, which the counter does not know.
 
-When both fp32 and bf16 ran for a view count listed in --psnr-views, the Gaussians of the
-two runs are rendered from the fp32-predicted cameras and compared (PSNR of bf16 renders
-against fp32 renders). bf16 means the `--dtype bf16` mode: matmul weights stored in bf16.
+When both fp32 and bf16 ran for a view count listed in --psnr-views, the two results are
+rendered and compared (PSNR of bf16 renders against fp32 renders) in two ways:
+  * both scenes from the fp32-predicted cameras: a novel view shared by the two scenes,
+    so the small differences in predicted poses show as misplaced Gaussians;
+  * each scene from its own predicted cameras: what a user of each result sees at its
+    input views (the Gaussians move with the poses that placed them).
+bf16 means the `--dtype bf16` mode: matmul weights stored in bf16.
 
 Results merge into benchmarks/results/model.json (keyed by preset, size, views, dtype) and
 benchmarks/results/model.md is rewritten from it, after every configuration.
@@ -224,16 +228,20 @@ def compare_renders(config: dict) -> dict:
     # A fixed pinhole (fx = width, centred): an untrained network's predicted focal can be 0.
     width, height = config["width"], config["height"]
     ks = torch.tensor([[width, 0.0, width / 2], [0.0, width, height / 2], [0.0, 0.0, 1.0]]).expand(cameras, 3, 3)
-    renders, coverage = {}, {}
-    for name, result in (("fp32", fp32), ("bf16", bf16)):
+    def render(result, viewmats):
         colors, alphas, _ = rasterize(
             torch.from_numpy(result["means"]), None, None, torch.from_numpy(result["opacities"]),
             torch.from_numpy(result["sh"]), viewmats, ks, config["width"], config["height"], sh_degree=0,
             covars=torch.from_numpy(result["covariances"]),
         )
-        renders[name] = colors.numpy()
-        coverage[name] = float(alphas.mean())
+        return colors.numpy(), float(alphas.mean())
+
+    renders, coverage = {}, {}
+    for name, result in (("fp32", fp32), ("bf16", bf16)):
+        renders[name], coverage[name] = render(result, viewmats)
+    bf16_own, _ = render(bf16, invert_rigid(torch.from_numpy(bf16["c2w"][:cameras]).float()))
     per_view = [psnr(renders["bf16"][i], renders["fp32"][i]) for i in range(cameras)]
+    per_view_own = [psnr(bf16_own[i], renders["fp32"][i]) for i in range(cameras)]
     # With random weights the splats can be tiny and the renders nearly black, which makes
     # any two renders agree; the PSNR of the fp32 render against black shows that floor.
     against_black = [psnr(renders["fp32"][i], np.zeros_like(renders["fp32"][i])) for i in range(cameras)]
@@ -246,6 +254,9 @@ def compare_renders(config: dict) -> dict:
         "psnr_bf16_vs_fp32_db": [round(p, 2) for p in per_view],
         "psnr_mean_db": round(float(np.mean(per_view)), 2),
         "psnr_min_db": round(float(np.min(per_view)), 2),
+        "psnr_own_cameras_db": [round(p, 2) for p in per_view_own],
+        "psnr_own_cameras_mean_db": round(float(np.mean(per_view_own)), 2),
+        "psnr_own_cameras_min_db": round(float(np.min(per_view_own)), 2),
         "max_pose_rotation_diff_deg": round(float(np.degrees(np.arccos(np.clip(rotation_cos, -1, 1))).max()), 4),
         "max_pose_translation_diff": float(f"{translation_error:.3g}"),
         "psnr_fp32_vs_black_db": round(float(np.mean(against_black)), 2),
@@ -339,13 +350,16 @@ def markdown(results: dict) -> str:
                       "(benchmarks/bench_official_speed.py)."]
     comparisons = results.get("render_comparisons", [])
     if comparisons:
-        lines += ["", "## bf16 against fp32 (renders from the fp32-predicted poses, pinhole fx = width)", "",
-                  "| preset | views | cameras | PSNR mean dB | PSNR min dB | fp32 vs black dB | mean alpha | "
-                  "pose rot diff deg | focal diff (rel.) | median centre diff |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "## bf16 against fp32 (pinhole fx = width)", "",
+                  "Shared cameras: both scenes rendered from the fp32-predicted poses. Own cameras: each "
+                  "scene from its own predicted poses.", "",
+                  "| preset | views | cameras | shared: PSNR mean dB | shared: min dB | own: mean dB | own: min dB | "
+                  "fp32 vs black dB | mean alpha | pose rot diff deg | focal diff (rel.) | median centre diff |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in comparisons:
             lines.append(f"| {c['preset']} | {c['views']} | {c['cameras_rendered']} | {c['psnr_mean_db']} | "
-                         f"{c['psnr_min_db']} | {c['psnr_fp32_vs_black_db']} | {c['mean_alpha_fp32']} | "
+                         f"{c['psnr_min_db']} | {c.get('psnr_own_cameras_mean_db', '-')} | "
+                         f"{c.get('psnr_own_cameras_min_db', '-')} | {c['psnr_fp32_vs_black_db']} | {c['mean_alpha_fp32']} | "
                          f"{c['max_pose_rotation_diff_deg']} | {c['max_focal_diff_rel_to_largest']} | "
                          f"{c['median_mean_position_diff']} |")
     present = {(r["views"], r["dtype"]) for r in results.get("runs", []) if r["preset"] == "official"}

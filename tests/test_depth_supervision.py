@@ -122,3 +122,41 @@ def test_training_with_the_depth_weight_logs_and_lowers_the_point_map_loss(tmp_p
     losses = [row["loss_depth"] for row in rows if "loss_depth" in row]
     assert len(losses) == 16
     assert np.mean(losses[-4:]) < 0.8 * np.mean(losses[:4])
+
+
+def test_nerfstudio_depth_maps_are_read_in_scene_units_and_bad_ones_named(tmp_path):
+    import cv2
+
+    from yonosplat.data import nerfstudio
+
+    images = [np.full((12, 16, 3), 100 + 20 * i, np.uint8) for i in range(3)]
+    c2w = np.repeat(np.eye(4)[None], 3, 0)
+    c2w[:, 0, 3] = [0.0, 0.5, 1.0]
+    k = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    folder = nerfstudio.write_scene(tmp_path / "scene", images, c2w, k)
+    millimetres = (np.arange(12 * 16, dtype=np.uint16).reshape(12, 16) + 1000)
+    (folder / "depth").mkdir()
+    cv2.imwrite(str(folder / "depth" / "d0.png"), millimetres)
+    cv2.imwrite(str(folder / "depth" / "d1.png"), millimetres)
+    np.save(folder / "depth" / "d2.npy", np.full((12, 16), 2.5, np.float32))
+    meta = json.loads((folder / "transforms.json").read_text())
+    for i, frame in enumerate(meta["frames"]):
+        frame["depth_file_path"] = f"depth/d{i}.{'npy' if i == 2 else 'png'}"
+    meta["frames"][2]["depth_unit_scale_factor"] = 1.0  # metres already
+    (folder / "transforms.json").write_text(json.dumps(meta))
+
+    record = nerfstudio.read_scene(folder)
+    assert record.has_depth
+    np.testing.assert_allclose(record.depths([0])[0], millimetres / 1000.0, rtol=1e-6)
+    np.testing.assert_allclose(record.depths([2])[0], 2.5)
+    config = SamplingConfig(image_size=(12, 16), min_context=2, max_context=2, num_targets=1, min_frame_gap=1,
+                            max_frame_gap=2, flip_probability=0.0)
+    sample = ViewDataset(folder, config)[0]
+    assert sample["context_depth"].shape == (2, 12, 16) and float(sample["context_depth"].min()) > 0
+
+    np.save(folder / "depth" / "d2.npy", np.array([{"not": "numbers"}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="d2.npy"):
+        record.depths([2])
+    (folder / "depth" / "d1.png").unlink()
+    with pytest.raises(InputError, match="d1.png"):
+        record.depths([1])

@@ -27,21 +27,40 @@ def _describe_data(settings: dict) -> str:
     return "procedural ray-cast scenes (yonosplat.data.procedural, seed 0): " + ", ".join(parts) + where
 
 
+RECIPE_KEYS = ("preset", "lr", "warmup", "min_views", "max_views", "targets", "min_gap", "dtype", "image_size",
+               "t_start", "t_end", "gt_final", "pose_weight", "depth_weight")
+
+
+def _stages(run: Path) -> list[dict]:
+    """The run and the runs it was initialised from (--init RUN/model.safetensors), oldest
+    first: steps, seconds and recipe of each."""
+    stages = []
+    while run is not None:
+        settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        trained = [r for r in rows if "seconds" in r]
+        stages.append({"run": run.name, "steps": int(trained[-1]["step"]) if trained else 0,
+                       "seconds": round(sum(r["seconds"] for r in trained), 1),
+                       "recipe": {k: settings[k] for k in RECIPE_KEYS if k in settings}})
+        init = settings.get("init")
+        run = Path(init).parent if init and (Path(init).parent / "metrics.jsonl").is_file() else None
+    return stages[::-1]
+
+
 def main(run: Path) -> None:
-    model, meta = load_checkpoint(run)
+    model, _meta = load_checkpoint(run)
     settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
     if settings.get("image_size"):  # runs before the loop recorded it kept the preset's size
         model.cfg = dataclasses.replace(model.cfg, image_size=tuple(settings["image_size"]))
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    step = meta.get("step", rows[-1].get("step") if rows else None)
+    stages = _stages(run)
+    step = sum(stage["steps"] for stage in stages)
     provenance = {
         "name": f"yonosplat-{model.cfg.name}-procedural (default, {step} steps)",
         "trained": True,
         "step": step,
         "data": _describe_data(settings),
-        "training_seconds": sum(r.get("seconds", 0.0) for r in rows) if rows else None,
-        "recipe": {k: settings.get(k) for k in ("lr", "min_views", "max_views", "targets", "dtype", "image_size",
-                                                 "t_start", "t_end", "gt_final") if k in settings},
+        "training_seconds": round(sum(stage["seconds"] for stage in stages), 1),
+        "stages": stages,
         "license": "MIT (trained by the YoNoSplat-for-Blender developers; no third-party weights)",
     }
     save_checkpoint(model, TARGET, meta=provenance)

@@ -6,6 +6,10 @@ One scene = a folder with ``transforms.json`` and its images (usually ``images/`
      "frames": [{"file_path": "images/frame_00001.png",
                  "transform_matrix": 4x4 camera-to-world in OpenGL axes}, ...]}
 
+Frames may name depth maps (nerfstudio's ``depth_file_path``: z-depth as a 16-bit PNG or
+a .npy array, times ``depth_unit_scale_factor``, 1e-3 by default); when every frame does,
+the scene carries depth for the point-map loss of `yonosplat train --depth-weight`.
+
 The file itself is parsed by yonosplat.io.cameras (read_transforms / write_transforms:
 per-frame intrinsics, camera_angle_x, the OpenGL <-> OpenCV axes); this module turns a
 folder into a SceneRecord. Lens distortion coefficients (k1, k2, p1, p2), when present,
@@ -19,6 +23,7 @@ import os
 from pathlib import Path
 from typing import Iterator, Sequence
 
+import cv2
 import numpy as np
 from PIL import Image
 
@@ -41,11 +46,33 @@ def read_scene(folder: str | os.PathLike, key: str | None = None) -> SceneRecord
     frames = sorted(read_transforms(path), key=lambda f: natural_sort_key(f.file_path))
     paths = [_resolve_image(folder, frame.file_path) for frame in frames]
     k = np.stack([normalized_k(f.K[0, 0], f.K[1, 1], f.K[0, 2], f.K[1, 2], f.width, f.height) for f in frames])
+    with_depth = all(f.depth_path is not None for f in frames)
     return SceneRecord(
         key=key or folder.name, c2w=np.stack([f.c2w for f in frames]), intrinsics=k,
         timestamps=np.arange(len(frames), dtype=np.int64), load_image=lambda i: load_image_file(paths[i]),
         source=str(folder),
+        load_depth=(lambda i: load_depth_map(frames[i].depth_path, frames[i].depth_scale)) if with_depth else None,
     )
+
+
+def load_depth_map(path: Path, scale: float) -> np.ndarray:
+    """A nerfstudio depth map -> float32 (H, W) z-depth in scene units (0 = unknown)."""
+    if not path.is_file():
+        raise InputError(f"depth map {path} (a depth_file_path of transforms.json) does not exist")
+    if path.suffix.lower() == ".npy":
+        try:
+            raw = np.load(path, allow_pickle=False)  # never unpickle objects from a data file
+        except (ValueError, OSError) as exc:
+            raise InputError(f"depth map {path} cannot be read as a numeric .npy array ({exc})") from None
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise InputError(f"depth map {path} cannot be decoded; use a 16-bit PNG or a .npy array")
+    raw = np.squeeze(np.asarray(raw))
+    if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number):
+        raise InputError(f"depth map {path} holds an array of shape {raw.shape} ({raw.dtype}); expected one (H, W) map")
+    depth = raw.astype(np.float32) * np.float32(scale)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
 
 
 def _resolve_image(folder: Path, file_path: str) -> Path:

@@ -44,6 +44,8 @@ class CameraFrame:
     width: int
     height: int
     image_path: Path | None = None  # file_path resolved against the camera file's folder
+    depth_path: Path | None = None  # nerfstudio depth_file_path, resolved like image_path
+    depth_scale: float = 1e-3  # depth_unit_scale_factor: file values -> scene units (nerfstudio: mm)
 
 
 # ----------------------------------------------------------------------------------------
@@ -90,8 +92,22 @@ def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
             width=width,
             height=height,
             image_path=(path.parent / str(frame["file_path"])),
+            depth_path=(path.parent / str(frame["depth_file_path"])) if frame.get("depth_file_path") else None,
+            depth_scale=_depth_scale(where, frame, meta),
         ))
     return frames
+
+
+def _depth_scale(where: str, frame: dict, meta: dict) -> float:
+    """nerfstudio's depth_unit_scale_factor (per frame or shared; default 1e-3: millimetres)."""
+    value = frame.get("depth_unit_scale_factor", meta.get("depth_unit_scale_factor", 1e-3))
+    try:
+        scale = float(value)
+    except (TypeError, ValueError):
+        scale = float("nan")
+    if not np.isfinite(scale) or scale <= 0:
+        raise InputError(f"{where}: depth_unit_scale_factor must be a positive number, got {value!r}")
+    return scale
 
 
 def _frame_intrinsics(where: str, frame: dict, meta: dict) -> tuple[np.ndarray, int, int]:
