@@ -275,6 +275,16 @@ def test_a_cancelled_run_resumes_exactly_where_an_uninterrupted_run_would_be(dat
     a, b = load_file(str(straight / "model.safetensors")), load_file(str(split / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
 
+    # --stop-at ends an invocation early on the same schedule; --resume finishes it identically.
+    staged = tmp_path / "staged"
+    first = train(settings(dataset_dir, staged, 4, stop_at=2, **common), progress=False)
+    assert first.final_step == 2 and torch.load(staged / "training_state.pt", weights_only=True)["step"] == 2
+    train(settings(dataset_dir, staged, 4, resume=True, **common), progress=False)
+    c = load_file(str(staged / "model.safetensors"))
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    with pytest.raises(ValueError, match="--stop-at"):
+        train(settings(dataset_dir, tmp_path / "bad", 4, stop_at=5), progress=False)
+
 
 def test_bad_inputs_get_errors_that_name_them(dataset_dir, tmp_path):
     from yonosplat.errors import CheckpointError, InputError

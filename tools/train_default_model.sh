@@ -1,20 +1,18 @@
 #!/usr/bin/env bash
 # Reproduces the bundled default model and its model-card figures, on a CPU:
 #   1. procedural ray-cast scenes with depth maps, 24 frames at 224x224: 240 scenes of seed 0
-#      (216 train, 24 held-out test) and 240 more training scenes of seed 1;
-#   2. stage 1: the `compact` preset from scratch at 112x112 (bf16 autocast on the CPU),
-#      with the point-map loss on the depth maps besides the paper's losses;
-#   3. stage 2: the same network fine-tuned at 224x224, the resolution it ships at;
-#   4. the weights copied to backend/yonosplat/weights/default.{safetensors,json};
-#   5. the quality benchmark on the held-out scenes (benchmarks/results/quality.*).
-# Usage: bash tools/train_default_model.sh [STAGE1_STEPS] [STAGE2_STEPS] [WORK_DIR]
-# Re-running continues an interrupted stage (--resume) and skips finished ones.
+#      (216 train, 24 held-out test) and 144 more training scenes of seed 1;
+#   2. the `compact` preset from scratch at 112x112 (bf16 autocast on the CPU), with the
+#      point-map loss on the depth maps besides the paper's losses;
+#   3. the weights copied to backend/yonosplat/weights/default.{safetensors,json};
+#   4. the quality benchmark on the held-out scenes (benchmarks/results/quality.*).
+# Usage: bash tools/train_default_model.sh [STEPS] [WORK_DIR]
+# Re-running continues an interrupted phase (--resume) and skips finished ones.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-STEPS1="${1:-2600}"
-STEPS2="${2:-150}"
-WORK="${3:-out/default_model}"
+STEPS1="${1:-1300}"
+WORK="${2:-out/default_model}"
 PY=.venv/bin/python
 
 if [ ! -f "$WORK/data_extra/train/index.json" ]; then
@@ -22,20 +20,22 @@ if [ ! -f "$WORK/data_extra/train/index.json" ]; then
 import torch; torch.set_num_threads(2)
 from yonosplat.data.procedural import write_procedural_dataset as write
 print(write('$WORK/data', scenes=240, frames=24, size=(224, 224), seed=0, test_fraction=0.1))
-print(write('$WORK/data_extra', scenes=240, frames=24, size=(224, 224), seed=1, test_fraction=0.0))"
+print(write('$WORK/data_extra', scenes=144, frames=24, size=(224, 224), seed=1, test_fraction=0.0))"
 fi
 
 resume() { [ -f "$1/training_state.pt" ] && echo --resume || true; }
-COMMON=(--data "$WORK/data" "$WORK/data_extra" --min-views 2 --max-views 5 --targets 4 --min-gap 8
+COMMON=(--data "$WORK/data" "$WORK/data_extra" --min-views 2 --max-views 5 --min-gap 8
         --backbone-lr-mult 1.0 --depth-weight 0.1 --log-every 10 --save-every 50 --threads 2 --seed 0)
 
-$PY -m yonosplat.cli train --preset compact --steps "$STEPS1" --out "$WORK/stage1" --image-size 112x112 \
-    --lr 3e-4 --warmup 100 --t-start "$((STEPS1 * 6 / 10))" --t-end "$((STEPS1 * 85 / 100))" --val-every 200 \
+# Stage 1 ran in two phases: steps 0-600 of a 3000-step schedule with 4 targets, then (steps
+# grew slower as splats grew from sub-pixel to pixel size) resumed on a 1300-step schedule
+# with 2 targets. The phases are reproduced as they ran.
+$PY -m yonosplat.cli train --preset compact --steps 3000 --stop-at 600 --out "$WORK/stage1" --image-size 112x112 \
+    --lr 3e-4 --warmup 100 --targets 4 --t-start 1800 --t-end 2550 --val-every 200 \
     "${COMMON[@]}" $(resume "$WORK/stage1")
+$PY -m yonosplat.cli train --preset compact --steps "$STEPS1" --out "$WORK/stage1" --image-size 112x112 \
+    --lr 3e-4 --warmup 100 --targets 2 --t-start "$((STEPS1 * 6 / 10))" --t-end "$((STEPS1 * 85 / 100))" \
+    --val-every 200 "${COMMON[@]}" --resume
 
-$PY -m yonosplat.cli train --init "$WORK/stage1/model.safetensors" --steps "$STEPS2" --out "$WORK/stage2" \
-    --image-size 224x224 --lr 1e-4 --warmup 10 --t-start 0 --t-end 1 --val-every 50 \
-    "${COMMON[@]}" $(resume "$WORK/stage2")
-
-$PY tools/bundle_default_model.py "$WORK/stage2"
+$PY tools/bundle_default_model.py "$WORK/stage1"
 $PY benchmarks/bench_quality.py --data "$WORK/data" --checkpoint backend/yonosplat/weights/default.safetensors

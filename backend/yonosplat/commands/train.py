@@ -32,6 +32,8 @@ def register(subparsers) -> None:
     g.add_argument("--preset", help="network size for a fresh network (tiny, compact, small, official)")
     g.add_argument("--data", nargs="+", metavar="DIR", default=[], help="dataset folders (RE10K chunks or transforms.json scenes)")
     g.add_argument("--steps", type=int, required=True, help="total optimizer steps of the run")
+    g.add_argument("--stop-at", type=int, default=None, metavar="STEP",
+                   help="end this invocation at STEP (saved; continue with --resume); the schedule still spans --steps")
     g.add_argument("--out", required=True, metavar="RUN", help="run folder for checkpoints, metrics and renders")
     g.add_argument("--init", metavar="CKPT", help="start from these weights (official .ckpt or our .safetensors)")
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last saved step")

@@ -39,6 +39,7 @@ class TrainSettings:
     out: str
     data: list[str] = field(default_factory=list)
     steps: int = 1000
+    stop_at: int | None = None  # end this invocation at this step (the schedule still spans `steps`)
     preset: str | None = None
     init: str | None = None
     resume: bool = False
@@ -106,6 +107,8 @@ def validate_settings(s: TrainSettings) -> None:
     problems = []
     if s.steps < 1:
         problems.append(f"--steps must be at least 1 (got {s.steps})")
+    if s.stop_at is not None and not 1 <= s.stop_at <= s.steps:
+        problems.append(f"--stop-at must lie in [1, --steps] (got {s.stop_at} with --steps {s.steps})")
     if s.batch_size < 1:
         problems.append(f"--batch-size must be at least 1 (got {s.batch_size})")
     if not 2 <= s.min_views <= s.max_views:
@@ -279,6 +282,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     generator = torch.Generator().manual_seed(s.seed)
 
     start_step = 0
+    end_step = s.stop_at if s.stop_at is not None else s.steps
     if s.resume:
         state = load_training_state(run_dir)
         start_step = int(state["step"])
@@ -288,8 +292,9 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 f"{start_step} (a save was interrupted); delete the newer files or start a new run")
         optimizer.load_state_dict(state["optimizer"])
         restore_rng(state["rng"], generator)
-        if start_step >= s.steps:
-            log(f"--resume: the run already reached step {start_step} of --steps {s.steps}; nothing to do")
+        if start_step >= end_step:
+            log(f"--resume: the run already reached step {start_step} (this invocation ends at {end_step}); "
+                "nothing to do")
 
     lpips_model, lpips_skip_reason = _lpips_for(s, device, log)
     model_cfg = model.cfg
@@ -318,7 +323,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     if show_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=s.steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=end_step, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
     window: dict[str, list[float]] = {}
     steps_done_here = 0
     examples_here = 0
@@ -330,7 +335,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     last_row: dict = {}
     warned_no_depth = False
     try:
-        while step < s.steps:
+        while step < end_step:
             if cancel is not None and cancel.is_set():
                 raise Cancelled(f"training cancelled at step {step}")
             batch = _to_device(next(stream), device)
@@ -370,7 +375,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}")
 
-            is_last = step == s.steps
+            is_last = step == end_step
             if (s.log_every and step % s.log_every == 0) or is_last:
                 means = {k: _nanmean(v) for k, v in window.items()}
                 means = ddp.average_scalars(means, ctx, device)
