@@ -11,7 +11,7 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-STEPS1="${1:-1300}"
+STEPS1="${1:-2000}"
 WORK="${2:-out/default_model}"
 PY=.venv/bin/python
 
@@ -28,7 +28,7 @@ COMMON=(--data "$WORK/data" "$WORK/data_extra" --min-views 2 --max-views 5 --min
         --backbone-lr-mult 1.0 --depth-weight 0.1 --log-every 10 --save-every 50 --threads 2 --seed 0)
 
 # Stage 1 ran in two phases: steps 0-600 of a 3000-step schedule with 4 targets, then (steps
-# grew slower as splats grew from sub-pixel to pixel size) resumed on a 1300-step schedule
+# grew slower as splats grew from sub-pixel to pixel size) resumed on a 2000-step schedule
 # with 2 targets. The phases are reproduced as they ran.
 $PY -m yonosplat.cli train --preset compact --steps 3000 --stop-at 600 --out "$WORK/stage1" --image-size 112x112 \
     --lr 3e-4 --warmup 100 --targets 4 --t-start 1800 --t-end 2550 --val-every 200 \
