@@ -119,6 +119,8 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append(f"--targets must be at least 1 (got {s.targets})")
     if s.lr <= 0 or s.backbone_lr_mult < 0 or s.weight_decay < 0 or s.clip < 0:
         problems.append("--lr must be positive; --backbone-lr-mult, --weight-decay and --clip non-negative")
+    if s.pose_weight < 0 or s.depth_weight < 0:
+        problems.append(f"--pose-weight and --depth-weight must not be negative (got {s.pose_weight}, {s.depth_weight})")
     if not 0 <= s.intrinsics_dropout <= 1:
         problems.append(f"--intrinsics-dropout must lie in [0, 1] (got {s.intrinsics_dropout})")
     if s.threads is not None and s.threads < 1:

@@ -96,6 +96,8 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     total = sum(parts.values())
 
     logged = {k: float(v.detach()) for k, v in parts.items()}
+    if weights.depth > 0 and "loss_depth" not in logged:
+        logged["loss_depth"] = float("nan")  # every step logs the same keys (DDP averages them by key)
     logged["psnr"] = float(psnr(rendered.detach(), gt_images))
     logged["pose_rot_rad"] = float(rot_err.detach())
     logged["pose_trans_huber"] = float(trans_err.detach())
