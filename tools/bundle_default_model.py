@@ -1,13 +1,16 @@
 """Copy a training run's weights into the package as the default model, with provenance.
 
-    .venv/bin/python tools/bundle_default_model.py RUN_DIR
+    .venv/bin/python tools/bundle_default_model.py RUN_DIR [--image-size HxW]
+
+--image-size sets the input resolution the bundled config asks for (default: the
+resolution the run trained at); the network itself is resolution-independent.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 from yonosplat.checkpoint import load_checkpoint, save_checkpoint
@@ -24,7 +27,7 @@ def _describe_data(settings: dict) -> str:
         parts.append(f"{scenes if scenes is not None else '?'} training scenes of {Path(folder).name}")
     size = settings.get("image_size")
     where = f" at {size[1]}x{size[0]}" if size else ""
-    return "procedural ray-cast scenes (yonosplat.data.procedural, seed 0): " + ", ".join(parts) + where
+    return "procedural ray-cast scenes with depth maps (yonosplat.data.procedural): " + ", ".join(parts) + where
 
 
 RECIPE_KEYS = ("preset", "lr", "warmup", "min_views", "max_views", "targets", "min_gap", "dtype", "image_size",
@@ -47,11 +50,11 @@ def _stages(run: Path) -> list[dict]:
     return stages[::-1]
 
 
-def main(run: Path) -> None:
+def main(run: Path, image_size: tuple[int, int] | None) -> None:
     model, _meta = load_checkpoint(run)
     settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
-    if settings.get("image_size"):  # runs before the loop recorded it kept the preset's size
-        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(settings["image_size"]))
+    if image_size or settings.get("image_size"):  # runs before the loop recorded it kept the preset's size
+        model.cfg = dataclasses.replace(model.cfg, image_size=tuple(image_size or settings["image_size"]))
     stages = _stages(run)
     step = sum(stage["steps"] for stage in stages)
     provenance = {
@@ -61,11 +64,21 @@ def main(run: Path) -> None:
         "data": _describe_data(settings),
         "training_seconds": round(sum(stage["seconds"] for stage in stages), 1),
         "stages": stages,
+        "input_size": list(model.cfg.image_size),
         "license": "MIT (trained by the YoNoSplat-for-Blender developers; no third-party weights)",
     }
     save_checkpoint(model, TARGET, meta=provenance)
     print(f"{TARGET} ({TARGET.stat().st_size / 1e6:.1f} MB): {provenance['name']}")
 
 
+def _size(text: str) -> tuple[int, int]:
+    height, width = (int(v) for v in text.lower().split("x"))
+    return height, width
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--image-size", type=_size, default=None, metavar="HxW")
+    args = parser.parse_args()
+    main(args.run, args.image_size)
