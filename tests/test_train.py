@@ -236,6 +236,8 @@ def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_pa
     assert all(torch.equal(state[k].cpu(), saved[k]) for k in saved)
     assert model.cfg.name == "tiny" and model.info["trained"] is True and model.info["step"] == 30
     assert model.cfg.image_size == (56, 56)  # reconstruct feeds it images at the size it learned
+    named = yonosplat.load_model(str(run / "model.safetensors"), device="cpu")  # so is its weights file
+    assert named.cfg == model.cfg and all(torch.equal(named.state_dict()[k], state[k]) for k in state)
 
 
 class CancelAfter:

@@ -32,6 +32,9 @@ OFFICIAL_PREFIX = "encoder."
 
 def _pair_paths(path: Path) -> tuple[Path, Path]:
     if path.suffix == ".safetensors":
+        run_config = path.parent / "config.json"
+        if path.name == "model.safetensors" and not path.with_suffix(".json").exists() and run_config.is_file():
+            return path, run_config  # a training run folder's weights, named directly
         return path, path.with_suffix(".json")
     if path.suffix == ".json":
         return path.with_suffix(".safetensors"), path
