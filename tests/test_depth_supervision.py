@@ -154,6 +154,12 @@ def test_nerfstudio_depth_maps_are_read_in_scene_units_and_bad_ones_named(tmp_pa
     sample = ViewDataset(folder, config)[0]
     assert sample["context_depth"].shape == (2, 12, 16) and float(sample["context_depth"].min()) > 0
 
+    np.save(folder / "depth" / "d0.npy", np.ones((12, 12), np.float32))  # square map for a 16x12 image
+    meta["frames"][0]["depth_file_path"] = "depth/d0.npy"
+    (folder / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="aspect ratio"):
+        ViewDataset(folder, config)[0]
+
     np.save(folder / "depth" / "d2.npy", np.array([{"not": "numbers"}], dtype=object), allow_pickle=True)
     with pytest.raises(InputError, match="d2.npy"):
         record.depths([2])

@@ -242,8 +242,15 @@ def make_sample(scene: SceneRecord, context: np.ndarray, targets: np.ndarray, cf
         "flipped": torch.tensor(flip),
     }
     if scene.has_depth:
-        # Same crop as the images, the same mirror, and the poses' normalisation scale.
-        depth = torch.from_numpy(prepare_depths(scene.depths(frames), size=(width, height))) / scale_f
+        # Same crop as the images, the same mirror, and the poses' normalisation scale. A map
+        # may be smaller than its image (phone captures' are) but must frame the same view.
+        maps = scene.depths(frames)
+        for frame, depth_map, (image_w, image_h) in zip(frames, maps, sizes):
+            if abs(depth_map.shape[1] / depth_map.shape[0] - image_w / image_h) > 0.01 * image_w / image_h:
+                raise InputError(f"scene {scene.key} ({scene.source}), frame {frame}: depth map "
+                                 f"{depth_map.shape[1]}x{depth_map.shape[0]} does not have the aspect ratio of its "
+                                 f"{image_w}x{image_h} image")
+        depth = torch.from_numpy(prepare_depths(maps, size=(width, height))) / scale_f
         if flip:
             depth = depth.flip(-1)
         sample["context_depth"] = depth[:n_ctx].contiguous()
