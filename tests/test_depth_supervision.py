@@ -12,7 +12,7 @@ from yonosplat.data import re10k
 from yonosplat.data.dataset import SamplingConfig, ViewDataset
 from yonosplat.data.procedural import camera_path, random_intrinsics, random_scene, render, write_procedural_dataset
 from yonosplat.errors import InputError
-from yonosplat.train.losses import pixel_rays, pointmap_loss
+from yonosplat.train.losses import pixel_plane_coords, pointmap_loss
 
 
 def test_ray_cast_depth_is_the_camera_z_of_the_hit_points():
@@ -45,7 +45,7 @@ def test_chunks_keep_depths_and_refuse_misshaped_ones(tmp_path):
 
 def _back_project(depth: torch.Tensor, K_norm: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
     h, w = depth.shape
-    rays = pixel_rays(K_norm, h, w)
+    rays = pixel_plane_coords(K_norm, h, w)
     z = depth.reshape(-1, 1)
     local = torch.cat([rays * z, z], dim=-1)
     return local @ c2w[:3, :3].T + c2w[:3, 3]
@@ -82,14 +82,14 @@ def test_sampled_depths_agree_between_views_after_crop_scale_and_flip(tmp_path, 
     assert relative < 0.03, f"median relative depth disagreement {float(relative):.3f}"
 
     # The loss is ~0 for centres made from the depth itself, and the network's layout matches.
-    local = torch.cat([pixel_rays(K, 24, 24) * depth.reshape(2, -1, 1), depth.reshape(2, -1, 1)], dim=-1)
+    local = torch.cat([pixel_plane_coords(K, 24, 24) * depth.reshape(2, -1, 1), depth.reshape(2, -1, 1)], dim=-1)
     assert float(pointmap_loss(local[None], depth[None], K[None])) < 1e-6
 
 
 def test_pointmap_loss_measures_relative_error_and_skips_unknown_pixels():
     K = torch.tensor([[[0.8, 0, 0.5], [0, 0.8, 0.5], [0, 0, 1.0]]])
     depth = torch.full((1, 1, 4, 5), 2.0)
-    truth = torch.cat([pixel_rays(K, 4, 5) * 2.0, torch.full((1, 20, 1), 2.0)], dim=-1)[None]
+    truth = torch.cat([pixel_plane_coords(K, 4, 5) * 2.0, torch.full((1, 20, 1), 2.0)], dim=-1)[None]
     assert float(pointmap_loss(truth, depth, K)) == pytest.approx(0.0, abs=1e-7)
     farther = truth * 1.1  # 10 % too far along every ray: only the log-depth term counts
     assert float(pointmap_loss(farther, depth, K)) == pytest.approx(np.log(1.1), rel=1e-5)

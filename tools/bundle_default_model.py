@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from yonosplat.checkpoint import load_checkpoint, save_checkpoint
+from yonosplat.commands.train import _image_size  # the parser of `yonosplat train --image-size`
 
 TARGET = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "weights" / "default.safetensors"
 
@@ -71,14 +72,9 @@ def main(run: Path, image_size: tuple[int, int] | None) -> None:
     print(f"{TARGET} ({TARGET.stat().st_size / 1e6:.1f} MB): {provenance['name']}")
 
 
-def _size(text: str) -> tuple[int, int]:
-    height, width = (int(v) for v in text.lower().split("x"))
-    return height, width
-
-
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
-    parser.add_argument("--image-size", type=_size, default=None, metavar="HxW")
+    parser.add_argument("--image-size", type=_image_size, default=None, metavar="HxW")
     args = parser.parse_args()
     main(args.run, args.image_size)

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..geometry import invert_rigid
+from ..model.ice import pixel_rays
 
 
 @dataclass(frozen=True)
@@ -84,16 +85,12 @@ def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, weights: LossWeights = LossWeigh
     return rotation + weights.pose_translation * translation, rotation, translation
 
 
-def pixel_rays(intrinsics: Tensor, height: int, width: int) -> Tensor:
+def pixel_plane_coords(intrinsics: Tensor, height: int, width: int) -> Tensor:
     """(..., 3, 3) normalised K -> (..., H*W, 2) camera-plane (x/z, y/z) of the pixel centres,
-    row-major: the order of the network's per-pixel Gaussians."""
-    ys = (torch.arange(height, device=intrinsics.device, dtype=torch.float32) + 0.5) / height
-    xs = (torch.arange(width, device=intrinsics.device, dtype=torch.float32) + 0.5) / width
-    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-    k = intrinsics.float()[..., None, :, :]
-    x = (grid_x.reshape(-1) - k[..., 0, 2]) / k[..., 0, 0]
-    y = (grid_y.reshape(-1) - k[..., 1, 2]) / k[..., 1, 1]
-    return torch.stack([x, y], dim=-1)
+    row-major: the order of the network's per-pixel Gaussians (ICE's rays, divided by z)."""
+    rays = pixel_rays(intrinsics.float(), height, width)  # (..., H, W, 3) unit directions
+    plane = rays[..., :2] / rays[..., 2:]
+    return plane.reshape(*plane.shape[:-3], height * width, 2)
 
 
 def pointmap_loss(local_means: Tensor, depth: Tensor, intrinsics: Tensor) -> Tensor:
@@ -112,7 +109,7 @@ def pointmap_loss(local_means: Tensor, depth: Tensor, intrinsics: Tensor) -> Ten
     means = local_means.float()
     pred_z = means[..., 2].clamp_min(1e-6)
     depth_error = (pred_z.log() - z.clamp_min(1e-6).log()).abs()
-    ray_error = (means[..., :2] / pred_z[..., None] - pixel_rays(intrinsics, height, width)).abs().sum(-1)
+    ray_error = (means[..., :2] / pred_z[..., None] - pixel_plane_coords(intrinsics, height, width)).abs().sum(-1)
     return (depth_error + ray_error)[valid].mean()
 
 
