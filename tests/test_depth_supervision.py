@@ -104,24 +104,54 @@ def test_pointmap_loss_measures_relative_error_and_skips_unknown_pixels():
     assert float(pointmap_loss(wrong_where_unknown, depth_holes, K)) == pytest.approx(0.0, abs=1e-7)
 
 
-def test_training_with_the_depth_weight_logs_and_lowers_the_point_map_loss(tmp_path):
+def _train_tiny_on_synthetic_scenes(tmp_path, **options) -> list[dict]:
+    """16 one-thread fp32 steps of the tiny preset on two synthetic scenes with depth; the
+    rows of RUN/metrics.jsonl."""
     from yonosplat.train.loop import TrainSettings, train
 
     data = tmp_path / "data"
     write_procedural_dataset(data, scenes=2, frames=8, size=(56, 56), seed=8, test_fraction=0.0)
+    settings = dict(out=str(tmp_path / "run"), data=[str(data)], steps=16, preset="tiny", image_size=(56, 56),
+                    min_views=2, max_views=2, targets=1, min_gap=2, lr=2e-3, warmup=2, log_every=1,
+                    save_every=0, dtype="fp32", depth_weight=1.0)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        settings = TrainSettings(out=str(tmp_path / "run"), data=[str(data)], steps=16, preset="tiny",
-                                 image_size=(56, 56), min_views=2, max_views=2, targets=1, min_gap=2, lr=2e-3,
-                                 warmup=2, log_every=1, save_every=0, dtype="fp32", depth_weight=1.0)
-        train(settings, progress=False)
+        train(TrainSettings(**{**settings, **options}), progress=False)
     finally:
         torch.set_num_threads(before)
-    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    return [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_training_with_the_depth_weight_logs_and_lowers_the_point_map_loss(tmp_path):
+    rows = _train_tiny_on_synthetic_scenes(tmp_path)
     losses = [row["loss_depth"] for row in rows if "loss_depth" in row]
     assert len(losses) == 16
     assert np.mean(losses[-4:]) < 0.8 * np.mean(losses[:4])
+
+
+def test_geometry_only_steps_render_nothing_and_train_only_the_geometric_heads(tmp_path):
+    """--geometry-only: no rasterizer, no image or opacity loss; the pose and point-map
+    losses train the network, and the Gaussian-parameter head gets no gradient at all."""
+    from yonosplat.checkpoint import load_checkpoint
+    from yonosplat.model import YoNoSplat, get_preset
+    from yonosplat.train.loop import TrainSettings, train
+
+    rows = _train_tiny_on_synthetic_scenes(tmp_path, max_views=3, pose_weight=1.0, geometry_only=True)
+    torch.manual_seed(0)  # the run's initial weights (train seeds 0 before building the network)
+    initial = YoNoSplat(get_preset("tiny")).state_dict()
+    steps = [row for row in rows if "loss" in row]
+    assert len(steps) == 16
+    assert all(not np.isfinite(row["psnr"]) and "loss_mse" not in row and "loss_opacity" not in row for row in steps)
+    assert np.mean([r["loss_depth"] for r in steps[-4:]]) < 0.8 * np.mean([r["loss_depth"] for r in steps[:4]])
+    weights = load_checkpoint(tmp_path / "run")[0].state_dict()
+    assert torch.equal(weights["gaussian_head.proj.weight"], initial["gaussian_head.proj.weight"])
+    assert not torch.equal(weights["camera_head.fc_rot.weight"], initial["camera_head.fc_rot.weight"])
+    assert not torch.equal(weights["point_head.proj.weight"], initial["point_head.proj.weight"])
+
+    with pytest.raises(ValueError, match="--geometry-only"):
+        train(TrainSettings(out=str(tmp_path / "run2"), data=[str(tmp_path / "data")], steps=2, preset="tiny",
+                            geometry_only=True, pose_weight=0.0), progress=False)
 
 
 def test_nerfstudio_depth_maps_are_read_in_scene_units_and_bad_ones_named(tmp_path):

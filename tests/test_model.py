@@ -147,3 +147,32 @@ def test_bf16_weight_storage_matches_autocast_and_keeps_outputs_fp32(tiny):
     assert float(rel) < 1e-2
     with pytest.raises(ValueError, match="stores its weights in torch.bfloat16"):
         stored(images, autocast_dtype=torch.float16)
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN is not part of this torch build")
+def test_bf16_inference_fuses_bias_and_gelu_into_the_gemm_and_agrees_with_the_plain_path(tiny, monkeypatch):
+    """In the bf16 mode on the CPU, each MLP's first linear layer runs as one oneDNN kernel
+    with bias and GELU in its epilogue, and each LayerScale residual as one addcmul; the
+    results equal the op-by-op path up to bf16 rounding."""
+    import copy
+
+    from torch.profiler import ProfilerActivity, profile
+
+    import yonosplat.model.layers as layers
+
+    images = torch.rand(1, 2, 3, 56, 56, generator=torch.Generator().manual_seed(5))
+    stored = copy.deepcopy(tiny).store_matmul_weights(torch.bfloat16)
+    with torch.inference_mode():
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            fused = stored(images)
+        monkeypatch.setattr(layers, "FUSED_CPU_KERNELS", False)
+        plain = stored(images)
+    kernels = {event.key for event in prof.key_averages()}
+    assert "mkldnn::_linear_pointwise" in kernels and "aten::addcmul" in kernels
+    for a, b in ((fused.local_means, plain.local_means), (fused.sh, plain.sh), (fused.c2w, plain.c2w)):
+        assert float((a - b).norm() / b.norm()) < 1e-2
+    # Training keeps the op-by-op path (the fused kernel has no backward).
+    stored.train()
+    out = stored(images)
+    out.local_means.float().mean().backward()
+    assert stored.backbone.decoder[0].mlp.fc1.weight.grad is not None

@@ -63,6 +63,9 @@ def register(subparsers) -> None:
     g.add_argument("--pose-weight", type=float, default=0.1, help="weight of the relative-pose loss")
     g.add_argument("--depth-weight", type=float, default=0.0,
                    help="weight of a point-map loss on data with depth maps (not in the paper; 0 = off)")
+    g.add_argument("--geometry-only", action="store_true",
+                   help="render nothing: train only the pose, intrinsics and point-map losses (a fast geometry "
+                        "warm-up for a network without pretrained weights; follow it with a normal run via --init)")
     g = p.add_argument_group("mix-forcing (ground-truth vs predicted context poses)")
     g.add_argument("--t-start", type=int, default=None, help="step where the ground-truth share starts to fall (default: steps*80/150, as in the paper)")
     g.add_argument("--t-end", type=int, default=None, help="step where it reaches --gt-final (default: steps*100/150)")

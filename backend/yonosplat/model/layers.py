@@ -24,7 +24,23 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, out or dim)
 
     def forward(self, x: Tensor) -> Tensor:
+        if _fusable_bf16_inference(x, self.fc1) and isinstance(self.act, nn.GELU) and self.act.approximate == "none":
+            # oneDNN applies bias and GELU in the GEMM's epilogue: two passes over the
+            # widest activation (4x the width) saved.
+            hidden = torch.ops.mkldnn._linear_pointwise(x.to(torch.bfloat16), self.fc1.weight, self.fc1.bias,
+                                                        "gelu", [], "none")
+            return self.fc2(hidden)
         return self.fc2(self.act(self.fc1(x)))
+
+
+def _fusable_bf16_inference(x: Tensor, linear: nn.Linear) -> bool:
+    """True for a CPU forward pass without autograd through a Linear stored in bfloat16 (the
+    bf16 inference mode), where oneDNN's fused linear-pointwise kernels are available."""
+    return (FUSED_CPU_KERNELS and linear.weight.dtype == torch.bfloat16 and x.device.type == "cpu"
+            and not torch.is_grad_enabled() and torch.backends.mkldnn.is_available())
+
+
+FUSED_CPU_KERNELS = True
 
 
 class LayerScale(nn.Module):
@@ -34,6 +50,10 @@ class LayerScale(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return x * self.gamma
+
+    def add_to(self, residual: Tensor, x: Tensor) -> Tensor:
+        """residual + x * gamma in one pass."""
+        return torch.addcmul(residual, x, self.gamma)
 
 
 class PatchEmbed(nn.Module):
@@ -141,8 +161,14 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, layer_scale) if layer_scale else nn.Identity()
 
     def forward(self, x: Tensor, positions: Tensor | None = None) -> Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), positions))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        x = _residual(x, self.ls1, self.attn(self.norm1(x), positions))
+        return _residual(x, self.ls2, self.mlp(self.norm2(x)))
+
+
+def _residual(x: Tensor, scale: nn.Module, update: Tensor) -> Tensor:
+    if FUSED_CPU_KERNELS and isinstance(scale, LayerScale):
+        return scale.add_to(x, update)
+    return x + scale(update)
 
 
 def grid_positions(batch: int, rows: int, cols: int, device: torch.device, offset: int = 0) -> Tensor:

@@ -73,6 +73,7 @@ class TrainSettings:
     lpips: bool = True  # use LPIPS when its weights are present
     pose_weight: float = LossWeights.pose
     depth_weight: float = 0.0  # point-map loss on data with depth maps (not in the paper)
+    geometry_only: bool = False  # no rendering: pose, intrinsics and point-map losses only
 
     def resolved_mix_forcing(self) -> tuple[int, int]:
         t_start = self.t_start if self.t_start is not None else round(self.steps * 80 / 150)
@@ -123,6 +124,8 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append(f"--pose-weight and --depth-weight must not be negative (got {s.pose_weight}, {s.depth_weight})")
     if not 0 <= s.intrinsics_dropout <= 1:
         problems.append(f"--intrinsics-dropout must lie in [0, 1] (got {s.intrinsics_dropout})")
+    if s.geometry_only and s.pose_weight == 0 and s.depth_weight == 0:
+        problems.append("--geometry-only trains the pose and point-map losses; give --pose-weight or --depth-weight above 0")
     if s.threads is not None and s.threads < 1:
         problems.append(f"--threads must be at least 1 (got {s.threads})")
     if min(s.log_every, s.save_every, s.val_every) < 0:
@@ -352,7 +355,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             give_k = not use_ground_truth_poses(s.intrinsics_dropout, generator)
             set_learning_rate(optimizer, lr_factor(step, s.steps, s.warmup))
 
-            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, model_cfg.sh_degree, give_k)
+            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, model_cfg.sh_degree, give_k,
+                                  render=not s.geometry_only)
             finite = torch.tensor([1.0 if math.isfinite(float(result.loss.detach())) else 0.0], device=device)
             if ctx.enabled:
                 torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
@@ -375,7 +379,8 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 window.setdefault(key, []).append(value)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}")
+                bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}",
+                                rot=f"{math.degrees(result.parts['pose_rot_rad']):.1f}deg")
 
             is_last = step == end_step
             if (s.log_every and step % s.log_every == 0) or is_last:

@@ -25,7 +25,7 @@ from .mix_forcing import targets_in_predicted_frame
 class StepResult:
     loss: Tensor  # weighted total, differentiable
     parts: dict[str, float]  # weighted parts (loss_mse, ...) and diagnostics (psnr, ...)
-    renders: Tensor = field(repr=False)  # (B, T, 3, H, W) detached
+    renders: Tensor | None = field(repr=False)  # (B, T, 3, H, W) detached; None when nothing was rendered
 
 
 def render_views(gaussians, b: int, c2w: Tensor, intrinsics: Tensor, height: int, width: int,
@@ -53,41 +53,28 @@ def render_views(gaussians, b: int, c2w: Tensor, intrinsics: Tensor, height: int
 
 def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = LossWeights(),
                  lpips=None, autocast_dtype: torch.dtype | None = None, sh_degree: int = 0,
-                 give_intrinsics: bool = True) -> StepResult:
+                 give_intrinsics: bool = True, render: bool = True) -> StepResult:
     """Forward, render and score one batch. ``lpips`` is a callable (pred, gt) -> per-image
-    distance on (N, 3, H, W) images in [0, 1], or None to leave LPIPS out."""
-    from ..model.gaussians import to_world
+    distance on (N, 3, H, W) images in [0, 1], or None to leave LPIPS out.
 
-    ctx, tgt = batch["context"], batch["target"]
+    ``render=False`` skips the rasterizer and every loss on Gaussian appearance (MSE, LPIPS
+    and opacity, which alone would drive opacities to zero): only the geometric losses (pose,
+    intrinsics, point map) remain. Such a step costs the network alone, several times less
+    than a rendered one on a CPU."""
+    ctx = batch["context"]
     images = ctx["image"]
-    b, _, _, height, width = tgt["image"].shape
     out = model(images, intrinsics=ctx["intrinsics"] if give_intrinsics else None, autocast_dtype=autocast_dtype)
 
     gt_context = ctx["extrinsics"].float()
-    if use_gt_poses:
-        gaussians = to_world(out, gt_context)
-        target_c2w = tgt["extrinsics"].float()
-        scale = torch.ones(b, device=images.device)
-    else:
-        # Gaussians in the predicted frame; targets follow them there (see mix_forcing.py).
-        gaussians = to_world(out, out.c2w.float())
-        target_c2w, scale = targets_in_predicted_frame(gt_context, tgt["extrinsics"], out.c2w)
-
-    renders = []
-    for i in range(b):
-        base_near = float(tgt["near"][i].min()) if "near" in tgt else 0.01
-        renders.append(render_views(gaussians, i, target_c2w[i], tgt["intrinsics"][i], height, width,
-                                    sh_degree, base_near * float(scale[i])))
-    rendered = torch.stack(renders)  # (B, T, 3, H, W)
-    gt_images = tgt["image"].float()
-
     parts: dict[str, Tensor] = {}
-    parts["loss_mse"] = weights.mse * mse_loss(rendered, gt_images)
-    if lpips is not None and weights.lpips > 0:
-        flat_pred = rendered.flatten(0, 1)
-        flat_gt = gt_images.flatten(0, 1)
-        parts["loss_lpips"] = weights.lpips * lpips(flat_pred, flat_gt).mean()
-    parts["loss_opacity"] = weights.opacity * opacity_loss(out.opacities)
+    rendered = None
+    if render:
+        rendered = _render_targets(out, batch, use_gt_poses, sh_degree)
+        gt_images = batch["target"]["image"].float()
+        parts["loss_mse"] = weights.mse * mse_loss(rendered, gt_images)
+        if lpips is not None and weights.lpips > 0:
+            parts["loss_lpips"] = weights.lpips * lpips(rendered.flatten(0, 1), gt_images.flatten(0, 1)).mean()
+        parts["loss_opacity"] = weights.opacity * opacity_loss(out.opacities)
     parts["loss_intrinsics"] = weights.intrinsics * intrinsics_loss(out.focal, ctx["intrinsics"])
     pose_total, rot_err, trans_err = pose_loss(out.c2w, gt_context, weights)
     parts["loss_pose"] = weights.pose * pose_total
@@ -98,7 +85,31 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     logged = {k: float(v.detach()) for k, v in parts.items()}
     if weights.depth > 0 and "loss_depth" not in logged:
         logged["loss_depth"] = float("nan")  # every step logs the same keys (DDP averages them by key)
-    logged["psnr"] = float(psnr(rendered.detach(), gt_images))
+    logged["psnr"] = float(psnr(rendered.detach(), gt_images)) if render else float("nan")
     logged["pose_rot_rad"] = float(rot_err.detach())
     logged["pose_trans_huber"] = float(trans_err.detach())
-    return StepResult(loss=total, parts=logged, renders=rendered.detach())
+    return StepResult(loss=total, parts=logged, renders=rendered.detach() if render else None)
+
+
+def _render_targets(out, batch: dict, use_gt_poses: bool, sh_degree: int) -> Tensor:
+    """Aggregate the context views' Gaussians (with ground-truth or predicted poses, see
+    mix_forcing.py) and render them at the target cameras -> (B, T, 3, H, W)."""
+    from ..model.gaussians import to_world
+
+    ctx, tgt = batch["context"], batch["target"]
+    b, _, _, height, width = tgt["image"].shape
+    gt_context = ctx["extrinsics"].float()
+    if use_gt_poses:
+        gaussians = to_world(out, gt_context)
+        target_c2w = tgt["extrinsics"].float()
+        scale = torch.ones(b, device=gt_context.device)
+    else:
+        # Gaussians in the predicted frame; targets follow them there.
+        gaussians = to_world(out, out.c2w.float())
+        target_c2w, scale = targets_in_predicted_frame(gt_context, tgt["extrinsics"], out.c2w)
+    renders = []
+    for i in range(b):
+        base_near = float(tgt["near"][i].min()) if "near" in tgt else 0.01
+        renders.append(render_views(gaussians, i, target_c2w[i], tgt["intrinsics"][i], height, width,
+                                    sh_degree, base_near * float(scale[i])))
+    return torch.stack(renders)
