@@ -14,6 +14,8 @@ from yonosplat.data.procedural import camera_path, random_intrinsics, random_sce
 from yonosplat.errors import InputError
 from yonosplat.train.losses import pixel_plane_coords, pointmap_loss
 
+from depth_checks import cross_view_depth_disagreement
+
 
 def test_ray_cast_depth_is_the_camera_z_of_the_hit_points():
     rng = np.random.default_rng(3)
@@ -43,26 +45,6 @@ def test_chunks_keep_depths_and_refuse_misshaped_ones(tmp_path):
     assert "depths" not in no_depth and not re10k.record_from_example(no_depth).has_depth
 
 
-def _back_project(depth: torch.Tensor, K_norm: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
-    h, w = depth.shape
-    rays = pixel_plane_coords(K_norm, h, w)
-    z = depth.reshape(-1, 1)
-    local = torch.cat([rays * z, z], dim=-1)
-    return local @ c2w[:3, :3].T + c2w[:3, 3]
-
-
-def _depth_seen_from(points: torch.Tensor, K_norm: torch.Tensor, c2w: torch.Tensor, depth: torch.Tensor):
-    """(projected z, depth map at the nearest pixel) for the points that land inside the view."""
-    h, w = depth.shape
-    w2c = torch.linalg.inv(c2w)
-    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    u = (K_norm[0, 0] * cam[:, 0] / cam[:, 2] + K_norm[0, 2]) * w
-    v = (K_norm[1, 1] * cam[:, 1] / cam[:, 2] + K_norm[1, 2]) * h
-    inside = (cam[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    sampled = depth[v[inside].long(), u[inside].long()]
-    return cam[inside, 2], sampled
-
-
 @pytest.mark.parametrize("flip", [0.0, 1.0])
 def test_sampled_depths_agree_between_views_after_crop_scale_and_flip(tmp_path, flip):
     """Points that one context view's depth puts in the normalised world project into
@@ -73,13 +55,10 @@ def test_sampled_depths_agree_between_views_after_crop_scale_and_flip(tmp_path, 
                             max_frame_gap=4, flip_probability=flip)
     sample = ViewDataset(tmp_path, config)[0]
     assert bool(sample["flipped"]) == (flip == 1.0)
-    depth, K, c2w = sample["context_depth"], sample["context_K"], sample["context_c2w"]
+    depth, K = sample["context_depth"], sample["context_K"]
     assert depth.shape == (2, 24, 24)
-    points = _back_project(depth[1], K[1], c2w[1])
-    projected, recorded = _depth_seen_from(points, K[0], c2w[0], depth[0])
-    assert projected.numel() > 100
-    relative = ((projected - recorded).abs() / recorded).median()
-    assert relative < 0.03, f"median relative depth disagreement {float(relative):.3f}"
+    relative = cross_view_depth_disagreement(sample)
+    assert relative < 0.03, f"median relative depth disagreement {relative:.3f}"
 
     # The loss is ~0 for centres made from the depth itself, and the network's layout matches.
     local = torch.cat([pixel_plane_coords(K, 24, 24) * depth.reshape(2, -1, 1), depth.reshape(2, -1, 1)], dim=-1)

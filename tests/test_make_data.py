@@ -79,6 +79,29 @@ def test_make_data_writes_both_formats_that_load_back(tiny_dataset):
     assert sample["context_images"].shape[1:] == (3, 32, 32)
 
 
+def test_make_data_writes_cycles_depth_maps_that_agree_with_the_cameras(tiny_dataset):
+    """Each frame's Cycles depth pass lands in both formats (chunk `depths`, nerfstudio
+    `depth_file_path`), and the depth one view records agrees with where another view's
+    depth and camera put the same surfaces: the depth is z along the camera axis, in the
+    poses' units, with rows top-down like the images."""
+    from depth_checks import cross_view_depth_disagreement
+
+    out, _ = tiny_dataset
+    key = "synth_s3_00000"
+    chunk_scene = re10k.record_from_example(re10k.read_chunk(next((out / "re10k" / "train").glob("*.torch")))[0])
+    ns_scene = nerfstudio.read_scene(out / "nerfstudio" / "train" / key)
+    assert chunk_scene.has_depth and ns_scene.has_depth
+    chunk_depth, ns_depth = np.stack(chunk_scene.depths(range(4))), np.stack(ns_scene.depths(range(4)))
+    assert chunk_depth.shape == ns_depth.shape == (4, 64, 64)
+    np.testing.assert_allclose(chunk_depth, ns_depth, rtol=2e-3)  # the chunks keep float16
+    assert (ns_depth > 0).mean() > 0.95 and 0.1 < np.median(ns_depth) < 100
+    for root in (out / "re10k", out / "nerfstudio" / "train" / key):
+        sample = ViewDataset(root, SamplingConfig(image_size=(64, 64), min_context=2, max_context=2, num_targets=1,
+                                                  min_frame_gap=1, max_frame_gap=1, flip_probability=0.0))[0]
+        disagreement = cross_view_depth_disagreement(sample)
+        assert disagreement < 0.05, f"{root}: median relative depth disagreement {disagreement:.3f}"
+
+
 def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
     """Rebuild the scene in fresh processes (no rendering): cameras equal the rendered
     dataset's, objects and materials repeat; another seed gives another scene."""

@@ -1,4 +1,4 @@
-"""Render procedural scenes to plain folders: PNG frames plus ``cameras.json``.
+"""Render procedural scenes to plain folders: PNG frames, z-depth maps (.npy) and ``cameras.json``.
 
 Run with a Python that has bpy (the project's .venv, or Blender itself)::
 
@@ -73,13 +73,17 @@ def render_scene(out_root: str, seed: int, index: int, frames: int, width: int, 
         cycles_render.enable_gpu()  # clearing the scene reset the preferences that held the device
     cycles_render.configure_cycles(width, height, samples, denoise, device, seed=int(rng.integers(0, 2**31 - 1)))
     cam = cycles_render.add_camera(spec.K, width, height)
+    with_depth = cycles_render.enable_depth_output(partial)
     built = time.perf_counter()
-    names = []
+    names, depth_names = [], []
     for f in range(frames):
         cycles_render.set_camera_pose(cam, spec.c2w[f])
         name = f"frame_{f:04d}.png"
         cycles_render.render_frame(os.path.join(partial, name))
         names.append(name)
+        if with_depth:
+            depth_names.append(f"depth_{f:04d}.npy")
+            np.save(os.path.join(partial, depth_names[-1]), cycles_render.take_depth(partial))
         if report:
             report("frame", scene=index, frame=f + 1, frames=frames)
     finished = time.perf_counter()
@@ -94,6 +98,7 @@ def render_scene(out_root: str, seed: int, index: int, frames: int, width: int, 
         "K": spec.K.tolist(),
         "c2w_opencv": spec.c2w.tolist(),
         "frames": names,
+        "depths": depth_names,  # z-depth maps (float32 .npy, scene units, 0 = no hit); empty without
         "render": {
             "samples": samples,
             "denoise": bool(denoise and cycles_render.denoiser_available()),

@@ -113,3 +113,49 @@ def set_camera_pose(cam: bpy.types.Object, c2w_opencv: np.ndarray) -> None:
 def render_frame(path: str) -> None:
     bpy.context.scene.render.filepath = os.path.abspath(path)
     bpy.ops.render.render(write_still=True)
+
+
+DEPTH_FILE_PREFIX = "depth_pass_"
+
+
+def enable_depth_output(directory: str) -> bool:
+    """Make every render also write Cycles' depth pass into ``directory`` as a 32-bit float
+    EXR, through a compositor File Output node (the render result's pixels cannot be read
+    in background mode). The depth pass is z along the camera axis in scene units, the
+    convention of our depth maps. False on Blender versions before 5.0, whose compositor
+    API differs: their scenes are written without depth."""
+    scene = bpy.context.scene
+    if not hasattr(scene, "compositing_node_group"):
+        return False
+    bpy.context.view_layer.use_pass_z = True
+    tree = bpy.data.node_groups.new("yonosplat depth output", "CompositorNodeTree")
+    scene.compositing_node_group = tree
+    layers = tree.nodes.new("CompositorNodeRLayers")
+    output = tree.nodes.new("CompositorNodeOutputFile")
+    output.directory = os.path.abspath(directory)
+    output.file_name = DEPTH_FILE_PREFIX
+    output.format.media_type = "IMAGE"
+    output.format.file_format = "OPEN_EXR"
+    output.format.color_depth = "32"
+    output.file_output_items.new("FLOAT", "z")
+    tree.links.new(layers.outputs["Depth"], output.inputs[0])
+    return True
+
+
+def take_depth(directory: str) -> np.ndarray:
+    """The depth pass the last render wrote into ``directory`` -> float32 (H, W), top row
+    first, 0 where no surface was hit; the EXR is deleted."""
+    names = [n for n in os.listdir(directory) if n.startswith(DEPTH_FILE_PREFIX) and n.endswith(".exr")]
+    if len(names) != 1:
+        raise RuntimeError(f"expected one depth pass file in {directory}, found {sorted(names)}")
+    path = os.path.join(directory, names[0])
+    image = bpy.data.images.load(path, check_existing=False)
+    try:
+        width, height = image.size
+        pixels = np.empty(width * height * image.channels, dtype=np.float32)
+        image.pixels.foreach_get(pixels)
+        depth = pixels.reshape(height, width, image.channels)[::-1, :, 0]  # Blender's rows run bottom-up
+    finally:
+        bpy.data.images.remove(image)
+    os.remove(path)
+    return np.where(np.isfinite(depth) & (depth > 0) & (depth < 1e6), depth, 0.0).astype(np.float32)

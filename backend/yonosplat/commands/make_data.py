@@ -4,8 +4,11 @@ The rendering runs in a child process (``python -m datagen`` from yonosplat_addo
 which imports bpy); this process never imports bpy. It reads the child's progress lines,
 and packs each finished scene into the requested formats:
 
-    OUT/re10k/{train,test}/NNNNNN.torch + index.json    (RE10K chunks)
-    OUT/nerfstudio/{train,test}/<scene>/transforms.json + images/
+    OUT/re10k/{train,test}/NNNNNN.torch + index.json    (RE10K chunks, with `depths`)
+    OUT/nerfstudio/{train,test}/<scene>/transforms.json + images/ + depth/
+
+Every frame carries its Cycles depth pass (z along the camera axis, scene units) for the
+point-map loss (`yonosplat train --depth-weight`); Blender before 5.0 writes no depth.
 
 Scene i depends only on (--seed, i). Test scenes are spread evenly through the indices
 (--test-fraction 0.1: scenes 9, 19, 29, ...). A second run into the same OUT skips scenes that are already there, so an
@@ -225,18 +228,21 @@ class ScenePacker:
         k = np.asarray(meta["K"], dtype=np.float64)
         c2w = np.asarray(meta["c2w_opencv"], dtype=np.float64)
         encoded = [(folder / name).read_bytes() for name in meta["frames"]]
+        # Blender before 5.0 renders no depth pass (see datagen/render.py): such scenes have none.
+        depths = np.stack([np.load(folder / name) for name in meta["depths"]]) if meta.get("depths") else None
         if "nerfstudio" in self.formats:
             final = self.out / "nerfstudio" / split / key
             partial = final.with_name(f".{key}.partial")
             shutil.rmtree(partial, ignore_errors=True)
-            nerfstudio.write_scene(partial, encoded, c2w, k, image_names=meta["frames"])
+            nerfstudio.write_scene(partial, encoded, c2w, k, image_names=meta["frames"], depths=depths)
             shutil.rmtree(final, ignore_errors=True)
             os.replace(partial, final)  # the scene folder appears complete or not at all
         if "re10k" in self.formats and key not in self.index[split]:
             if self.image_format == "jpeg":
                 encoded = [re10k.encode_image(re10k.decode_image(data, key), "jpeg") for data in encoded]
             k_norm = np.repeat(normalized_k(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)[None], len(c2w), 0)
-            self.pending[split].append(re10k.make_example(key, encoded, c2w, k_norm, url=f"synthetic:{meta['kind']}-{meta['path']}"))
+            self.pending[split].append(re10k.make_example(key, encoded, c2w, k_norm, depths=depths,
+                                                          url=f"synthetic:{meta['kind']}-{meta['path']}"))
             if len(self.pending[split]) >= self.chunk_size:
                 self._write_chunk(split)
 

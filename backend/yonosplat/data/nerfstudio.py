@@ -86,11 +86,13 @@ def _resolve_image(folder: Path, file_path: str) -> Path:
 
 
 def write_scene(folder: str | os.PathLike, images: Sequence, c2w: np.ndarray, k_pixels: np.ndarray,
-                image_names: Sequence[str] | None = None) -> Path:
+                image_names: Sequence[str] | None = None, depths: np.ndarray | None = None) -> Path:
     """Write a scene folder: ``images/`` plus transforms.json (shared intrinsics, OpenGL c2w).
 
     ``images`` are uint8 (H, W, 3) arrays or encoded PNG/JPEG bytes (written as they are).
-    ``k_pixels`` is one (3, 3) pixel K shared by all frames. Every file is written atomically.
+    ``k_pixels`` is one (3, 3) pixel K shared by all frames. ``depths`` (F, H, W), z-depth in
+    the poses' units, go to ``depth/`` as float32 .npy files named by each frame's
+    ``depth_file_path`` (with ``depth_unit_scale_factor`` 1). Every file is written atomically.
     """
     folder = Path(folder)
     k = np.asarray(k_pixels, dtype=np.float64)
@@ -116,8 +118,19 @@ def write_scene(folder: str | os.PathLike, images: Sequence, c2w: np.ndarray, k_
             raise InputError(f"write_scene: {name} is {size[0]}x{size[1]}, other frames are {width}x{height}")
         width, height = size
     sizes = np.tile([width, height], (len(names), 1))
+    frame_extras = None
+    if depths is not None:
+        depths = np.asarray(depths, dtype=np.float32)
+        if depths.shape != (len(names), height, width):
+            raise InputError(f"write_scene: depths of shape {depths.shape} for {len(names)} frames of {width}x{height}")
+        frame_extras = []
+        for name, depth in zip(names, depths):
+            relative = f"depth/{Path(name).stem}.npy"
+            with atomic_write(folder / relative, "wb") as handle:
+                np.save(handle, depth)
+            frame_extras.append({"depth_file_path": relative, "depth_unit_scale_factor": 1.0})
     write_transforms(folder / TRANSFORMS_FILE, c2w, np.repeat(k[None], len(names), 0), sizes,
-                     [f"images/{name}" for name in names])
+                     [f"images/{name}" for name in names], frame_extras=frame_extras)
     return folder
 
 

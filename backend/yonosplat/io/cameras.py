@@ -23,6 +23,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -144,12 +145,14 @@ def _frame_intrinsics(where: str, frame: dict, meta: dict) -> tuple[np.ndarray, 
 
 
 def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, sizes: np.ndarray,
-                     file_paths: list[str], extra: dict | None = None) -> Path:
+                     file_paths: list[str], extra: dict | None = None,
+                     frame_extras: Sequence[dict] | None = None) -> Path:
     """Write a nerfstudio ``transforms.json`` (atomically).
 
     c2w (V,4,4) OpenCV camera-to-world; Ks (V,3,3) pixels; sizes (V,2) (width, height);
     file_paths as they should appear (relative to the json's folder). Shared intrinsics go
-    to the top level, otherwise each frame carries its own.
+    to the top level, otherwise each frame carries its own. ``extra`` adds top-level keys,
+    ``frame_extras`` (one dict per frame) per-frame keys such as ``depth_file_path``.
     """
     c2w, Ks, sizes = _check_cameras(path, c2w, Ks, sizes, file_paths)
     intr = [_intrinsics_dict(K, size) for K, size in zip(Ks, sizes)]
@@ -162,6 +165,8 @@ def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, s
         frame = {"file_path": str(name), "transform_matrix": (c2w[i] @ OPENCV_TO_OPENGL).tolist()}
         if not shared:
             frame.update(intr[i])
+        if frame_extras is not None:
+            frame.update(frame_extras[i])
         frames.append(frame)
     meta["frames"] = frames
     if extra:
