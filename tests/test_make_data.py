@@ -248,3 +248,18 @@ def test_orbit_looks_at_its_centre():
 def test_intrinsics_match_field_of_view():
     k = camera_paths.intrinsics_for_fov(224, 160, 90.0)
     np.testing.assert_allclose(k, [[112, 0, 112], [0, 112, 80], [0, 0, 1]], atol=1e-9)
+
+
+def test_a_render_folder_with_wrong_depth_maps_is_named(tmp_path):
+    from yonosplat.commands.make_data import _depth_maps
+    from yonosplat.errors import InputError
+
+    meta = {"frames": ["frame_0000.png", "frame_0001.png"], "depths": ["depth_0000.npy", "depth_0001.npy"],
+            "width": 8, "height": 6}
+    np.save(tmp_path / "depth_0000.npy", np.ones((6, 8), np.float32))
+    np.save(tmp_path / "depth_0001.npy", np.ones((8, 6), np.float32))  # transposed
+    with pytest.raises(InputError, match=f"render folder {tmp_path}.*delete the folder"):
+        _depth_maps(tmp_path, meta)
+    np.save(tmp_path / "depth_0001.npy", np.full((6, 8), 2.0, np.float32))
+    assert _depth_maps(tmp_path, meta).shape == (2, 6, 8)
+    assert _depth_maps(tmp_path, {**meta, "depths": []}) is None  # Blender before 5.0: no depth

@@ -149,7 +149,8 @@ def test_bf16_weight_storage_matches_autocast_and_keeps_outputs_fp32(tiny):
         stored(images, autocast_dtype=torch.float16)
 
 
-@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN is not part of this torch build")
+@pytest.mark.skipif(not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+                    reason="no oneDNN bf16 on this CPU")
 def test_bf16_inference_fuses_bias_and_gelu_into_the_gemm_and_agrees_with_the_plain_path(tiny, monkeypatch):
     """In the bf16 mode on the CPU, each MLP's first linear layer runs as one oneDNN kernel
     with bias and GELU in its epilogue, and each LayerScale residual as one addcmul; the
@@ -167,12 +168,15 @@ def test_bf16_inference_fuses_bias_and_gelu_into_the_gemm_and_agrees_with_the_pl
             fused = stored(images)
         monkeypatch.setattr(layers, "FUSED_CPU_KERNELS", False)
         plain = stored(images)
-    kernels = {event.key for event in prof.key_averages()}
-    assert "mkldnn::_linear_pointwise" in kernels and "aten::addcmul" in kernels
+    calls = {event.key: event.count for event in prof.key_averages()}
+    # Every transformer MLP (bf16 weights); not the intrinsic head's, which stays float32.
+    mlp_blocks = sum(isinstance(m, layers.Mlp) and m.fc1.weight.dtype == torch.bfloat16 for m in stored.modules())
+    scaled_blocks = sum(isinstance(m, layers.LayerScale) for m in stored.modules())
+    assert calls.get("mkldnn::_linear_pointwise") == mlp_blocks
+    assert calls.get("aten::addcmul") == scaled_blocks  # one per LayerScale: its residual update
     for a, b in ((fused.local_means, plain.local_means), (fused.sh, plain.sh), (fused.c2w, plain.c2w)):
         assert float((a - b).norm() / b.norm()) < 1e-2
-    # Training keeps the op-by-op path (the fused kernel has no backward).
-    stored.train()
+    # With autograd on, the op-by-op path runs (the fused kernel has no backward).
     out = stored(images)
     out.local_means.float().mean().backward()
     assert stored.backbone.decoder[0].mlp.fc1.weight.grad is not None

@@ -352,6 +352,22 @@ def test_torchrun_two_processes_both_train(dataset_dir, tmp_path):
     assert [r["step"] for r in read_rows(run) if "loss" in r] == [1, 2, 3]
 
 
+def test_torchrun_geometry_only_steps_leave_heads_without_gradients_and_still_sync(dataset_dir, tmp_path):
+    """Under --geometry-only the Gaussian heads get no gradient on any rank; DDP must accept
+    that (it fails by default when a parameter goes without a gradient)."""
+    run = tmp_path / "ddp_geometry"
+    torchrun = Path(PYTHON).with_name("torchrun")
+    command = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "yonosplat.cli", "train",
+               "--preset", "tiny", "--data", str(dataset_dir), "--steps", "3", "--out", str(run),
+               "--image-size", "28", "--max-views", "2", "--targets", "1", "--log-every", "1", "--quiet",
+               "--threads", "1", "--geometry-only", "--pose-weight", "1"]
+    done = subprocess.run(command, capture_output=True, text=True, env=command_env(), timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    ranks = sorted(json.loads((run / "ddp.json").read_text())["ranks"], key=lambda r: r["rank"])
+    assert [r["steps"] for r in ranks] == [3, 3]
+    assert ranks[0]["weight_checksum"] == pytest.approx(ranks[1]["weight_checksum"], rel=1e-9)
+
+
 def test_ranks_read_disjoint_batches_and_a_resume_picks_up_the_next_one():
     from yonosplat.data.dataset import ViewCountBatchSampler
     from yonosplat.train.batches import rank_batches

@@ -32,7 +32,7 @@ def _describe_data(settings: dict) -> str:
 
 
 RECIPE_KEYS = ("preset", "lr", "warmup", "min_views", "max_views", "targets", "min_gap", "dtype", "image_size",
-               "t_start", "t_end", "gt_final", "pose_weight", "depth_weight")
+               "t_start", "t_end", "gt_final", "pose_weight", "depth_weight", "geometry_only")
 
 
 def _stages(run: Path) -> list[dict]:

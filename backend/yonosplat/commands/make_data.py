@@ -195,6 +195,21 @@ def _stop(child: subprocess.Popen) -> None:
             child.wait()
 
 
+def _depth_maps(folder: Path, meta: dict) -> np.ndarray | None:
+    """The render folder's depth maps (F, H, W), or None when it has none (Blender before 5.0
+    renders no depth pass, see datagen/render.py)."""
+    names = meta.get("depths") or []
+    if not names:
+        return None
+    maps = [np.load(folder / name, allow_pickle=False) for name in names]
+    expected = (meta["height"], meta["width"])
+    if len(maps) != len(meta["frames"]) or any(m.shape != expected for m in maps):
+        raise InputError(f"render folder {folder}: {len(maps)} depth maps of shapes {sorted({m.shape for m in maps})} "
+                         f"for {len(meta['frames'])} frames of {expected[1]}x{expected[0]}; delete the folder to render "
+                         "the scene again")
+    return np.stack(maps)
+
+
 class ScenePacker:
     """Turns finished render folders into RE10K chunks and nerfstudio scenes."""
 
@@ -228,8 +243,7 @@ class ScenePacker:
         k = np.asarray(meta["K"], dtype=np.float64)
         c2w = np.asarray(meta["c2w_opencv"], dtype=np.float64)
         encoded = [(folder / name).read_bytes() for name in meta["frames"]]
-        # Blender before 5.0 renders no depth pass (see datagen/render.py): such scenes have none.
-        depths = np.stack([np.load(folder / name) for name in meta["depths"]]) if meta.get("depths") else None
+        depths = _depth_maps(folder, meta)
         if "nerfstudio" in self.formats:
             final = self.out / "nerfstudio" / split / key
             partial = final.with_name(f".{key}.partial")

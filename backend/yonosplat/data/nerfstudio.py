@@ -101,6 +101,11 @@ def write_scene(folder: str | os.PathLike, images: Sequence, c2w: np.ndarray, k_
         raise InputError(f"write_scene: need one K (3, 3) and (F, 4, 4) poses for F images, got K {k.shape}, "
                          f"poses {c2w.shape} and {len(images)} images")
     names = list(image_names) if image_names is not None else [f"frame_{i:05d}.png" for i in range(len(images))]
+    if depths is not None:
+        depths = np.asarray(depths, dtype=np.float32)
+        if depths.ndim != 3 or len(depths) != len(names):
+            raise InputError(f"write_scene {folder}: depths of shape {depths.shape} for {len(names)} frames; "
+                             "expected one (H, W) map per frame")
     width = height = None
     for name, image in zip(names, images):
         target = folder / "images" / name
@@ -120,12 +125,12 @@ def write_scene(folder: str | os.PathLike, images: Sequence, c2w: np.ndarray, k_
     sizes = np.tile([width, height], (len(names), 1))
     frame_extras = None
     if depths is not None:
-        depths = np.asarray(depths, dtype=np.float32)
-        if depths.shape != (len(names), height, width):
-            raise InputError(f"write_scene: depths of shape {depths.shape} for {len(names)} frames of {width}x{height}")
+        if depths.shape[1:] != (height, width):
+            raise InputError(f"write_scene {folder}: depth maps of {depths.shape[2]}x{depths.shape[1]} for "
+                             f"images of {width}x{height}")
         frame_extras = []
         for name, depth in zip(names, depths):
-            relative = f"depth/{Path(name).stem}.npy"
+            relative = str(Path("depth") / Path(name).with_suffix(".npy"))  # depth/ mirrors images/
             with atomic_write(folder / relative, "wb") as handle:
                 np.save(handle, depth)
             frame_extras.append({"depth_file_path": relative, "depth_unit_scale_factor": 1.0})

@@ -155,6 +155,8 @@ def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, s
     ``frame_extras`` (one dict per frame) per-frame keys such as ``depth_file_path``.
     """
     c2w, Ks, sizes = _check_cameras(path, c2w, Ks, sizes, file_paths)
+    if frame_extras is not None and len(frame_extras) != len(file_paths):
+        raise InputError(f"{path}: {len(frame_extras)} per-frame entries for {len(file_paths)} frames")
     intr = [_intrinsics_dict(K, size) for K, size in zip(Ks, sizes)]
     shared = all(d == intr[0] for d in intr)
     meta: dict = {"camera_model": "PINHOLE"}

@@ -37,9 +37,16 @@ def _fusable_bf16_inference(x: Tensor, linear: nn.Linear) -> bool:
     """True for a CPU forward pass without autograd through a Linear stored in bfloat16 (the
     bf16 inference mode), where oneDNN's fused linear-pointwise kernels are available."""
     return (FUSED_CPU_KERNELS and linear.weight.dtype == torch.bfloat16 and x.device.type == "cpu"
-            and not torch.is_grad_enabled() and torch.backends.mkldnn.is_available())
+            and not torch.is_grad_enabled() and _onednn_bf16())
 
 
+def _onednn_bf16() -> bool:
+    """oneDNN with native bf16 on this CPU (AVX-512 BF16 or AMX); elsewhere plain autocast is faster."""
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+# Switch for the fused kernels above and the one-pass residuals below (tests and benchmarks
+# compare both paths).
 FUSED_CPU_KERNELS = True
 
 
@@ -52,7 +59,8 @@ class LayerScale(nn.Module):
         return x * self.gamma
 
     def add_to(self, residual: Tensor, x: Tensor) -> Tensor:
-        """residual + x * gamma in one pass."""
+        """residual + x * gamma in one pass (every device and mode; the same type promotion
+        as the two-step form, so a bf16 x still updates a float32 residual)."""
         return torch.addcmul(residual, x, self.gamma)
 
 

@@ -125,6 +125,14 @@ class YoNoSplat(nn.Module):
         ids = {id(p) for p in pretrained}
         return {"pretrained": pretrained, "heads": [p for p in self.parameters() if id(p) not in ids]}
 
+    def parameters_unused_by_geometry(self, with_depth: bool) -> list[nn.Parameter]:
+        """What no geometric loss (pose, intrinsics, point map) reaches: the Gaussian-parameter
+        branch and the RGB skip, and the centre branch too when there is no point-map loss."""
+        modules = [self.gaussian_decoder, self.gaussian_head, self.rgb_embed]
+        if not with_depth:
+            modules += [self.point_decoder, self.point_head]
+        return [p for module in modules for p in module.parameters()]
+
     # -- reduced-precision inference -----------------------------------------------------
     def transformer_matmul_modules(self) -> list[nn.Module]:
         """The Linear and Conv2d layers of the transformers (encoder, decoder, head decoders,

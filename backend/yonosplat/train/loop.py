@@ -280,6 +280,9 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
         if device.type != "cuda":
             log("note: --checkpointing on the CPU only saves memory; it makes steps slower")
         model.set_gradient_checkpointing(True)
+    if s.geometry_only:  # heads that no geometric loss reaches stay as they are (DDP needs them frozen)
+        for parameter in model.parameters_unused_by_geometry(with_depth=s.depth_weight > 0):
+            parameter.requires_grad_(False)
     optimizer = build_optimizer(model, s.lr, s.backbone_lr_mult, s.weight_decay)
     # The loop's own draws (mix-forcing, intrinsics dropout) come from this generator, the same
     # on all ranks; the data's draws are seeded by (seed, epoch, scene) in yonosplat.data; ranks

@@ -81,6 +81,10 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     if weights.depth > 0 and "depth" in ctx:
         parts["loss_depth"] = weights.depth * pointmap_loss(out.local_means, ctx["depth"], ctx["intrinsics"])
     total = sum(parts.values())
+    if not render and weights.depth > 0 and "depth" not in ctx:
+        # A batch without depth maps: the centre head still takes part (with a zero gradient),
+        # as DDP requires of every trained parameter on every rank.
+        total = total + out.local_means.sum() * 0
 
     logged = {k: float(v.detach()) for k, v in parts.items()}
     if weights.depth > 0 and "loss_depth" not in logged:
