@@ -37,7 +37,10 @@ RECIPE_KEYS = ("preset", "lr", "warmup", "min_views", "max_views", "targets", "m
 
 def _stages(run: Path) -> list[dict]:
     """The run and the runs it was initialised from (--init RUN/model.safetensors), oldest
-    first: steps, seconds and recipe of each."""
+    first: steps, seconds and recipe of each. A run initialised from a bundled model (such
+    as the default model itself) inherits the stages that model records."""
+    from yonosplat.checkpoint import read_config
+
     stages = []
     while run is not None:
         settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
@@ -48,6 +51,8 @@ def _stages(run: Path) -> list[dict]:
                        "recipe": {k: settings[k] for k in RECIPE_KEYS if k in settings}})
         init = settings.get("init")
         run = Path(init).parent if init and (Path(init).parent / "metrics.jsonl").is_file() else None
+        if init and run is None and Path(init).suffix == ".safetensors":
+            stages.extend(reversed(read_config(init)[1].get("stages", [])))
     return stages[::-1]
 
 
