@@ -263,3 +263,6 @@ def test_a_render_folder_with_wrong_depth_maps_is_named(tmp_path):
     np.save(tmp_path / "depth_0001.npy", np.full((6, 8), 2.0, np.float32))
     assert _depth_maps(tmp_path, meta).shape == (2, 6, 8)
     assert _depth_maps(tmp_path, {**meta, "depths": []}) is None  # Blender before 5.0: no depth
+    (tmp_path / "depth_0001.npy").write_bytes(b"truncated")
+    with pytest.raises(InputError, match="cannot be read"):
+        _depth_maps(tmp_path, meta)

@@ -201,7 +201,11 @@ def _depth_maps(folder: Path, meta: dict) -> np.ndarray | None:
     names = meta.get("depths") or []
     if not names:
         return None
-    maps = [np.load(folder / name, allow_pickle=False) for name in names]
+    try:
+        maps = [np.load(folder / name, allow_pickle=False) for name in names]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"render folder {folder}: a depth map cannot be read ({exc}); delete the folder to "
+                         "render the scene again") from None
     expected = (meta["height"], meta["width"])
     if len(maps) != len(meta["frames"]) or any(m.shape != expected for m in maps):
         raise InputError(f"render folder {folder}: {len(maps)} depth maps of shapes {sorted({m.shape for m in maps})} "

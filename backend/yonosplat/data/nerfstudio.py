@@ -130,7 +130,7 @@ def write_scene(folder: str | os.PathLike, images: Sequence, c2w: np.ndarray, k_
                              f"images of {width}x{height}")
         frame_extras = []
         for name, depth in zip(names, depths):
-            relative = str(Path("depth") / Path(name).with_suffix(".npy"))  # depth/ mirrors images/
+            relative = (Path("depth") / Path(name).with_suffix(".npy")).as_posix()  # depth/ mirrors images/
             with atomic_write(folder / relative, "wb") as handle:
                 np.save(handle, depth)
             frame_extras.append({"depth_file_path": relative, "depth_unit_scale_factor": 1.0})
