@@ -7,6 +7,8 @@ tensors load without renaming. Attention always goes through
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -40,6 +42,7 @@ def _fusable_bf16_inference(x: Tensor, linear: nn.Linear) -> bool:
             and not torch.is_grad_enabled() and _onednn_bf16())
 
 
+@functools.cache  # asked on every MLP forward; the answer is fixed for the process
 def _onednn_bf16() -> bool:
     """oneDNN with native bf16 on this CPU (AVX-512 BF16 or AMX); elsewhere plain autocast is faster."""
     return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
