@@ -42,7 +42,7 @@ import mathutils  # noqa: E402
 
 from yonosplat.io.atomic import atomic_write  # noqa: E402
 from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays  # noqa: E402
-from yonosplat_addon.splats.nodes import input_identifier  # noqa: E402
+from yonosplat_addon.splats.inputs import get_input, set_input  # noqa: E402
 
 
 def timed(function, *args, **kwargs):
@@ -137,15 +137,14 @@ def bench_million(count: int, folder: Path) -> dict:
     results["build_s"] = median(repeats)
     obj = first
     modifier = obj.modifiers[0]
-    density_key = input_identifier(modifier.node_group, "Preview Density")
-    results["preview_density"] = modifier[density_key]
+    results["preview_density"] = get_input(modifier, "Preview Density")
 
     shown, results["preview_first_eval_s"] = timed(evaluate, obj)
     results["preview_instances"] = shown
     results["preview_repeat_eval_s"] = median([timed(reevaluate, obj)[1] for _ in range(REPEATS)])
-    modifier[density_key] = 1.0
+    set_input(modifier, "Preview Density", 1.0)
     results["full_instances"], results["full_eval_s"] = timed(reevaluate, obj)
-    modifier[density_key] = 0.2
+    set_input(modifier, "Preview Density", 0.2)
     reevaluate(obj)
 
     arrays, results["export_arrays_s"] = timed(splat_object_to_arrays, obj)

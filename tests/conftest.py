@@ -6,6 +6,10 @@
 - ``run_bpy``: run a Python file in a fresh ``.venv`` Python with bpy, with
   BLENDER_USER_RESOURCES pointing at a scratch folder (it must be set before bpy
   starts, hence a subprocess); returns the CompletedProcess.
+- ``BLENDER_VERSIONS`` and ``blender_python(version)``: the Blender releases the add-on
+  is tested on and the Python of each. 5.0.1 is the ``.venv`` itself; the others are
+  the bpy-only environments of tools/setup_blender.sh. YONOSPLAT_BLENDER_VERSIONS
+  (space-separated) chooses them, e.g. "5.1.2 5.2.3" for the releases CI skips.
 """
 
 from __future__ import annotations
@@ -18,6 +22,19 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+VENV_BLENDER = "5.0.1"  # the bpy of .venv (tools/requirements.txt)
+BLENDER_VERSIONS = os.environ.get("YONOSPLAT_BLENDER_VERSIONS", "4.5.18 5.0.1 5.3.0").split()
+
+
+def blender_python(version: str) -> str:
+    """The Python with bpy ``version``; a missing environment fails the test, never skips it."""
+    if version == VENV_BLENDER:
+        return sys.executable
+    python = REPO_ROOT / ".venv-blender" / version / "bin" / "python"
+    if not python.is_file():
+        pytest.fail(f"no Blender {version} environment at {python.parent.parent}: "
+                    f"run 'bash tools/setup_blender.sh {version}' (tools/test.sh does it for the default releases)")
+    return str(python)
 
 
 @pytest.fixture(scope="session")

@@ -1,42 +1,29 @@
-"""The Gaussian splat object in real Blender (bpy module).
+"""The Gaussian splat object in real Blender (bpy module), on every tested release.
 
-Each Blender scenario runs in a fresh `python` subprocess of this very file (a clean
-bpy state, no interference with other test modules), writes what it measured to a
-folder, and the assertions run here in pytest against independent numpy math.
+Each Blender scenario (tests/splat_scenarios.py) runs in a fresh subprocess of one
+release's Python (a clean bpy state, no interference with other test modules), writes
+what it measured to a folder, and the assertions run here in pytest against
+independent numpy math.
 """
 
 from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BLENDER_VERSIONS, blender_python
+from splat_scenarios import HEIGHT, REPO, WIDTH, degenerate_gaussians, random_gaussians
+from splat_scenarios import scenario_fidelity  # noqa: F401 - benchmarks/bench_addon.py runs it through here
 
-REPO = Path(__file__).resolve().parents[1]
-WIDTH, HEIGHT = 64, 48
+SCENARIO_FILE = Path(__file__).with_name("splat_scenarios.py")
 SH_C0 = 0.28209479177387814
-FIDELITY_SIZES = (0.03, 0.25)  # standard deviations: 1.5 to 12 px at the camera's distance
 
 
 # --------------------------------------------------------------------------------------
 # Shared synthetic data and an independent brute-force 3DGS reference (numpy).
-
-def random_gaussians(count: int, seed: int, sh_bands: int = 1, spread=(1.2, 0.9, 1.0), sizes=(0.02, 0.12)) -> dict:
-    rng = np.random.default_rng(seed)
-    quats = rng.normal(size=(count, 4))
-    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
-    return {
-        "means": (rng.uniform(-1, 1, (count, 3)) * spread).astype(np.float32),
-        "scales": rng.uniform(*sizes, (count, 3)).astype(np.float32),
-        "rotations": quats.astype(np.float32),
-        "opacities": rng.uniform(0.3, 1.0, count).astype(np.float32),
-        "sh": (rng.normal(size=(count, sh_bands, 3)) * np.r_[0.8, np.full(sh_bands - 1, 0.3)][:, None]
-               ).astype(np.float32),
-    }
-
 
 def quat_to_matrix(q):
     """wxyz -> rotation matrix, through scipy (xyzw), independent of the add-on's own code."""
@@ -99,209 +86,21 @@ def psnr(a, b):
     return float(10 * np.log10(1.0 / mse))
 
 
-# --------------------------------------------------------------------------------------
-# Scenarios that run inside Blender (child process).
-
-def _import_splats_alone():
-    """Make `yonosplat_addon.splats` importable without running the add-on's own
-    __init__ (panel, operators, registration), which these tests do not exercise."""
-    import types
-
-    package = types.ModuleType("yonosplat_addon")
-    package.__path__ = [str(REPO / "yonosplat_addon")]
-    sys.modules.setdefault("yonosplat_addon", package)
-
-
-def _blender_setup():
-    sys.path.insert(0, str(REPO / "backend"))
-    _import_splats_alone()
-    import bpy
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    return bpy
-
-
-def _save(folder: Path, name: str, **arrays):
-    np.savez(folder / f"{name}.npz", **arrays)
-
-
-def scenario_round_trip(folder: Path):
-    bpy = _blender_setup()
-    import bmesh
-
-    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
-
-    data = random_gaussians(200, seed=1, sh_bands=4)
-    obj = build_splat_object("round trip", bpy.context.scene.collection, **data)
-    _save(folder, "identity", **splat_object_to_arrays(obj))
-
-    # Delete vertex 5 the way a user does: in edit mode, and export while still there.
-    bpy.context.view_layer.objects.active = obj
-    bpy.ops.object.mode_set(mode="EDIT")
-    edit = bmesh.from_edit_mesh(obj.data)
-    edit.verts.ensure_lookup_table()
-    for vertex in edit.verts:
-        vertex.select = vertex.index == 5
-    bmesh.update_edit_mesh(obj.data)
-    bpy.ops.mesh.delete(type="VERT")
-    _save(folder, "deleted", **splat_object_to_arrays(obj))
-    bpy.ops.object.mode_set(mode="OBJECT")
-
-    similarity = (np.diag([1.7, 1.7, 1.7, 1.0]) @ _rotation_4x4(0.4, (0.3, -0.5, 0.8)))
-    similarity[:3, 3] = (0.5, -2.0, 1.25)
-    obj.matrix_world = _matrix(similarity)
-    _save(folder, "similarity", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
-
-    sheared = np.array([[1.5, 0.4, 0.0, 1.0], [0.0, 0.7, 0.2, 0.0], [0.3, 0.0, -1.1, 2.0], [0, 0, 0, 1.0]])
-    obj.matrix_world = _matrix(sheared)
-    _save(folder, "sheared", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
-
-    # Repeated eigenvalues (spheres, discs) and a mirror: the hard cases of re-decomposition.
-    degenerate = degenerate_gaussians()
-    other = build_splat_object("degenerate", bpy.context.scene.collection, **degenerate)
-    mirrored = np.diag([-1.0, 1.0, 1.0, 1.0])
-    other.matrix_world = _matrix(mirrored)
-    _save(folder, "mirrored", matrix=mirrored, **splat_object_to_arrays(other))
-    stretched = np.diag([2.0, 1.0, 1.0, 1.0])
-    other.matrix_world = _matrix(stretched)
-    _save(folder, "stretched", matrix=stretched, **splat_object_to_arrays(other))
-
-
-def degenerate_gaussians():
-    data = random_gaussians(60, seed=5)
-    data["scales"][:20] = 0.05  # spheres
-    data["scales"][20:40, 1] = data["scales"][20:40, 0]  # two equal axes
-    data["scales"][40:, 2] = 0.0  # flat
-    return data
-
-
-def _matrix(array):
-    """numpy (rows) -> mathutils.Matrix. A plain nested list assigned to matrix_world is
-    read column by column, which silently transposes it."""
-    import mathutils
-
-    return mathutils.Matrix(np.asarray(array).tolist())
-
-
-def _rotation_4x4(angle, axis):
-    from scipy.spatial.transform import Rotation
-
-    axis = np.asarray(axis) / np.linalg.norm(axis)
-    matrix = np.eye(4)
-    matrix[:3, :3] = Rotation.from_rotvec(angle * axis).as_matrix()
-    return matrix
-
-
-def _add_camera(bpy, scene, name="camera"):
-    """A camera at (0.3, -0.2, 4.5), slightly turned, with an off-centre principal point."""
-    data = bpy.data.cameras.new(name)
-    data.lens, data.sensor_width, data.sensor_fit = 30.0, 36.0, "HORIZONTAL"
-    data.shift_x, data.shift_y = 0.06, -0.04
-    camera = bpy.data.objects.new(name, data)
-    matrix = _rotation_4x4(0.15, (1.0, 0.5, 0.0))
-    matrix[:3, 3] = (0.3, -0.2, 4.5)
-    camera.matrix_world = _matrix(matrix)
-    scene.collection.objects.link(camera)
-    scene.camera = camera
-    return camera
-
-
-def scenario_instances(folder: Path):
-    bpy = _blender_setup()
-    from yonosplat_addon.splats import build_splat_object
-    from yonosplat_addon.splats.nodes import input_identifier
-
-    scene = bpy.context.scene
-    _add_camera(bpy, scene)
-    data = random_gaussians(2000, seed=2)
-    data["means"][:7] = (0.0, 0.0, 9.0)  # behind the camera (z = 4.5 looking down -z): culled
-    obj = build_splat_object("instances", scene.collection, **data, preview_density=0.25)
-    modifier = obj.modifiers[0]
-    identifier = {name: input_identifier(modifier.node_group, name) for name in ("Preview Density", "Resolution X")}
-    counts = {"density_input": modifier[identifier["Preview Density"]], "resolution_x_input": None}
-
-    def evaluate(key):
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        geometry = obj.evaluated_get(depsgraph).evaluated_geometry()
-        instances = geometry.instances_pointcloud()
-        counts[key] = len(instances.points) if instances is not None else 0
-        counts[key + "_realised_vertices"] = len(geometry.mesh.vertices) if geometry.mesh else 0
-
-    evaluate("viewport_default")  # the depsgraph Python gets is the viewport one: Is Viewport is true
-    modifier[identifier["Preview Density"]] = 1.0
-    obj.update_tag()
-    evaluate("viewport_full")
-    scene.render.resolution_x, scene.render.resolution_percentage = 640, 50
-    bpy.context.view_layer.update()
-    counts["resolution_x_input"] = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).modifiers[0][
-        identifier["Resolution X"]]
-    # Renders draw every splat whatever the preview density, unless Preview In Render is on.
-    from yonosplat_addon.splats import apply_splat_render_settings
-
-    scene.render.engine = "CYCLES"
-    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
-    apply_splat_render_settings(scene)
-    modifier[identifier["Preview Density"]] = 0.0
-    obj.update_tag()
-    evaluate("viewport_none")
-    for preview_in_render in (False, True):
-        modifier[input_identifier(modifier.node_group, "Preview In Render")] = preview_in_render
-        scene.render.filepath = str(folder / f"render_preview_{preview_in_render}.png")
-        bpy.ops.render.render(write_still=True)
-    (folder / "counts.json").write_text(json.dumps(counts))
-
-    # Without a scene camera the splats fall back to flat ellipses across their two largest axes.
-    scene.camera = None
-    modifier[identifier["Preview Density"]] = 1.0
-    obj.update_tag()
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    geometry = obj.evaluated_get(depsgraph).evaluated_geometry()  # keep it alive while reading
-    instances = geometry.instances_pointcloud()
-    transforms = instances.attributes["instance_transform"]
-    flat = np.empty(len(transforms.data) * 16, dtype=np.float32)
-    transforms.data.foreach_get("value", flat)
-    _save(folder, "oriented", transforms=flat.reshape(-1, 4, 4))
-
-
-def scenario_fidelity(folder: Path, samples: int | None = None):
-    bpy = _blender_setup()
-    from yonosplat_addon.splats import apply_splat_render_settings, build_splat_object
-
-    scene = bpy.context.scene
-    camera = _add_camera(bpy, scene)
-    data = random_gaussians(300, seed=3, sh_bands=16, sizes=FIDELITY_SIZES)  # SH degree 3
-    # Built with the default preview density: the render must still draw every splat.
-    obj = build_splat_object("fidelity", scene.collection, **data)
-    placement = _rotation_4x4(0.3, (0.0, 0.0, 1.0))
-    placement[:3, 3] = (0.1, 0.05, -0.3)
-    obj.matrix_world = _matrix(placement)
-    scene.render.engine = "CYCLES"
-    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = WIDTH, HEIGHT, 100
-    if samples is None:
-        apply_splat_render_settings(scene)  # the defaults: one sample at each pixel centre
-    else:
-        apply_splat_render_settings(scene, samples=samples)
-    scene.render.filepath = str(folder / "cycles.png")
-    bpy.ops.render.render(write_still=True)
-    cam = camera.data
-    _save(folder, "scene", placement=placement, camera_to_world=np.array(camera.matrix_world),
-          lens=cam.lens, sensor_width=cam.sensor_width, shift=np.array([cam.shift_x, cam.shift_y]), **data)
-
-
-def run_in_blender(name: str, folder: Path) -> Path:
-    """Run scenario ``name`` (see SCENARIOS at the end) in a fresh Python with bpy."""
-    result = subprocess.run([sys.executable, __file__, name, str(folder)], capture_output=True, text=True,
+def run_in_blender(name: str, folder: Path, version: str) -> Path:
+    """Run scenario ``name`` (see SCENARIOS at the end) in a fresh Python with bpy ``version``."""
+    result = subprocess.run([blender_python(version), str(SCENARIO_FILE), name, str(folder)], capture_output=True, text=True,
                             timeout=300, cwd=REPO)
-    assert result.returncode == 0, f"Blender scenario {name} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    assert result.returncode == 0, (f"Blender {version} scenario {name} failed:\n{result.stdout[-3000:]}\n"
+                                    f"{result.stderr[-3000:]}")
     return folder
 
 
 # --------------------------------------------------------------------------------------
 # Tests.
 
-@pytest.fixture(scope="module")
-def round_trip(tmp_path_factory):
-    return run_in_blender("round_trip", tmp_path_factory.mktemp("round_trip"))
+@pytest.fixture(scope="module", params=BLENDER_VERSIONS)
+def round_trip(tmp_path_factory, request):
+    return run_in_blender("round_trip", tmp_path_factory.mktemp("round_trip"), request.param)
 
 
 def _load(folder, name):
@@ -366,9 +165,9 @@ def test_repeated_eigenvalues_and_mirrors_keep_covariances(round_trip, case):
     assert np.all(np.isclose(np.linalg.norm(out["rotations"], axis=1), 1.0, atol=1e-5))
 
 
-@pytest.fixture(scope="module")
-def instanced(tmp_path_factory):
-    return run_in_blender("instances", tmp_path_factory.mktemp("instances"))
+@pytest.fixture(scope="module", params=BLENDER_VERSIONS)
+def instanced(tmp_path_factory, request):
+    return run_in_blender("instances", tmp_path_factory.mktemp("instances"), request.param)
 
 
 def test_points_are_instanced_not_realised_and_density_thins_the_viewport(instanced):
@@ -442,9 +241,9 @@ def _read_png(path):
     return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255.0
 
 
-@pytest.fixture(scope="module")
-def fidelity(tmp_path_factory):
-    return run_in_blender("fidelity", tmp_path_factory.mktemp("fidelity"))
+@pytest.fixture(scope="module", params=BLENDER_VERSIONS)
+def fidelity(tmp_path_factory, request):
+    return run_in_blender("fidelity", tmp_path_factory.mktemp("fidelity"), request.param)
 
 
 def test_cycles_render_matches_brute_force_splatting(fidelity):
@@ -491,39 +290,9 @@ def _quat_multiply(a, b):
                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
 
 
-def scenario_bad_input(folder: Path):
-    bpy = _blender_setup()
-    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
-
-    good = random_gaussians(4, seed=4)
-    cases = {
-        "scales_shape": dict(good, scales=np.zeros((4, 2))),
-        "opacity_logits": dict(good, opacities=np.full(4, 3.0)),
-        "log_scales": dict(good, scales=np.full((4, 3), -4.0)),
-        "plain_colours": dict(good, sh=np.full((4, 3), 0.5)),
-        "nan_means": dict(good, means=np.full((4, 3), np.nan)),
-        "empty": {key: value[:0] for key, value in good.items()},
-    }
-    before = (len(bpy.data.objects), len(bpy.data.meshes))
-    messages = {}
-    for name, arrays in cases.items():
-        try:
-            build_splat_object("bad", bpy.context.scene.collection, **arrays)
-            messages[name] = None
-        except ValueError as error:
-            messages[name] = str(error)
-    messages["unchanged"] = before == (len(bpy.data.objects), len(bpy.data.meshes))
-    plain = bpy.data.objects.new("plain mesh", bpy.data.meshes.new("plain mesh"))
-    try:
-        splat_object_to_arrays(plain)
-        messages["not_splats"] = None
-    except ValueError as error:
-        messages["not_splats"] = str(error)
-    (folder / "messages.json").write_text(json.dumps(messages))
-
-
-def test_bad_input_gets_a_clear_error_and_builds_nothing(tmp_path):
-    messages = json.loads((run_in_blender("bad_input", tmp_path) / "messages.json").read_text())
+@pytest.mark.parametrize("version", BLENDER_VERSIONS)
+def test_bad_input_gets_a_clear_error_and_builds_nothing(tmp_path, version):
+    messages = json.loads((run_in_blender("bad_input", tmp_path, version) / "messages.json").read_text())
     assert "splat scales must have shape (4, 3)" in messages["scales_shape"]
     assert "not logits" in messages["opacity_logits"]
     assert "not log scales" in messages["log_scales"]
@@ -532,10 +301,3 @@ def test_bad_input_gets_a_clear_error_and_builds_nothing(tmp_path):
     assert "no Gaussians" in messages["empty"]
     assert "'plain mesh' is not a YoNoSplat Gaussian object" in messages["not_splats"]
     assert messages["unchanged"] is True  # nothing half-built is left behind
-
-
-SCENARIOS = {"round_trip": scenario_round_trip, "instances": scenario_instances, "fidelity": scenario_fidelity,
-             "bad_input": scenario_bad_input}
-
-if __name__ == "__main__":
-    SCENARIOS[sys.argv[1]](Path(sys.argv[2]))

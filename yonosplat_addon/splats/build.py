@@ -12,7 +12,8 @@ import numpy as np
 
 from . import names
 from .material import get_or_build_material
-from .nodes import get_or_build_node_group, input_identifier
+from .inputs import input_data_path, set_input
+from .nodes import get_or_build_node_group
 
 try:  # the backend's error type when the backend is importable (it needs no torch)
     from yonosplat.errors import InputError
@@ -60,23 +61,23 @@ def add_splat_modifier(obj: bpy.types.Object, preview_density: float = 0.2) -> b
     node_group = get_or_build_node_group(material)
     modifier = obj.modifiers.new(names.MODIFIER_NAME, "NODES")
     modifier.node_group = node_group
-    modifier[input_identifier(node_group, "Preview Density")] = float(preview_density)
-    modifier[input_identifier(node_group, "SH Degree")] = int(obj.get(names.SH_DEGREE_PROPERTY, 0))
+    set_input(modifier, "Preview Density", float(preview_density))
+    set_input(modifier, "SH Degree", int(obj.get(names.SH_DEGREE_PROPERTY, 0)))
     if obj.data.materials.get(material.name) is None:
         obj.data.materials.append(material)  # so the material shows in the object's slots
     scene = bpy.context.scene
-    _drive_resolution(obj, modifier, node_group, scene)
+    _drive_resolution(obj, modifier, scene)
     return modifier
 
 
-def _drive_resolution(obj, modifier, node_group, scene) -> None:
+def _drive_resolution(obj, modifier, scene) -> None:
     """Drive Resolution X/Y from the scene's render size (a simple expression: no Python
     evaluation needed, so it also works with auto-run scripts disabled)."""
     for axis in ("x", "y"):
-        identifier = input_identifier(node_group, f"Resolution {axis.upper()}")
-        modifier[identifier] = int(getattr(scene.render, f"resolution_{axis}")
-                                   * scene.render.resolution_percentage / 100)
-        fcurve = obj.driver_add(f'modifiers["{modifier.name}"]["{identifier}"]')
+        name = f"Resolution {axis.upper()}"
+        set_input(modifier, name, int(getattr(scene.render, f"resolution_{axis}")
+                                      * scene.render.resolution_percentage / 100))
+        fcurve = obj.driver_add(input_data_path(modifier, name))
         driver = fcurve.driver
         driver.type = "SCRIPTED"
         for variable_name, path in (("size", f"render.resolution_{axis}"), ("percent", "render.resolution_percentage")):

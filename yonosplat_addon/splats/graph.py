@@ -33,6 +33,28 @@ class NodeGraph:
         else:
             socket.default_value = value
 
+    # Sockets and options that moved between Blender releases ----------------------
+    @staticmethod
+    def enabled_output(node: bpy.types.Node) -> bpy.types.NodeSocket:
+        """The one output a typed node shows for its data type.
+
+        Up to 5.1 nodes such as Random Value keep one hidden output per data type;
+        from 5.2 they have a single output that changes type.
+        """
+        shown = [socket for socket in node.outputs if socket.enabled]
+        if len(shown) != 1:
+            raise RuntimeError(f"Blender {bpy.app.version_string}: node {node.bl_idname} shows {len(shown)} "
+                               f"outputs where one was expected")
+        return shown[0]
+
+    @staticmethod
+    def set_wildcard_pattern(node: bpy.types.Node) -> None:
+        """Remove Named Attribute matches names with * (a node property up to 4.5, an input from 5.0)."""
+        if "Pattern Mode" in node.inputs:
+            node.inputs["Pattern Mode"].default_value = "Wildcard"
+        else:
+            node.pattern_mode = "WILDCARD"
+
     # Scalar and vector arithmetic -------------------------------------------------
     def math(self, operation: str, a: Any, b: Any = 0.0, c: Any = 0.0) -> bpy.types.NodeSocket:
         node = self.node("ShaderNodeMath", operation=operation)

@@ -53,14 +53,6 @@ INPUTS = (
 )
 
 
-def input_identifier(node_group: bpy.types.NodeTree, name: str) -> str:
-    """The key under which a modifier stores the value of the group input ``name``."""
-    for item in node_group.interface.items_tree:
-        if getattr(item, "in_out", None) == "INPUT" and item.name == name:
-            return item.identifier
-    raise KeyError(f"the splat node group has no input named {name!r}")
-
-
 def get_or_build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
     """Reuse the file's splat node group if it is current, else build it (and its parts)."""
     return _group(names.NODE_GROUP_NAME, [("Geometry", "NodeSocketGeometry")] + [i[:2] for i in INPUTS],
@@ -145,7 +137,7 @@ def _build_main(g: NodeGraph, param, out, material) -> None:
     previewing = g.node("FunctionNodeBooleanMath", {0: g.node("GeometryNodeIsViewport").outputs[0],
                                                     1: param["Preview In Render"]}, operation="OR").outputs[0]
     density_keep = g.node("GeometryNodeSwitch", {"Switch": previewing, "False": True,
-                                                 "True": random_keep.outputs[3]}, input_type="BOOLEAN").outputs[0]
+                                                 "True": g.enabled_output(random_keep)}, input_type="BOOLEAN").outputs[0]
     in_front = g.node("FunctionNodeCompare", {"A": camera_quad.outputs["Depth"], "B": param["Near Clip"]},
                       data_type="FLOAT", operation="GREATER_THAN").outputs["Result"]
     not_facing = g.node("FunctionNodeBooleanMath", {0: facing}, operation="NOT").outputs[0]
@@ -180,7 +172,7 @@ def _build_main(g: NodeGraph, param, out, material) -> None:
                                                       "Value": extent}, data_type="FLOAT", domain="POINT")
     for pattern in (names.SH_REST_PREFIX + "*", names.SH_DC):
         slim = g.node("GeometryNodeRemoveAttribute", {"Geometry": slim.outputs[0], "Name": pattern})
-        slim.inputs["Pattern Mode"].default_value = "Wildcard"
+        g.set_wildcard_pattern(slim)
     instances = g.node("GeometryNodeInstanceOnPoints", {"Points": slim.outputs[0], "Instance": quad.outputs[0]})
     placed = g.node("GeometryNodeSetInstanceTransform", {"Instances": instances.outputs[0],
                                                          "Transform": quad_transform})
