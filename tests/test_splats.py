@@ -139,7 +139,15 @@ def test_similarity_transform_is_applied_exactly(round_trip):
     expected_rotations = (linear / factor) @ quat_to_matrix(data["rotations"])
     np.testing.assert_allclose(quat_to_matrix(out["rotations"]), expected_rotations, atol=1e-5)
     np.testing.assert_allclose(out["opacities"], data["opacities"], atol=1e-6)
-    np.testing.assert_allclose(out["sh"], data["sh"], atol=1e-6)
+    # The view-dependent colour turns with the object: towards R d the exported Gaussian
+    # shows what the original showed towards d (band 0 is unchanged).
+    rotation = linear / factor
+    directions = np.random.default_rng(7).normal(size=(len(data["means"]), 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    np.testing.assert_allclose(sh_colours(out["sh"], directions @ rotation.T), sh_colours(data["sh"], directions),
+                               atol=1e-5)
+    np.testing.assert_allclose(out["sh"][:, 0], data["sh"][:, 0], atol=1e-6)
+    assert np.abs(out["sh"][:, 1:] - data["sh"][:, 1:]).max() > 0.01  # the bands really were turned
 
 
 def test_sheared_transform_moves_covariances(round_trip):
@@ -299,5 +307,5 @@ def test_bad_input_gets_a_clear_error_and_builds_nothing(tmp_path, version):
     assert "(N, K, 3)" in messages["plain_colours"] and "RGB" in messages["plain_colours"]
     assert "NaN" in messages["nan_means"]
     assert "no Gaussians" in messages["empty"]
-    assert "'plain mesh' is not a YoNoSplat Gaussian object" in messages["not_splats"]
+    assert "'plain mesh' is not a Gaussian splat object" in messages["not_splats"]
     assert messages["unchanged"] is True  # nothing half-built is left behind

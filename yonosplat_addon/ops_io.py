@@ -17,6 +17,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
 
 from . import camera_convert, camera_files, scene_builder
+from .splats import SPLAT_STYLES
 
 
 def _field(cloud, name: str):
@@ -40,11 +41,13 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
     z_up: BoolProperty(name="Z-Up", default=False,
                        description="The file is in an OpenCV world (y down): rotate it into Blender's Z-up")
     preview_density: FloatProperty(name="Preview Density", default=0.2, min=0.001, max=1.0)
+    splat_style: EnumProperty(name="Splat Style", items=SPLAT_STYLES, default="AUTO",
+                              description="Blender's native splats (5.3+) or a geometry-nodes splat mesh")
 
     def execute(self, context):
         from yonosplat.io.ply import read_ply
 
-        from .splats import build_splat_object
+        from .splats import build_splats
 
         path = bpy.path.abspath(self.filepath)
         try:
@@ -54,10 +57,10 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
         name = os.path.splitext(os.path.basename(path))[0]
         try:
             with scene_builder.scene_transaction(context.scene):
-                obj = build_splat_object(
+                obj = build_splats(
                     name, context.collection, _field(cloud, "means"), _field(cloud, "scales"),
                     _field(cloud, "rotations"), _field(cloud, "opacities"), _field(cloud, "sh"),
-                    preview_density=self.preview_density,
+                    style=self.splat_style, preview_density=self.preview_density,
                 )
                 if self.z_up:
                     obj.matrix_world = Matrix(camera_convert.ZUP_FROM_OPENCV.tolist())
@@ -67,12 +70,12 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
             other.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        self.report({"INFO"}, f"YoNoSplat: imported {len(obj.data.vertices):,} Gaussians from {path}")
+        self.report({"INFO"}, f"YoNoSplat: imported {len(_field(cloud, "means")):,} Gaussians from {path}")
         return {"FINISHED"}
 
 
 class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
-    """Export the active splat object as a 3D Gaussian splatting PLY (what you see: deletions and transform applied)"""
+    """Export the active Gaussian splat object (the add-on's or Blender's own) as a 3D Gaussian splatting PLY: what you see, with deletions and the object's transform applied"""
 
     bl_idname = "yonosplat.export_ply"
     bl_label = "Export Gaussian PLY"
@@ -85,7 +88,7 @@ class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
         from .splats import is_splat_object
 
         if not is_splat_object(context.active_object):
-            cls.poll_message_set("Make a YoNoSplat splat object active")
+            cls.poll_message_set("Make a Gaussian splat object active")
             return False
         return True
 

@@ -16,6 +16,7 @@ import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from . import jobs, preferences, properties, runner, scene_builder, scene_cameras
+from .splats import SPLAT_STYLES
 
 
 def _error_text(exc: BaseException) -> str:
@@ -46,6 +47,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
     prune_threshold: FloatProperty(name="Prune Below", min=0.0, max=1.0, default=0.005, precision=4)
     preview_density: FloatProperty(name="Preview Density", min=0.001, max=1.0, default=0.2)
     z_up: BoolProperty(name="Z-Up", default=True)
+    splat_style: EnumProperty(name="Splat Style", items=SPLAT_STYLES, default="AUTO")
     model_preset: StringProperty(name="Model Preset", options={"HIDDEN", "SKIP_SAVE"})
 
     _timer = None
@@ -137,6 +139,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
                 z_up=self._option(context, "z_up"),
                 preview_density=self._option(context, "preview_density"),
                 poses_from_scene=job.request.use_known_poses,
+                splat_style=self._option(context, "splat_style"),
             )
         except Exception as exc:
             s.last_summary = f"Failed: {_error_text(exc)}"[:500]

@@ -52,7 +52,9 @@ class YONOSPLAT_PT_main(bpy.types.Panel):
             col.operator("yonosplat.download_weights", icon="IMPORT")
         col.prop(s, "device")
         col.prop(s, "prune_threshold")
-        col.prop(s, "preview_density", slider=True)
+        col.prop(s, "splat_style")
+        if s.splat_style != "NATIVE":
+            col.prop(s, "preview_density", slider=True)
         col.prop(s, "z_up")
 
         running = jobs.active_job is not None and not jobs.active_job.finished

@@ -5,6 +5,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from .splats import SPLAT_STYLES
+
 INPUT_MODES = [
     ("FOLDER", "Folder", "Every image in a folder"),
     ("FILES", "Files", "Chosen image files"),
@@ -51,6 +53,10 @@ class YONOSPLAT_PG_settings(bpy.types.PropertyGroup):
     preview_density: FloatProperty(
         name="Preview Density", default=0.2, min=0.001, max=1.0, subtype="FACTOR",
         description="Fraction of splats drawn in the viewport; renders always use all of them",
+    )
+    splat_style: EnumProperty(
+        name="Splat Style", items=SPLAT_STYLES, default="AUTO",
+        description="How the Gaussians are drawn: Blender's native splats (5.3+) or a geometry-nodes splat mesh",
     )
     z_up: BoolProperty(
         name="Z-Up", default=True,

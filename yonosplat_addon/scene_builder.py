@@ -2,7 +2,7 @@
 
 One new collection named after the input holds one camera per used view (unless the
 poses came from scene cameras, which stay where they are) and the Gaussian object
-made by ``splats.build_splat_object``. Everything is created inside ``SceneTransaction``:
+made by ``splats.build_splats`` (native or geometry-nodes style). Everything is created inside ``SceneTransaction``:
 if anything fails half-way, every datablock created so far is removed and the scene's
 render settings are restored, so a failed run leaves the file exactly as it was.
 """
@@ -63,9 +63,10 @@ def build_result(
     z_up: bool = False,
     preview_density: float = 1.0,
     poses_from_scene: bool = False,
+    splat_style: str = "AUTO",
 ) -> bpy.types.Collection:
     """Create the collection, cameras and splat object for a runner.ReconstructionOutcome."""
-    from .splats import build_splat_object
+    from .splats import build_splats
 
     recon = outcome.reconstruction
     # Z-up only re-orients the network's own OpenCV world; given scene poses are already Blender's.
@@ -83,9 +84,9 @@ def build_result(
             scene.render.resolution_percentage = 100
             if cameras and scene.camera is None:
                 scene.camera = cameras[0]
-        splat = build_splat_object(
+        splat = build_splats(
             f"{name} splats", collection, recon.means, recon.scales, recon.rotations,
-            recon.opacities, recon.sh, preview_density=preview_density,
+            recon.opacities, recon.sh, style=splat_style, preview_density=preview_density,
         )
         splat.matrix_world = Matrix(world.tolist())
         splat["yonosplat_views"] = recon.num_views

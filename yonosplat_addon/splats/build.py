@@ -29,7 +29,7 @@ def build_splat_object(name: str, collection: bpy.types.Collection, means, scale
     in [0,1], sh (N,K,3) with K = (degree+1)^2. preview_density: fraction of splats
     drawn in the viewport (renders draw all of them).
     """
-    arrays = _checked_arrays(means, scales, rotations, opacities, sh)
+    arrays = checked_arrays(means, scales, rotations, opacities, sh)
     if not 0.0 <= float(preview_density) <= 1.0:
         raise InputError(f"preview_density must lie in [0, 1], got {preview_density}")
     count = arrays["means"].shape[0]
@@ -95,7 +95,7 @@ def _add_attribute(mesh, name: str, data_type: str, field: str, values: np.ndarr
     attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
 
 
-def _checked_arrays(means, scales, rotations, opacities, sh) -> dict:
+def checked_arrays(means, scales, rotations, opacities, sh) -> dict:
     """float32 arrays of consistent shapes, or an InputError that says which input is wrong."""
     arrays = {
         "means": np.asarray(means, dtype=np.float32),

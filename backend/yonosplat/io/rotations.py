@@ -55,3 +55,84 @@ def covariance_to_scale_rotation(cov: np.ndarray) -> tuple[np.ndarray, np.ndarra
     flip = np.linalg.det(evecs) < 0
     evecs[flip, :, 2] *= -1
     return np.sqrt(np.maximum(evals, 0.0)), matrix_to_quat(evecs)
+
+
+def quat_left_matrix(q: np.ndarray) -> np.ndarray:
+    """The 4x4 matrix L with L @ p = q * p (Hamilton product, wxyz) for any quaternion p."""
+    w, x, y, z = q
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+# Real spherical harmonics in the 3DGS basis and sign convention (-y, +z, -x, ...).
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+
+
+def sh_basis(directions: np.ndarray, degree: int) -> np.ndarray:
+    """(N, 3) unit directions -> (N, (degree+1)^2) basis values, degree <= 3."""
+    x, y, z = np.asarray(directions, dtype=np.float64).T
+    xx, yy, zz = x * x, y * y, z * z
+    basis = [np.full_like(x, SH_C0)]
+    if degree >= 1:
+        basis += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
+    if degree >= 2:
+        basis += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z,
+                  SH_C2[4] * (xx - yy)]
+    if degree >= 3:
+        basis += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy),
+                  SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy),
+                  SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy)]
+    return np.stack(basis, -1)
+
+
+def _sphere_directions(count: int = 64) -> np.ndarray:
+    """Evenly spread unit vectors (a Fibonacci lattice): enough to pin down any band <= 3."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    angle = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(angle), r * np.sin(angle), z], -1)
+
+
+def sh_band_rotations(rotation: np.ndarray, degree: int) -> list[np.ndarray]:
+    """For an orthogonal 3x3 ``rotation`` (mirrors allowed), one matrix T_l per band l = 1..degree
+    such that coefficients c of a colour f(d) become T_l @ c for the turned colour f(R^T d).
+
+    Each band is closed under rotations, so T_l is found exactly from samples:
+    Y_l(R^T d) = T_l^T Y_l(d) at 64 spread directions, solved by least squares.
+    """
+    directions = _sphere_directions()
+    basis = sh_basis(directions, degree)
+    turned = sh_basis(directions @ np.asarray(rotation, dtype=np.float64), degree)  # rows R^T d
+    matrices = []
+    for band in range(1, degree + 1):
+        columns = slice(band * band, (band + 1) * (band + 1))
+        solution, *_ = np.linalg.lstsq(basis[:, columns], turned[:, columns], rcond=None)
+        matrices.append(solution)
+    return matrices
+
+
+def rotate_sh(sh: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(N, K, 3) SH coefficients of Gaussians turned by the orthogonal 3x3 ``rotation``.
+
+    The view-dependent colour moves with the Gaussians: what the turned Gaussian shows
+    towards R d is what the original showed towards d. Band 0 does not change.
+    """
+    sh = np.asarray(sh)
+    degree = int(round(np.sqrt(sh.shape[1]))) - 1
+    if degree == 0:
+        return sh.copy()
+    out = sh.astype(np.float64)
+    for band, matrix in enumerate(sh_band_rotations(rotation, degree), start=1):
+        columns = slice(band * band, (band + 1) * (band + 1))
+        out[:, columns] = np.einsum("jk,nkc->njc", matrix, out[:, columns])
+    return out.astype(sh.dtype)
+
+
+def orthogonal_part(linear: np.ndarray) -> np.ndarray:
+    """The orthogonal factor U of the polar decomposition linear = U P (the nearest rotation or mirror)."""
+    u, _, vt = np.linalg.svd(np.asarray(linear, dtype=np.float64))
+    return u @ vt

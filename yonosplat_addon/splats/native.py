@@ -1,0 +1,98 @@
+"""Blender's native Gaussian splats (5.3 and later): a point cloud of type GAUSSIAN_SPLAT.
+
+The object carries exactly the attributes that Blender's own PLY importer writes, so
+Blender's renderers, its SPZ/PLY importers and this add-on all agree on one layout:
+
+- ``position`` FLOAT_VECTOR: the mean;
+- ``radiance:base`` FLOAT4: SH band 0 (f_dc, as stored, not a colour) and the opacity in [0, 1];
+- ``scale`` FLOAT_VECTOR: standard deviations; ``rotation`` QUATERNION: unit wxyz;
+- ``radiance:sh_k`` FLOAT_VECTOR for k = 0 .. K-2: SH coefficient k+1 per RGB channel.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from .build import InputError, checked_arrays
+
+SPLAT_TYPE = "GAUSSIAN_SPLAT"
+BASE = "radiance:base"
+SH_PREFIX = "radiance:sh_"
+
+
+def native_splats_available() -> bool:
+    """Whether this Blender has native Gaussian splats (point cloud type GAUSSIAN_SPLAT)."""
+    prop = bpy.types.PointCloud.bl_rna.properties.get("type")
+    return prop is not None and SPLAT_TYPE in prop.enum_items.keys()
+
+
+def require_native_splats() -> None:
+    if not native_splats_available():
+        raise InputError(f"Blender {bpy.app.version_string} has no native Gaussian splats (they came with 5.3); "
+                         f"choose the splat style 'Geometry Nodes'")
+
+
+def is_native_splat_object(obj) -> bool:
+    return (obj is not None and obj.type == "POINTCLOUD"
+            and getattr(obj.data, "type", None) == SPLAT_TYPE)
+
+
+def build_native_splat_object(name: str, collection: bpy.types.Collection, means, scales, rotations, opacities,
+                              sh) -> bpy.types.Object:
+    """A new GAUSSIAN_SPLAT point cloud object in ``collection`` (arrays as in build_splat_object)."""
+    require_native_splats()
+    arrays = checked_arrays(means, scales, rotations, opacities, sh)
+    count, num_coefficients = arrays["sh"].shape[:2]
+    rotations = arrays["rotations"] / np.maximum(np.linalg.norm(arrays["rotations"], axis=1, keepdims=True), 1e-12)
+    base = np.concatenate([arrays["sh"][:, 0], arrays["opacities"][:, None]], axis=1)
+
+    cloud = bpy.data.pointclouds.new(name)
+    cloud.type = SPLAT_TYPE
+    cloud.resize(count)
+    _write(cloud, "position", "FLOAT_VECTOR", "vector", arrays["means"])
+    _write(cloud, BASE, "FLOAT4", "vector", base)
+    _write(cloud, "scale", "FLOAT_VECTOR", "vector", arrays["scales"])
+    _write(cloud, "rotation", "QUATERNION", "value", rotations)
+    for k in range(num_coefficients - 1):
+        _write(cloud, f"{SH_PREFIX}{k}", "FLOAT_VECTOR", "vector", arrays["sh"][:, k + 1])
+    cloud.update_tag()
+    obj = bpy.data.objects.new(name, cloud)
+    collection.objects.link(obj)
+    return obj
+
+
+def native_object_to_local_arrays(obj: bpy.types.Object) -> dict:
+    """dict(means, scales, rotations, opacities, sh) of a GAUSSIAN_SPLAT object, in object space."""
+    cloud = obj.data
+    count = len(cloud.points)
+    base = _read(cloud, BASE, "vector", count, 4)
+    bands = [base[:, :3]]
+    while f"{SH_PREFIX}{len(bands) - 1}" in cloud.attributes:
+        bands.append(_read(cloud, f"{SH_PREFIX}{len(bands) - 1}", "vector", count, 3))
+    if len(bands) not in (1, 4, 9, 16):
+        raise InputError(f"splat object {obj.name!r} has {len(bands) - 1} '{SH_PREFIX}*' attributes; "
+                         f"3, 8 or 15 (SH degree 1-3) or none were expected")
+    return {
+        "means": _read(cloud, "position", "vector", count, 3),
+        "scales": _read(cloud, "scale", "vector", count, 3),
+        "rotations": _read(cloud, "rotation", "value", count, 4),
+        "opacities": base[:, 3].copy(),
+        "sh": np.stack(bands, axis=1),
+    }
+
+
+def _write(cloud, name: str, data_type: str, field: str, values: np.ndarray) -> None:
+    attribute = cloud.attributes.get(name) or cloud.attributes.new(name, data_type, "POINT")
+    attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
+
+
+def _read(cloud, name: str, field: str, count: int, width: int) -> np.ndarray:
+    attribute = cloud.attributes.get(name)
+    if attribute is None:
+        raise InputError(f"splat point cloud {cloud.name!r} has no {name!r} attribute; it is not a complete "
+                         f"Gaussian splat object (import its file again)")
+    values = np.empty(count * width, dtype=np.float32)
+    if count:
+        attribute.data.foreach_get(field, values)
+    return values.reshape(count, width)
