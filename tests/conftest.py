@@ -23,7 +23,8 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 VENV_BLENDER = "5.0.1"  # the bpy of .venv (tools/requirements.txt)
-BLENDER_VERSIONS = os.environ.get("YONOSPLAT_BLENDER_VERSIONS", "4.5.18 5.0.1 5.3.0").split()
+DEFAULT_BLENDER_VERSIONS = ("4.5.18", "5.0.1", "5.3.0")  # what .ci/run tests; the manifest's minimum is the first
+BLENDER_VERSIONS = os.environ.get("YONOSPLAT_BLENDER_VERSIONS", " ".join(DEFAULT_BLENDER_VERSIONS)).split()
 
 
 def blender_python(version: str) -> str:

@@ -9,13 +9,17 @@ import sys
 import tomllib
 import zipfile
 
+from conftest import DEFAULT_BLENDER_VERSIONS
+
 
 def test_manifest_fields(repo_root):
     manifest = tomllib.loads((repo_root / "blender_manifest.toml").read_text())
     assert manifest["schema_version"] == "1.0.0"
     assert manifest["id"] == "yonosplat"
     assert manifest["type"] == "add-on"
-    assert tuple(int(p) for p in manifest["blender_version_min"].split(".")) <= (4, 2, 0)
+    # The oldest release the add-on's tests run on, no older.
+    oldest = min(tuple(int(p) for p in v.split(".")) for v in DEFAULT_BLENDER_VERSIONS)
+    assert tuple(int(p) for p in manifest["blender_version_min"].split(".")) == (*oldest[:2], 0)
     assert set(manifest["permissions"]) == {"files", "network"}
     for reason in manifest["permissions"].values():
         assert reason and not reason.endswith(".")  # Blender rejects reasons ending in a period

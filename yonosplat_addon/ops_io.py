@@ -70,7 +70,8 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
             other.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        self.report({"INFO"}, f"YoNoSplat: imported {len(_field(cloud, "means")):,} Gaussians from {path}")
+        count = len(_field(cloud, "means"))
+        self.report({"INFO"}, f"YoNoSplat: imported {count:,} Gaussians from {path}")
         return {"FINISHED"}
 
 

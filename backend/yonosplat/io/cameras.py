@@ -187,6 +187,11 @@ def _intrinsics_dict(K: np.ndarray, size: np.ndarray) -> dict:
 # COLMAP text
 # ----------------------------------------------------------------------------------------
 
+def _number_text(*values) -> str:
+    """Shortest exact decimal text of each value (numpy 2's repr would write 'np.float64(...)')."""
+    return " ".join(repr(float(value)) for value in values)
+
+
 def write_colmap_text(folder: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, sizes: np.ndarray,
                       image_names: list[str], points: np.ndarray | None = None,
                       colors: np.ndarray | None = None) -> Path:
@@ -209,9 +214,9 @@ def write_colmap_text(folder: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray
             raise InputError(f"{folder}: COLMAP image name {name!r} is empty or holds a line break")
         # Names with spaces are written as they are (the name is the rest of the line).
         K, (w, h) = Ks[i], sizes[i]
-        cam_lines.append(f"{i + 1} PINHOLE {int(w)} {int(h)} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}")
+        cam_lines.append(f"{i + 1} PINHOLE {int(w)} {int(h)} {_number_text(K[0, 0], K[1, 1], K[0, 2], K[1, 2])}")
         q, t = qvecs[i], w2c[i, :3, 3]
-        img_lines.append(f"{i + 1} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r} {t[0]!r} {t[1]!r} {t[2]!r} {i + 1} {name}")
+        img_lines.append(f"{i + 1} {_number_text(*q, *t)} {i + 1} {name}")
         img_lines.append("")
     with atomic_write(folder / "cameras.txt", "w") as handle:
         handle.write("\n".join(cam_lines) + "\n")

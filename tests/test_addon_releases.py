@@ -1,0 +1,207 @@
+"""The installed extension on every tested Blender release (tests/conftest.py's BLENDER_VERSIONS).
+
+For each release one subprocess of tests/addon_release_session.py runs in that release's
+own bpy-only Python and drives the add-on as a user would: install the zip, Reconstruct
+through the worker backend of this .venv, Import PLY, Export PLY, and a camera round
+trip. Here, on the pytest side, the exported files are checked with the backend's own
+reader and rasterizer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from addon_release_session import placement_matrix
+from conftest import BLENDER_VERSIONS, blender_python
+
+SESSION = Path(__file__).with_name("addon_release_session.py")
+
+
+def _write_inputs(folder: Path) -> None:
+    from PIL import Image
+
+    from yonosplat.io.ply import write_ply
+
+    rng = np.random.default_rng(11)
+    (folder / "images").mkdir(parents=True)
+    for i in range(2):
+        tile = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
+        Image.fromarray(tile).resize((80, 60), Image.NEAREST).save(folder / "images" / f"view_{i}.png")
+    count = 400
+    q = rng.normal(size=(count, 4))
+    sh = rng.normal(size=(count, 16, 3)) * 0.3
+    sh[:, 0] *= 2.5
+    write_ply(folder / "source.ply", means=rng.uniform(-1, 1, (count, 3)), scales=rng.uniform(0.02, 0.12, (count, 3)),
+              rotations=q / np.linalg.norm(q, axis=1, keepdims=True), opacities=rng.uniform(0.1, 0.95, count), sh=sh)
+
+
+@pytest.fixture(scope="module", params=BLENDER_VERSIONS)
+def release(request, tmp_path_factory, extension_zip):
+    version = request.param
+    out = tmp_path_factory.mktemp(f"blender_{version}")
+    _write_inputs(out)
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(out / "user"), PYTHONUNBUFFERED="1")
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run([blender_python(version), str(SESSION), str(out), str(extension_zip), sys.executable],
+                          capture_output=True, text=True, timeout=900, env=env)
+    path = out / "results.json"
+    results = json.loads(path.read_text()) if path.exists() else {}
+    results["_process"] = {"returncode": proc.returncode, "stderr": proc.stderr[-4000:]}
+    results["_out"] = out
+    results["_version"] = version
+    return results
+
+
+def scenario(results, name):
+    record = results.get(name)
+    assert record is not None, f"Blender {results['_version']}: scenario {name!r} did not run: {results['_process']}"
+    assert record["ok"], record.get("traceback") or record.get("error")
+    return record
+
+
+def _native(results) -> bool:
+    return scenario(results, "install")["native_available"]
+
+
+def test_install_enables_the_extension_without_torch(release):
+    r = scenario(release, "install")
+    assert r["result"] == ["FINISHED"] and r["enabled"] and r["operators"]
+    assert r["torch_imported"] is False
+    assert r["native_available"] == (tuple(map(int, release["_version"].split(".")[:2])) >= (5, 3))
+
+
+@pytest.mark.parametrize("style", ["auto", "geometry_nodes"])
+def test_reconstruct_through_the_worker(release, style):
+    r = scenario(release, f"reconstruct_{style}")
+    splat_type = "POINTCLOUD" if style == "auto" and _native(release) else "MESH"
+    assert r["result"] == ["FINISHED"]
+    assert r["kinds"] == sorted(["CAMERA", "CAMERA", splat_type])
+    assert r["cameras"] == ["view_0.png", "view_1.png"]
+    assert r["gaussians"] > 0
+
+
+def test_reconstruct_failure_names_the_image_and_changes_nothing(release):
+    r = scenario(release, "reconstruct_broken_image_changes_nothing")
+    assert r["message"] and "view_9.png" in r["message"]
+    assert r["unchanged"]
+
+
+def _read(path):
+    from yonosplat.io.ply import read_ply
+
+    cloud = read_ply(path)
+    return {k: np.asarray(getattr(cloud, k), dtype=np.float64) for k in ("means", "scales", "rotations", "opacities", "sh")}
+
+
+def test_import_then_export_reproduces_the_file(release):
+    r = scenario(release, "import_export")
+    out = release["_out"]
+    assert r["type_GEOMETRY_NODES"] == "MESH"
+    assert r["type_AUTO"] == ("POINTCLOUD" if _native(release) else "MESH")
+    source = _read(out / "source.ply")
+    for style in ("GEOMETRY_NODES", "AUTO"):
+        exported = _read(out / f"identity_{style}.ply")
+        for key in source:
+            np.testing.assert_allclose(exported[key], source[key], atol=2e-6, err_msg=f"{style} {key}")
+
+
+def _render(cloud, c2w, K, size=(96, 72)):
+    import torch
+
+    from yonosplat.render import rasterize
+    from yonosplat.render.sh import evaluate_sh
+
+    t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in cloud.items()}
+    w2c = torch.as_tensor(np.linalg.inv(c2w)[None], dtype=torch.float32)
+    directions = t["means"] - torch.as_tensor(c2w[:3, 3], dtype=torch.float32)
+    directions = directions / directions.norm(dim=1, keepdim=True)
+    colours = evaluate_sh(t["sh"], directions, 3)
+    image, _, _ = rasterize(t["means"], t["rotations"], t["scales"], t["opacities"], colours, w2c,
+                            torch.as_tensor(K[None], dtype=torch.float32), size[0], size[1])
+    return image[0].numpy().astype(np.float64)
+
+
+def _psnr(a, b):
+    return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def _camera():
+    """An OpenCV camera at (0.2, -0.1, -3.2) looking at the origin."""
+    position = np.array([0.2, -0.1, -3.2])
+    z = -position / np.linalg.norm(position)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, np.cross(z, x), z, position
+    return c2w, np.array([[90.0, 0, 48.0], [0, 90.0, 36.0], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("exported", ["placed_GEOMETRY_NODES", "placed_AUTO", "blender_placed"])
+def test_moved_object_exports_what_the_moved_camera_sees(release, exported):
+    """Rotated, moved and scaled in Blender, the export renders through the same moved camera
+    like the original through the original camera: positions, rotations, scales and SH bands moved."""
+    if exported == "blender_placed":
+        scenario(release, "native_matches_blender_importer")
+        if not _native(release):
+            pytest.skip(f"Blender {release['_version']} has no importer of its own for splats")
+    else:
+        scenario(release, "import_export")
+    out = release["_out"]
+    source = _read(out / "source.ply")
+    c2w, K = _camera()
+    placement = placement_matrix()
+    moved_c2w = placement @ c2w
+    moved_c2w[:3, :3] /= np.cbrt(np.linalg.det(placement[:3, :3]))  # a camera keeps unit axes
+    original = _render(source, c2w, K)
+    assert original.mean() > 0.05
+    moved = _render(_read(out / f"{exported}.ply"), moved_c2w, K)
+    assert _psnr(moved, original) >= 40.0
+    # Without the SH turn the view-dependent colour would be wrong: the test can fail.
+    unturned = _read(out / f"{exported}.ply")
+    unturned["sh"][:, 1:] = source["sh"][:, 1:]
+    assert _psnr(_render(unturned, moved_c2w, K), original) < 35.0
+
+
+def test_native_object_has_blenders_importer_attributes(release):
+    r = scenario(release, "native_matches_blender_importer")
+    if not _native(release):
+        pytest.skip(f"Blender {release['_version']} has no native splats")
+    assert r["their_type"] == r["our_type"] == "GAUSSIAN_SPLAT"
+    assert r["ours"] == r["theirs"]  # the same names, types and order
+    assert set(r["differences"]) == {name for name, _ in r["theirs"]}
+    assert max(r["differences"].values()) <= 1e-6, r["differences"]
+
+
+def test_export_of_blenders_own_splat_object_reproduces_its_file(release):
+    scenario(release, "native_matches_blender_importer")
+    if not _native(release):
+        pytest.skip(f"Blender {release['_version']} has no importer of its own for splats")
+    source, exported = _read(release["_out"] / "source.ply"), _read(release["_out"] / "blender_identity.ply")
+    for key in source:
+        np.testing.assert_allclose(exported[key], source[key], atol=2e-6, err_msg=key)
+
+
+def test_native_style_without_native_splats_is_a_clear_error(release):
+    r = scenario(release, "native_style_before_5_3_is_a_clear_error")
+    if _native(release):
+        assert r["skipped"]
+        return
+    assert r["message"] and f"Blender {release['_version']}" in r["message"] and "Geometry Nodes" in r["message"]
+    assert r["unchanged"]
+
+
+def test_cameras_round_trip_through_both_formats(release):
+    r = scenario(release, "cameras_round_trip")
+    for fmt in ("nerfstudio", "colmap"):
+        assert r[fmt]["count"] == 3
+        assert r[fmt]["max_error"] < 1e-4, r
+
+
+def test_disable_unregisters(release):
+    assert scenario(release, "disable")["operators_left"] is False
