@@ -9,16 +9,12 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
+from yonosplat.errors import InputError
 
 from . import names
-from .material import get_or_build_material
 from .inputs import input_data_path, set_input
+from .material import get_or_build_material
 from .nodes import get_or_build_node_group
-
-try:  # the backend's error type when the backend is importable (it needs no torch)
-    from yonosplat.errors import InputError
-except ImportError:  # pragma: no cover - the add-on without its backend on sys.path
-    InputError = ValueError
 
 
 def build_splat_object(name: str, collection: bpy.types.Collection, means, scales, rotations, opacities, sh,

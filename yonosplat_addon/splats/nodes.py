@@ -34,6 +34,8 @@ import math
 
 import bpy
 
+from yonosplat.errors import InputError
+
 from . import names
 from .graph import NodeGraph
 
@@ -54,7 +56,21 @@ INPUTS = (
 
 
 def get_or_build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
-    """Reuse the file's splat node group if it is current, else build it (and its parts)."""
+    """Reuse the file's splat node group if it is current, else build it (and its parts).
+
+    Node and socket names move between Blender releases; a build that meets one this
+    code does not know fails with the release and the missing piece named (the caller's
+    scene transaction removes what was half built).
+    """
+    try:
+        return _build_node_group(material)
+    except (KeyError, IndexError, AttributeError, TypeError, RuntimeError) as exc:
+        raise InputError(f"Blender {bpy.app.version_string}: the geometry-nodes splat tree cannot be built here "
+                         f"({exc}); use the splat style 'Native' where Blender has it (5.3+), or a tested release "
+                         f"(README, 'In Blender')") from exc
+
+
+def _build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
     return _group(names.NODE_GROUP_NAME, [("Geometry", "NodeSocketGeometry")] + [i[:2] for i in INPUTS],
                   [("Geometry", "NodeSocketGeometry")], lambda g, param, out: _build_main(g, param, out, material),
                   defaults={name: (default, low, high) for name, _, default, low, high in INPUTS})

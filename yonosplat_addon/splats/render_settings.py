@@ -12,6 +12,10 @@ and then applies a view transform, so:
   roulette on them (it randomly cuts paths through faint splats: the main noise);
 - no denoising and no dithering of the 8-bit output, both of which change pixels;
 - optionally a black world, the rasterizer's default background.
+
+Blender's native splats (5.3+) are composited by Blender itself in linear light, with
+colours decoded from sRGB: for them the view transform 'Standard' (sRGB encode) is
+the one that brings the result back to display values ("native=True").
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ WORLD_NAME = "YoNoSplat Black"
 
 
 def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True, samples: int = 1,
-                                transparent_bounces: int = 1024) -> None:
+                                transparent_bounces: int = 1024, native: bool = False) -> None:
     """Set colour management, Cycles sampling/filtering and (optionally) the world for splats.
 
     samples=1 samples each pixel at its centre, as a rasterizer does: the render then
@@ -31,7 +35,7 @@ def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True
     splats are smaller than a pixel.
     """
     view = scene.view_settings
-    view.view_transform = "Raw"
+    view.view_transform = "Standard" if native else "Raw"
     view.look = "None"
     view.exposure = 0.0
     view.gamma = 1.0
