@@ -208,8 +208,9 @@ def test_loss_falls_and_the_checkpoint_loads_with_load_model(dataset_dir, tmp_pa
 
     run = tmp_path / "run"
     # Ground-truth poses throughout (t_start = steps), no flips: a fixed problem to overfit;
-    # bf16 autocast, the default (the other runs use fp32 for bit-exact comparisons).
-    result = train(settings(dataset_dir, run, 30, t_start=30, flip=0.0, val_every=15, dtype="bf16"), progress=False)
+    # The default precision (bf16 autocast where the CPU has native bf16, else fp32; the
+    # other runs use fp32 for bit-exact comparisons).
+    result = train(settings(dataset_dir, run, 30, t_start=30, flip=0.0, val_every=15, dtype="auto"), progress=False)
     assert result.final_step == 30
     rows = [r for r in read_rows(run) if "loss" in r]
     assert [r["step"] for r in rows] == list(range(1, 31))

@@ -61,7 +61,7 @@ class TrainSettings:
     t_end: int | None = None
     gt_final: float = 0.9
     intrinsics_dropout: float = 0.0  # share of steps where K is withheld (predicted focal conditions ICE)
-    dtype: str = "bf16"
+    dtype: str = "auto"  # bf16 where the hardware has native bf16 (yonosplat.precision), else fp32
     checkpointing: bool = False
     val_every: int = 0  # 0 = only at the end
     save_every: int = 500
@@ -95,12 +95,17 @@ class TrainResult:
 BatchFactory = Callable[[TrainSettings, tuple[int, int], int, int, int], Iterator[dict]]
 
 
-def autocast_dtype(name: str) -> torch.dtype | None:
+def autocast_dtype(name: str, device: torch.device | None = None) -> torch.dtype | None:
+    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" asks yonosplat.precision."""
+    if name == "auto":
+        from ..precision import auto_dtype
+
+        name = auto_dtype(device.type if device is not None else "cpu")[0]
     if name == "bf16":
         return torch.bfloat16
     if name == "fp32":
         return None
-    raise ValueError(f"--dtype must be bf16 or fp32, got {name!r}")
+    raise ValueError(f"--dtype must be auto, bf16 or fp32, got {name!r}")
 
 
 def validate_settings(s: TrainSettings) -> None:
@@ -323,7 +328,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     val_batch = _to_device(validation_batch(s, image_size), device) if ctx.is_main and batches is None else None
     weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0,
                           pose=s.pose_weight, depth=s.depth_weight)
-    dtype = autocast_dtype(s.dtype)
+    dtype = autocast_dtype(s.dtype, device)
     t_start, t_end = s.resolved_mix_forcing()
     params = [p for group in split_parameters(model) for p in group]
 
