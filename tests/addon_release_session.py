@@ -11,10 +11,7 @@ Inputs prepared by pytest: OUT/images/ (two PNGs), OUT/source.ply (SH degree 3).
 
 from __future__ import annotations
 
-import json
 import sys
-import time
-import traceback
 from pathlib import Path
 
 import numpy as np
@@ -63,20 +60,10 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
     import bpy
     from mathutils import Matrix
 
-    results = {"blender": bpy.app.version_string}
+    from scenario_log import ScenarioLog, error_message
 
-    def scenario(name):
-        def wrap(fn):
-            started = time.perf_counter()
-            try:
-                results[name] = {"ok": True, **(fn() or {})}
-            except BaseException as exc:  # recorded and reported by the pytest side
-                results[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}",
-                                 "traceback": traceback.format_exc()}
-            results[name]["seconds"] = round(time.perf_counter() - started, 2)
-            (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
-            return fn
-        return wrap
+    scenario = ScenarioLog(out / "results.json", blender=bpy.app.version_string)
+    results = scenario.results
 
     def select_only(obj):
         for other in bpy.context.view_layer.objects:
@@ -132,11 +119,7 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
             (broken / path.name).write_bytes(path.read_bytes())
         (broken / "view_9.png").write_bytes(b"this is not a png")
         before = _snapshot()
-        try:
-            bpy.ops.yonosplat.reconstruct(directory=str(broken))
-            message = None
-        except RuntimeError as exc:
-            message = str(exc)
+        message = error_message(bpy.ops.yonosplat.reconstruct, directory=str(broken))
         return {"message": message, "unchanged": _snapshot() == before}
 
     source = out / "source.ply"
@@ -161,11 +144,7 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
         if native:
             return {"skipped": "this Blender has native splats"}
         before = _snapshot()
-        try:
-            bpy.ops.yonosplat.import_ply(filepath=str(source), splat_style="NATIVE")
-            message = None
-        except RuntimeError as exc:
-            message = str(exc)
+        message = error_message(bpy.ops.yonosplat.import_ply, filepath=str(source), splat_style="NATIVE")
         return {"message": message, "unchanged": _snapshot() == before}
 
     @scenario("native_matches_blender_importer")

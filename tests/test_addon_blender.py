@@ -12,8 +12,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
-import traceback
 from pathlib import Path
 
 import numpy as np
@@ -90,20 +88,9 @@ def _select_only(objects):
 def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenarios
     import bpy
 
-    results = {}
+    from scenario_log import ScenarioLog
 
-    def scenario(name):
-        def wrap(fn):
-            started = time.perf_counter()
-            try:
-                results[name] = {"ok": True, **(fn() or {})}
-            except BaseException as exc:  # recorded and reported by the pytest side
-                results[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
-            results[name]["seconds"] = round(time.perf_counter() - started, 2)
-            with open(out / "results.json", "w") as handle:
-                json.dump(results, handle, indent=1, default=str)
-            return fn
-        return wrap
+    scenario = ScenarioLog(out / "results.json")
 
     @scenario("install")
     def _():
@@ -508,21 +495,15 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
 
 if __name__ != "__main__":
     import pytest
+    from scenario_log import checked, load_results
 
     @pytest.fixture(scope="module")
     def results(tmp_path_factory, extension_zip, run_bpy):
         out = tmp_path_factory.mktemp("addon_session")
         proc = run_bpy(__file__, "--session", out, extension_zip, timeout=900)
-        path = out / "results.json"
-        recorded = json.loads(path.read_text()) if path.exists() else {}
-        recorded["_process"] = {"returncode": proc.returncode, "stderr": proc.stderr[-4000:]}
-        return recorded
+        return load_results(out / "results.json", proc)
 
-    def scenario(results, name):
-        record = results.get(name)
-        assert record is not None, f"scenario {name!r} did not run: {results['_process']}"
-        assert record["ok"], record.get("traceback") or record.get("error")
-        return record
+    scenario = checked
 
     def test_install_registers_everything_without_torch(results):
         r = scenario(results, "install")

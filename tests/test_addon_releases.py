@@ -9,7 +9,6 @@ reader and rasterizer.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -19,6 +18,7 @@ import numpy as np
 import pytest
 from addon_release_session import placement_matrix
 from conftest import BLENDER_VERSIONS, blender_python
+from scenario_log import checked, load_results
 
 SESSION = Path(__file__).with_name("addon_release_session.py")
 
@@ -50,19 +50,14 @@ def release(request, tmp_path_factory, extension_zip):
     env.pop("PYTHONPATH", None)
     proc = subprocess.run([blender_python(version), str(SESSION), str(out), str(extension_zip), sys.executable],
                           capture_output=True, text=True, timeout=900, env=env)
-    path = out / "results.json"
-    results = json.loads(path.read_text()) if path.exists() else {}
-    results["_process"] = {"returncode": proc.returncode, "stderr": proc.stderr[-4000:]}
+    results = load_results(out / "results.json", proc)
     results["_out"] = out
     results["_version"] = version
     return results
 
 
 def scenario(results, name):
-    record = results.get(name)
-    assert record is not None, f"Blender {results['_version']}: scenario {name!r} did not run: {results['_process']}"
-    assert record["ok"], record.get("traceback") or record.get("error")
-    return record
+    return checked(results, name, label=f"Blender {results['_version']}: ")
 
 
 def _native(results) -> bool:
