@@ -14,7 +14,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from .build import InputError, checked_arrays
+from .build import InputError, checked_arrays, sh_by_coefficient
 
 SPLAT_TYPE = "GAUSSIAN_SPLAT"
 BASE = "radiance:base"
@@ -54,8 +54,9 @@ def build_native_splat_object(name: str, collection: bpy.types.Collection, means
     _write(cloud, BASE, "FLOAT4", "vector", base)
     _write(cloud, "scale", "FLOAT_VECTOR", "vector", arrays["scales"])
     _write(cloud, "rotation", "QUATERNION", "value", rotations)
+    by_coefficient = sh_by_coefficient(arrays["sh"])
     for k in range(num_coefficients - 1):
-        _write(cloud, f"{SH_PREFIX}{k}", "FLOAT_VECTOR", "vector", arrays["sh"][:, k + 1])
+        _write(cloud, f"{SH_PREFIX}{k}", "FLOAT_VECTOR", "vector", by_coefficient[k + 1])
     cloud.update_tag()
     obj = bpy.data.objects.new(name, cloud)
     collection.objects.link(obj)
