@@ -1,9 +1,8 @@
 """Which floating-point precision suits this machine: bf16 only where the hardware
 multiplies bf16 matrices natively, fp32 elsewhere.
 
-On a CPU without AMX or AVX512_BF16, bf16 matrix products are emulated and both slower
-and less accurate than fp32 (measured: a 6x slower full-size forward pass on an AVX2
-host, and a training loss that falls less in the same number of steps).
+On a CPU without AMX or AVX512_BF16, bf16 matrix products are emulated: slower than
+fp32 and less accurate, with nothing gained in exchange.
 """
 
 from __future__ import annotations

@@ -91,7 +91,7 @@ def sh_by_coefficient(sh: np.ndarray, rows_per_block: int = 4096) -> np.ndarray:
     """(N, K, 3) -> (K, N, 3) float32, so that each coefficient's (N, 3) block is contiguous.
 
     Moved as 12-byte RGB items in blocks of rows that stay in cache: a plain numpy
-    transpose of a million SH-degree-3 splats takes about 5x longer.
+    transpose gathers across the whole array for every coefficient and misses the cache.
     """
     sh = np.ascontiguousarray(sh, dtype=np.float32)
     count, coefficients = sh.shape[:2]
