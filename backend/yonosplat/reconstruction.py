@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-SH_C0 = 0.28209479177387814
+from .io.rotations import SH_C0  # noqa: F401 - re-exported
 
 
 class GaussianArrays:

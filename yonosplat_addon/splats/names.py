@@ -30,12 +30,8 @@ MATERIAL_NAME = "YoNoSplat Splat"
 SHADING_VERSION = 5
 VERSION_PROPERTY = "yonosplat_shading_version"
 
-# Real spherical harmonics normalisation constants (3DGS sign convention: -y, +z, -x ...).
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+# Real spherical harmonics constants (3DGS sign convention), defined once in the backend.
+from yonosplat.io.rotations import SH_C0, SH_C1, SH_C2, SH_C3  # noqa: E402, F401
 
 
 def sh_rest_name(k: int) -> str:

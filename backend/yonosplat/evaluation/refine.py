@@ -25,7 +25,7 @@ from torch import Tensor
 from ..errors import Cancelled, InputError
 from ..geometry import invert_rigid, max_pairwise_distance
 
-SH_C0 = 0.28209479177387814
+from ..io.rotations import SH_C0
 Progress = Callable[[str, float], None]
 
 

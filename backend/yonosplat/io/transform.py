@@ -14,9 +14,6 @@ import numpy as np
 from ..errors import InputError
 from .rotations import matrix_to_quat, orthogonal_part, quat_left_matrix, quat_to_matrix, rotate_sh
 
-FIELDS = ("means", "scales", "rotations", "opacities", "sh")
-
-
 def transform_gaussians(arrays: dict, matrix: np.ndarray) -> dict:
     """dict(means, scales, rotations wxyz, opacities, sh) moved by ``matrix``; float32 arrays.
 
