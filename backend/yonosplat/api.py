@@ -156,6 +156,7 @@ def reconstruct(
     if views == 0:
         raise InputError("no images given")
     height, width = model.cfg.image_size
+    size_warnings = check_image_sizes(arrays, names, model.cfg.patch_size, (height, width))
     prepared = prepare_views(arrays, size=(width, height), intrinsics=intrinsics, names=names)
     poses, normalized, pose_scale = _validate_poses(c2w, views)
     timings["load_s"] = time.perf_counter() - t0
@@ -214,9 +215,30 @@ def reconstruct(
         "gaussians_before_pruning": int(out.opacities.numel()),
         "prune_threshold": prune_threshold,
         "timings": timings,
+        "warnings": size_warnings,
     }
     report("done", 1.0)
     return result
+
+
+def check_image_sizes(arrays: Sequence[np.ndarray], names: Sequence[str], patch_size: int,
+                      model_size: tuple[int, int]) -> list[str]:
+    """Reject images smaller than one network patch; warn about ones far below the input size.
+
+    Smaller than a patch there is not one pixel of content per token, so the result
+    would be noise: an error. Up to 4x below the network's input size the images are
+    upscaled and blurry, which still reconstructs, only poorly: a warning.
+    """
+    warnings = []
+    for array, name in zip(arrays, names):
+        height, width = array.shape[:2]
+        if min(height, width) < patch_size:
+            raise InputError(f"{name}: the image is {width}x{height} pixels, smaller than the network's "
+                             f"{patch_size}-pixel patch; use images of at least {model_size[1]}x{model_size[0]}")
+        if width * 4 <= model_size[1] and height * 4 <= model_size[0]:
+            warnings.append(f"{name}: {width}x{height} pixels is far below the network's input size "
+                            f"{model_size[1]}x{model_size[0]}; it is upscaled and the result will be blurry")
+    return warnings
 
 
 def _load(images: Sequence[str | Path | np.ndarray]) -> tuple[list[np.ndarray], list[str]]:

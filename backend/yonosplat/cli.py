@@ -7,8 +7,10 @@ Each command module defines ``register(subparsers)`` which adds its parser and s
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
+import traceback
 
 from . import __version__
 from .errors import Cancelled, YoNoSplatError
@@ -34,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="yonosplat", description="YoNoSplat: feedforward 3D Gaussian splatting from posed or unposed images.")
     parser.add_argument("--version", action="version", version=f"yonosplat {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an internal error")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(f"yonosplat.commands.{name}").register(subparsers)
@@ -47,12 +50,38 @@ def main(argv: list[str] | None = None) -> int:
     except Cancelled:
         print(f"yonosplat {args.command}: cancelled", file=sys.stderr)
         return 130
-    except (UserError, YoNoSplatError, FileNotFoundError, ValueError, PermissionError) as exc:
+    except (UserError, YoNoSplatError, ValueError) as exc:
         print(f"yonosplat {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"yonosplat {args.command}: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"yonosplat {args.command}: cancelled", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: one line, the traceback on request
+        if args.debug:
+            traceback.print_exc()
+        print(f"yonosplat {args.command}: internal error (a bug, please report it): {type(exc).__name__}: {exc}"
+              + ("" if args.debug else "; rerun with --debug for the traceback"), file=sys.stderr)
+        return 1
+
+
+def os_error_text(exc: OSError) -> str:
+    """One line: the path, what the system said, and what to do."""
+    path = exc.filename if exc.filename is not None else ""
+    reason = exc.strerror or str(exc)
+    if isinstance(exc, FileNotFoundError):
+        advice = "check the path"
+    elif isinstance(exc, (PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)):
+        advice = "choose another path, or fix the permissions or the file that is in the way"
+    elif exc.errno == errno.EROFS:
+        advice = "the file system is read-only; choose a writable folder"
+    elif exc.errno == errno.ENOSPC:
+        advice = "the disk is full; free some space or choose another disk"
+    else:
+        advice = "check the path and the disk"
+    return f"{path}: {reason}; {advice}" if path else f"{reason}; {advice}"
 
 
 if __name__ == "__main__":

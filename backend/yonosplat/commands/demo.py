@@ -26,7 +26,11 @@ def run(args: argparse.Namespace) -> int:
     from .. import api
     from ..io.images import collect_inputs, load_images
     from ._progress import progress_bar
-    from .reconstruct import match_cameras, write_outputs
+    from ..io.output_set import OutputSet
+    from .reconstruct import OUTPUTS, match_cameras, warn_if_empty, write_outputs
+
+    outputs = OutputSet(args.out, OUTPUTS + ("scene.blend", "render.png", "demo.json"))
+    outputs.check()
 
     model = api.load_model(args.checkpoint, device=args.device)
     trained = model.info.get("trained", False)
@@ -37,7 +41,9 @@ def run(args: argparse.Namespace) -> int:
     _, intrinsics = match_cameras(SAMPLES / "transforms.json", names)
     with progress_bar("demo") as update:
         scene = api.reconstruct(model, images, intrinsics=intrinsics, names=names, progress=update)
-    write_outputs(scene, args.out)
+    warn_if_empty(scene)
+    with outputs.staging() as folder:
+        write_outputs(scene, folder)
     print(f"{scene.num_gaussians} Gaussians from {scene.num_views} views -> {args.out}/gaussians.ply")
 
     if args.no_blender:

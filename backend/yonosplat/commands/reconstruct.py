@@ -11,6 +11,13 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import atomic_write
+from ..io.output_set import OutputSet
+
+# What `reconstruct` writes into --out (the folder is replaced by a new set as a whole).
+OUTPUTS = ("gaussians.ply", "transforms.json", "colmap", "preview.png", "report.json")
+# A generous size of the outputs per input view: one Gaussian per pixel of a 256x256
+# network input with SH degree 3 (62 float32 numbers each) in the PLY.
+BYTES_PER_VIEW = 256 * 256 * 62 * 4
 
 
 def register(subparsers) -> None:
@@ -68,7 +75,10 @@ def run(args: argparse.Namespace) -> int:
     from ..io.images import collect_inputs, load_images
     from ._progress import progress_bar
 
+    outputs = OutputSet(args.out, OUTPUTS)
+    outputs.check()  # before anything is read or loaded
     sources = collect_inputs(args.inputs, views=args.views)
+    outputs.check(expected_bytes=len(sources) * BYTES_PER_VIEW)
     images, names = load_images(sources)
     intrinsics = c2w = None
     if args.cameras is not None:
@@ -91,9 +101,24 @@ def run(args: argparse.Namespace) -> int:
 
         with progress_bar("refine") as update:
             scene = refine_reconstruction(scene, steps=args.refine, progress=update)
-    write_outputs(scene, args.out, load_seconds)
-    print(f"{scene.num_gaussians} Gaussians from {scene.num_views} views -> {args.out}")
+    for warning in scene.info.get("warnings", []):
+        print(f"warning: {warning}")
+    warn_if_empty(scene)
+    with outputs.staging() as folder:
+        write_outputs(scene, folder, load_seconds)
+    print(f"{_count(scene.num_gaussians, 'Gaussian')} from {_count(scene.num_views, 'view')} -> {args.out}")
     return 0
+
+
+def _count(number: int, noun: str) -> str:
+    return f"{number:,} {noun}" + ("" if number == 1 else "s")
+
+
+def warn_if_empty(scene) -> None:
+    if scene.num_gaussians == 0:
+        prune = scene.info.get("prune_threshold")
+        print(f"warning: no Gaussian is left: every one has an opacity below the prune threshold {prune:g} "
+              f"(--prune); lower it to keep some")
 
 
 def write_outputs(scene, out: Path, model_load_seconds: float | None = None) -> None:

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
+from ..io.output_set import OutputSet
 
 
 def register(subparsers) -> None:
@@ -89,14 +90,17 @@ def run(args: argparse.Namespace) -> int:
     from ..io.cameras import read_transforms
     from ..io.ply import read_ply
 
-    # Cheap checks of every input first, so mistakes are reported before torch loads.
+    # Cheap checks of the output and every input first, so mistakes are reported before torch loads.
+    outputs = OutputSet(args.out, ("*.png",))
+    outputs.check()
     background = parse_background(args.background)
     cloud = read_ply(args.ply)
     frames = read_transforms(args.cameras)
+    outputs.check(expected_bytes=sum(4 * f.width * f.height for f in frames))
     device = resolve_device(args.device)
     start = time.perf_counter()
-    with tqdm(total=len(frames), desc="render", unit="frame") as bar:
-        render_frames(cloud, frames, args.out, background, device, progress=lambda done: bar.update(1))
+    with tqdm(total=len(frames), desc="render", unit="frame") as bar, outputs.staging() as folder:
+        render_frames(cloud, frames, folder, background, device, progress=lambda done: bar.update(1))
     seconds = time.perf_counter() - start
     print(f"{len(frames)} frames of {cloud.num_gaussians} Gaussians -> {args.out} "
           f"({seconds:.2f} s, {len(frames) / max(seconds, 1e-9):.2f} frames/s)")

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
+from .checks import require_finite
 from .rotations import matrix_to_quat, quat_to_matrix
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -267,6 +268,7 @@ def read_colmap_text(folder: str | os.PathLike) -> list[CameraFrame]:
             raise InputError(f"{folder / 'cameras.txt'} line {number}: camera model {model} with {len(params)} "
                              "parameters is not supported; undistort the images to PINHOLE first "
                              "(colmap image_undistorter)")
+        require_finite(f"{folder / 'cameras.txt'} line {number}", "the camera parameters", np.array([[fx, fy, cx, cy]]))
         cameras[cam_id] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), w, h)
     frames = []
     lines = list(_data_lines(folder / "images.txt", keep_empty=True))
@@ -295,6 +297,10 @@ def _data_lines(path: Path, keep_empty: bool = False):
         text = path.read_text()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file; a COLMAP text model needs cameras.txt and images.txt") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a COLMAP text file (it is not UTF-8 text); pass the folder of a COLMAP "
+                         f"text model (cameras.txt, images.txt), or convert a binary model with "
+                         f"'colmap model_converter --output_type TXT'") from None
     for number, line in enumerate(text.splitlines(), start=1):
         if line.startswith("#"):
             continue

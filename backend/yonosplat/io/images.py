@@ -119,6 +119,11 @@ def collect_inputs(inputs: Sequence[str | Path], views: int | None = None) -> li
 
     if not sources:
         searched = ", ".join(str(Path(item)) for item in inputs)
+        videos = [p.name for item in inputs if Path(item).is_dir() for p in sorted(Path(item).iterdir())
+                  if p.suffix.lower() in VIDEO_EXTENSIONS]
+        if videos:  # folders contribute images only; a video is an input of its own
+            raise InputError(f"no images found in {searched}, only the video {videos[0]}; pass the video itself "
+                             f"as the input (e.g. {Path(inputs[0]) / videos[0]})")
         raise InputError(f"no images found in {searched}; {_SUPPORTED_TEXT}")
     if views is not None and len(sources) > views:
         sources = [sources[i] for i in evenly_spaced(len(sources), views)]

@@ -21,6 +21,7 @@ import numpy as np
 from ..errors import InputError
 from ..reconstruction import SH_C0, GaussianArrays
 from .atomic import atomic_write
+from .checks import require_finite
 from .rotations import covariance_to_scale_rotation, quat_to_matrix
 
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
@@ -359,15 +360,28 @@ def _to_cloud(path: Path, vertex: np.ndarray) -> GaussianCloud:
     sh[:, 0, :] = stack(["f_dc_0", "f_dc_1", "f_dc_2"], np.float32)
     if rest_per_channel:
         sh[:, 1:, :] = stack(rest_names, np.float32).reshape(n, 3, rest_per_channel).transpose(0, 2, 1)
-    rot = _unit_quaternions(stack(["rot_0", "rot_1", "rot_2", "rot_3"]))
+    means = stack(["x", "y", "z"], np.float32)
+    log_scales = stack(["scale_0", "scale_1", "scale_2"])
+    raw_rotations = stack(["rot_0", "rot_1", "rot_2", "rot_3"])
     logits = vertex["opacity"].astype(np.float64)
+    for what, values in (("x y z", means), ("scale_*", log_scales), ("rot_*", raw_rotations), ("opacity", logits),
+                         ("f_dc_* / f_rest_*", sh)):
+        require_finite(str(path), what, values, item="vertex")
+    with np.errstate(over="ignore"):  # overflow is reported below, not warned about
+        scales = np.exp(log_scales).astype(np.float32)
+        opacities = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)  # exp(+inf) -> opacity 0: fine
+    huge = np.flatnonzero(~np.isfinite(scales).all(axis=1))
+    if huge.size:
+        raise InputError(f"{path}: {huge.size:,} Gaussian(s) have a log scale too large for float32 (exp overflows), "
+                         f"the first at vertex {int(huge[0])} (scale {log_scales[huge[0]].max():g}); scale_* must be "
+                         f"natural logs of standard deviations")
     known = set(required) | set(rest_names) | set(_NORMALS)
     extra = {p: np.array(vertex[p]) for p in vertex.dtype.names if p not in known}
     return GaussianCloud(
-        means=stack(["x", "y", "z"], np.float32),
-        scales=np.exp(stack(["scale_0", "scale_1", "scale_2"])).astype(np.float32),
-        rotations=rot.astype(np.float32),
-        opacities=(1.0 / (1.0 + np.exp(-logits))).astype(np.float32),
+        means=means,
+        scales=scales,
+        rotations=_unit_quaternions(raw_rotations).astype(np.float32),
+        opacities=opacities,
         sh=sh,
         extra=extra,
     )

@@ -1,0 +1,18 @@
+"""Checks that every reader of numbers from a file shares (PLY, camera files), so a bad
+value gets the same clear message in the command line and in Blender."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def require_finite(where: str, what: str, values: np.ndarray, item: str = "row") -> None:
+    """InputError naming ``where``, the count of NaN/infinite entries in ``what`` and the first one."""
+    values = np.asarray(values)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        rows = np.flatnonzero(bad.reshape(len(values), -1).any(axis=1)) if values.ndim else np.array([0])
+        raise InputError(f"{where}: {int(bad.sum()):,} NaN or infinite value(s) in {what}, the first in {item} "
+                         f"{int(rows[0])}; the file is corrupt or was written by a broken tool")
