@@ -383,7 +383,13 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
             export_message = None
         except RuntimeError as exc:
             export_message = str(exc)
-        return {"import_message": import_message, "unchanged": unchanged, "export_message": export_message}
+        folder = out / "a_folder.ply"
+        folder.mkdir()
+        from scenario_log import error_message
+
+        folder_message = error_message(bpy.ops.yonosplat.export_ply, filepath=str(folder))
+        return {"import_message": import_message, "unchanged": unchanged, "export_message": export_message,
+                "folder_message": folder_message, "plain": str(plain), "folder": str(folder)}
 
     @scenario("cameras_round_trip")
     def _():
@@ -439,7 +445,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         sys.modules.update({name: None for name in hidden})
         try:
             missing = backend_path.missing_modules_for_images()
-            connection = sorted(bpy.ops.yonosplat.test_connection())
+            connection = sorted(bpy.ops.yonosplat.test_connection(wait=True))
             before = set(bpy.data.collections.keys())
             result = bpy.ops.yonosplat.reconstruct(filepaths="\n".join(str(scene_a / f"view_{i}.png") for i in range(2)))
             new = [bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in before]
@@ -460,9 +466,44 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
     def _():
         prefs.model_preset = "tiny"
         try:
-            return {"result": sorted(bpy.ops.yonosplat.test_connection())}
+            return {"result": sorted(bpy.ops.yonosplat.test_connection(wait=True)),
+                    "status": import_module(addon.__name__ + ".preferences").connection_status}
         finally:
             prefs.model_preset = ""
+
+    @scenario("test_connection_silent_worker")
+    def _():
+        """A worker that never answers: the operator returns while the test still waits, the
+        main thread stays free, and cancelling ends the wait and the worker."""
+        import time
+
+        preferences = import_module(addon.__name__ + ".preferences")
+        prefs.backend_mode = "SUBPROCESS"
+        prefs.worker_command = f'{sys.executable} -c "import time; time.sleep(600)"'
+        try:
+            result = sorted(bpy.ops.yonosplat.test_connection())
+            job = preferences.connection_job
+            pending_after_return = not job.poll()
+            timer_registered = bpy.app.timers.is_registered(preferences.poll_connection_job)
+            # bpy as a module runs no event loop, so timers never fire by themselves here:
+            # call the registered callback as Blender would, while the main thread keeps working.
+            intervals, main_thread_steps = [], 0
+            for _ in range(5):
+                intervals.append(preferences.poll_connection_job())
+                main_thread_steps += 1
+                time.sleep(0.1)
+            status_while_waiting = preferences.connection_status
+            job.cancel()
+            finished = job.wait(timeout=60)
+            after = preferences.poll_connection_job()
+            client = next(iter(runner._worker_clients.values()), None)
+            return {"result": result, "pending_after_return": pending_after_return, "timer": timer_registered,
+                    "intervals": intervals, "steps": main_thread_steps, "waiting_status": status_while_waiting,
+                    "finished": finished, "after": after, "status": preferences.connection_status,
+                    "error": type(job.error).__name__, "worker_gone": client is None or client._conn is None}
+        finally:
+            prefs.backend_mode, prefs.worker_command = "IN_PROCESS", ""
+            runner.close_workers()
 
     @scenario("batch_command")
     def _():
@@ -593,6 +634,10 @@ if __name__ != "__main__":
         assert r["import_message"] and "plain.ply" in r["import_message"]
         assert r["unchanged"]
         assert r["export_message"] and "cannot.ply" in r["export_message"]
+        assert r["import_message"].count(r["plain"]) == 1  # the path once, not twice
+        message = r["folder_message"]
+        assert message and message.count(r["folder"]) == 1 and "is a folder" in message
+        assert ".tmp" not in message and "Errno" not in message
 
     def test_cameras_round_trip_through_both_formats(results):
         r = scenario(results, "cameras_round_trip")
@@ -606,7 +651,17 @@ if __name__ != "__main__":
         assert r["threads"] == ["yonosplat-reconstruct"] and r["main_thread"] == "MainThread"
 
     def test_test_connection_reports_the_backend(results):
-        assert scenario(results, "test_connection")["result"] == ["FINISHED"]
+        r = scenario(results, "test_connection")
+        assert r["result"] == ["FINISHED"] and r["status"].startswith("backend OK") and "torch" in r["status"]
+
+    def test_test_connection_runs_in_the_background_and_cancels(results):
+        r = scenario(results, "test_connection_silent_worker")
+        assert r["result"] == ["FINISHED"]  # control came back ...
+        assert r["pending_after_return"] and r["timer"]  # ... while the test still waits on its timer
+        assert r["intervals"] == [0.2] * 5 and r["steps"] == 5 and r["waiting_status"].startswith("testing")
+        assert r["finished"] and r["after"] is None
+        assert r["error"] == "Cancelled" and r["status"] == "connection test cancelled"
+        assert r["worker_gone"]
 
     def test_batch_command_writes_a_blend_and_reports_bad_output(results):
         r = scenario(results, "batch_command")

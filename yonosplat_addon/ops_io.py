@@ -24,8 +24,19 @@ def _field(cloud, name: str):
     return cloud[name] if isinstance(cloud, dict) else getattr(cloud, name)
 
 
-def _report_error(op, what: str, exc: BaseException):
-    op.report({"ERROR"}, f"YoNoSplat: {what}: {exc}")
+def _error_text(exc: BaseException) -> str:
+    """The message without Python's decoration ("[Errno 21] ..." and a repeated file name)."""
+    if isinstance(exc, OSError) and exc.strerror:
+        named = exc.filename is None or str(exc.filename) in exc.strerror
+        return exc.strerror if named else f"{exc.filename}: {exc.strerror}"
+    return str(exc) or type(exc).__name__
+
+
+def _report_error(op, what: str, path: str, exc: BaseException):
+    """One ERROR report naming the path once (the backend's messages often name it already)."""
+    message = _error_text(exc)
+    op.report({"ERROR"}, f"YoNoSplat: {what}: {message}" if str(path) in message
+              else f"YoNoSplat: {what} {path}: {message}")
     return {"CANCELLED"}
 
 
@@ -53,7 +64,7 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
         try:
             cloud = read_ply(path)
         except Exception as exc:
-            return _report_error(self, f"cannot import {path}", exc)
+            return _report_error(self, "cannot import", path, exc)
         name = os.path.splitext(os.path.basename(path))[0]
         try:
             with scene_builder.scene_transaction(context.scene):
@@ -65,7 +76,7 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
                 if self.z_up:
                     obj.matrix_world = Matrix(camera_convert.ZUP_FROM_OPENCV.tolist())
         except Exception as exc:
-            return _report_error(self, f"cannot import {path}", exc)
+            return _report_error(self, "cannot import", path, exc)
         for other in context.selected_objects:
             other.select_set(False)
         obj.select_set(True)
@@ -104,7 +115,7 @@ class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
             arrays = splat_object_to_arrays(obj)
             write_ply(path, **arrays)
         except Exception as exc:
-            return _report_error(self, f"cannot export {obj.name!r} to {path}", exc)
+            return _report_error(self, f"cannot export {obj.name!r} to", path, exc)
         self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}")
         return {"FINISHED"}
 
@@ -132,7 +143,7 @@ class YONOSPLAT_OT_import_cameras(bpy.types.Operator, ImportHelper):
         try:
             cameras = camera_files.read_known_cameras(path)
         except Exception as exc:
-            return _report_error(self, f"cannot import cameras from {path}", exc)
+            return _report_error(self, "cannot import cameras from", path, exc)
         world = camera_convert.ZUP_FROM_OPENCV if self.z_up else np.eye(4)
         name = os.path.splitext(os.path.basename(path.rstrip(os.sep)))[0] or "cameras"
         try:
@@ -142,7 +153,7 @@ class YONOSPLAT_OT_import_cameras(bpy.types.Operator, ImportHelper):
                 for cam in cameras:
                     camera_files.add_camera_object(collection, cam, world)
         except Exception as exc:
-            return _report_error(self, f"cannot import cameras from {path}", exc)
+            return _report_error(self, "cannot import cameras from", path, exc)
         self.report({"INFO"}, f"YoNoSplat: imported {len(cameras)} cameras into '{collection.name}'")
         return {"FINISHED"}
 
@@ -168,7 +179,7 @@ class YONOSPLAT_OT_export_cameras(bpy.types.Operator, ExportHelper):
         try:
             written = camera_files.write_cameras(path, self.format, cameras, context.scene)
         except Exception as exc:
-            return _report_error(self, f"cannot export cameras to {path}", exc)
+            return _report_error(self, "cannot export cameras to", path, exc)
         self.report({"INFO"}, f"YoNoSplat: wrote {len(cameras)} cameras to {written}")
         return {"FINISHED"}
 

@@ -12,9 +12,9 @@ import threading
 from types import SimpleNamespace
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from . import backend_path, deps_install, runner
+from . import backend_path, deps_install, jobs
 
 BACKEND_MODES = [
     ("IN_PROCESS", "In Blender", "Run the backend inside Blender's Python (needs PyTorch there)"),
@@ -62,7 +62,11 @@ class YONOSPLAT_AP_preferences(bpy.types.AddonPreferences):
                 box.label(text=OFFLINE_REASON, icon="INFO")
             if _install_job is not None:
                 box.label(text=f"pip: {_install_job.status}")
-        layout.operator(YONOSPLAT_OT_test_connection.bl_idname, icon="PLUGIN")
+        row = layout.row()
+        row.operator_context = "INVOKE_DEFAULT"
+        row.operator(YONOSPLAT_OT_test_connection.bl_idname, icon="PLUGIN")
+        if connection_status:
+            layout.label(text=connection_status)
         layout.prop(self, "model_preset")
 
 
@@ -135,30 +139,102 @@ class YONOSPLAT_OT_install_dependencies(bpy.types.Operator):
         return {"CANCELLED"}
 
 
+connection_job: jobs.ConnectionJob | None = None
+connection_status = ""  # the last test's outcome, shown in the preferences
+
+
+def _connection_text(job: jobs.ConnectionJob) -> tuple[str, str]:
+    """(report level, message) of a finished connection test."""
+    from yonosplat.errors import Cancelled
+
+    if isinstance(job.error, Cancelled):
+        return "WARNING", "connection test cancelled"
+    if job.error is not None:
+        return "ERROR", f"backend not reachable: {job.error}"
+    return "INFO", "backend OK - " + ", ".join(f"{key}: {value}" for key, value in job.outcome.items())
+
+
+def poll_connection_job():
+    """bpy.app.timers callback: seconds until the next look while the test runs, None when done."""
+    global connection_status
+    job = connection_job
+    if job is None:
+        return None
+    if not job.poll():
+        connection_status = f"testing... ({job.elapsed:.0f} s)"
+        return 0.2
+    level, connection_status = _connection_text(job)
+    print(f"YoNoSplat: {connection_status}")
+    return None
+
+
 class YONOSPLAT_OT_test_connection(bpy.types.Operator):
-    """Load the backend with the current settings and report its device, torch version and model"""
+    """Start (or reach) the backend with the current settings and report its device, torch version and model; runs in the background (Esc cancels)"""
 
     bl_idname = "yonosplat.test_connection"
     bl_label = "Test Connection"
 
-    def execute(self, context):
+    wait: BoolProperty(name="Wait", default=False, options={"SKIP_SAVE"},
+                       description="Wait for the answer (scripts); otherwise the test runs in the background")
+
+    _timer = None
+
+    def _start(self, context) -> jobs.ConnectionJob:
+        global connection_job, connection_status
+        if connection_job is not None and not connection_job.poll():
+            connection_job.cancel()  # a new test replaces one still waiting
         prefs = get_preferences(context)
         scene_settings = getattr(context.scene, "yonosplat", None)
-        checkpoint = None
-        device = "auto"
+        checkpoint, device = None, "auto"
         if scene_settings is not None:
             device = scene_settings.device
             if scene_settings.model_source == "CHECKPOINT":
                 checkpoint = bpy.path.abspath(scene_settings.checkpoint) or None
-        try:
-            info = runner.test_connection(prefs.backend_mode, prefs.worker_command, checkpoint,
-                                          prefs.model_preset or None, device)
-        except Exception as exc:
-            self.report({"ERROR"}, f"backend not reachable: {exc}")
-            return {"CANCELLED"}
-        text = ", ".join(f"{key}: {value}" for key, value in info.items())
-        self.report({"INFO"}, f"backend OK - {text}")
+        connection_job = jobs.ConnectionJob(prefs.backend_mode, prefs.worker_command, checkpoint,
+                                            prefs.model_preset or None, device)
+        connection_status = "testing..."
+        return connection_job
+
+    def _finish(self, job) -> set:
+        global connection_status
+        level, connection_status = _connection_text(job)
+        self.report({level}, f"YoNoSplat: {connection_status}")
+        return {"FINISHED"} if level == "INFO" else {"CANCELLED"}
+
+    def execute(self, context):
+        job = self._start(context)
+        if self.wait:
+            try:
+                job.run_sync()
+            except Exception:  # kept in job.error and reported by _finish
+                pass
+            return self._finish(job)
+        job.start()
+        bpy.app.timers.register(poll_connection_job, first_interval=0.2)
+        self.report({"INFO"}, "YoNoSplat: testing the connection in the background; the answer appears in the "
+                              "add-on's preferences and the system console")
         return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if self.wait or context.window is None:
+            return self.execute(context)
+        self._start(context).start()
+        self._timer = context.window_manager.event_timer_add(0.2, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = connection_job
+        if event.type == "ESC":
+            job.cancel()
+        if event.type != "TIMER" and event.type != "ESC":
+            return {"PASS_THROUGH"}
+        context.workspace.status_text_set(f"YoNoSplat: testing the connection ({job.elapsed:.0f} s, Esc cancels)")
+        if not job.poll():
+            return {"RUNNING_MODAL"} if event.type == "ESC" else {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        context.workspace.status_text_set(None)
+        return self._finish(job)
 
 
 class YONOSPLAT_OT_download_weights(bpy.types.Operator):
@@ -243,5 +319,9 @@ def register():
 
 
 def unregister():
+    if connection_job is not None:
+        connection_job.cancel()
+    if bpy.app.timers.is_registered(poll_connection_job):
+        bpy.app.timers.unregister(poll_connection_job)
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -134,15 +134,17 @@ def _run_in_process(request, progress, cancel) -> ReconstructionOutcome:
 _worker_clients: dict[tuple, Any] = {}
 
 
-def worker_client(argv: list[str]):
-    """A started WorkerClient for this command, kept between runs (the worker keeps its model)."""
+def worker_client(argv: list[str], cancel: threading.Event | None = None):
+    """A started WorkerClient for this command, kept between runs (the worker keeps its model).
+
+    Setting ``cancel`` abandons a start-up that is still waiting for the worker."""
     from yonosplat.worker.client import WorkerClient
 
     key = tuple(argv)
     with _model_cache_lock:
         if key not in _worker_clients:
             close_workers()
-            _worker_clients[key] = WorkerClient(argv)
+            _worker_clients[key] = WorkerClient(argv, cancel=cancel)
         return _worker_clients[key]
 
 
@@ -167,7 +169,7 @@ def _run_in_worker(request, progress, cancel) -> ReconstructionOutcome:
         images = [(name, _encode_png(array)) for name, array in zip(names, arrays)]
     c2w, K = _known_poses(request, names, arrays)
     progress("starting worker", 0.0)
-    client = worker_client(argv)
+    client = worker_client(argv, cancel)
     recon = client.reconstruct(images=images, intrinsics=K, c2w=c2w,
                                options={"prune_threshold": request.prune_threshold},
                                progress=progress, cancel=cancel)
@@ -211,14 +213,14 @@ def _encode_png(array: np.ndarray) -> bytes:
 
 
 def test_connection(backend_mode: str, worker_command: str, checkpoint: str | None,
-                    preset: str | None, device: str) -> dict:
+                    preset: str | None, device: str, cancel: threading.Event | None = None) -> dict:
     """What the backend reports: device, torch version, model; raises with a readable message."""
     backend_path.ensure_backend_importable()
     if backend_mode == "SUBPROCESS":
         argv = shlex.split(worker_command)
         if not argv:
             raise ValueError("the worker command is empty; set it in the preferences")
-        return dict(worker_client(argv).handshake())
+        return dict(worker_client(argv, cancel).handshake(cancel=cancel))
     missing = backend_path.missing_modules()
     if missing:
         raise RuntimeError(f"missing in Blender's Python: {', '.join(missing)}; use 'Install dependencies'")

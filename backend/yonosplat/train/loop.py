@@ -246,9 +246,15 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     log = log or (lambda message: print(message, flush=True))
     main_log = log if ctx.is_main else (lambda message: None)
     try:
-        return _train(s, ctx, device, batches, progress and ctx.is_main, cancel, main_log)
-    finally:
-        ddp.destroy_process_group()
+        result = _train(s, ctx, device, batches, progress and ctx.is_main, cancel, main_log)
+    except BaseException:
+        ddp.destroy_process_group()  # no barrier: another rank may be gone
+        raise
+    # Every rank reaches the end before any tears the group down, so none exits while a
+    # peer's last collective is still in flight.
+    ddp.barrier(ctx)
+    ddp.destroy_process_group()
+    return result
 
 
 def _with_saved_data(s: TrainSettings) -> TrainSettings:

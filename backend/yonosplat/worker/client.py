@@ -206,6 +206,7 @@ class WorkerClient:
     cancel_grace: seconds a cancelled worker gets to stop before it is killed.
     on_stderr: called with each line the worker writes to stderr (its log).
     progress: receives model-loading progress during the initial handshake.
+    cancel: set it to abandon the initial handshake (raises Cancelled; the worker is stopped).
     """
 
     def __init__(
@@ -219,6 +220,7 @@ class WorkerClient:
         cwd: str | os.PathLike | None = None,
         on_stderr: Callable[[str], None] | None = None,
         progress: ProgressCallback | None = None,
+        cancel: threading.Event | None = None,
     ):
         if isinstance(argv, (str, bytes)) or not argv or not all(isinstance(a, str) for a in argv):
             raise InputError(
@@ -238,7 +240,7 @@ class WorkerClient:
         self._conn: _Connection | None = None
         self._info: dict[str, Any] = {}
         self._ids = itertools.count(1)
-        self.handshake(progress=progress)
+        self.handshake(progress=progress, cancel=cancel)
 
     # ------------------------------------------------------------------ public API
 
@@ -262,11 +264,13 @@ class WorkerClient:
         conn = self._conn
         return conn.tail() if conn is not None else ""
 
-    def handshake(self, progress: ProgressCallback | None = None) -> dict[str, Any]:
+    def handshake(self, progress: ProgressCallback | None = None,
+                  cancel: threading.Event | None = None) -> dict[str, Any]:
         """Start the worker if it is not running; return protocol and yonosplat versions,
-        torch version, device and model (the worker loads its model during the first handshake)."""
+        torch version, device and model (the worker loads its model during the first handshake).
+        Setting ``cancel`` stops the wait (raises Cancelled) and ends a worker still starting."""
         with self._lock:
-            self._ensure_started(progress)
+            self._ensure_started(progress, cancel)
             return dict(self._info)
 
     def reconstruct(
