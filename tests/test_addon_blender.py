@@ -386,10 +386,17 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
         folder = out / "a_folder.ply"
         folder.mkdir()
         from scenario_log import error_message
+        from test_edges import _raw_ply
 
         folder_message = error_message(bpy.ops.yonosplat.export_ply, filepath=str(folder))
+        # The same NaN check as the command line (one shared reader).
+        nan_ply = out / "nan.ply"
+        _raw_ply(nan_ply, "scale_2", float("nan"), rows=slice(3, None))
+        before = _data_snapshot()
+        nan_message = error_message(bpy.ops.yonosplat.import_ply, filepath=str(nan_ply))
         return {"import_message": import_message, "unchanged": unchanged, "export_message": export_message,
-                "folder_message": folder_message, "plain": str(plain), "folder": str(folder)}
+                "folder_message": folder_message, "plain": str(plain), "folder": str(folder),
+                "nan_message": nan_message, "nan_unchanged": _data_snapshot() == before}
 
     @scenario("cameras_round_trip")
     def _():
@@ -638,6 +645,8 @@ if __name__ != "__main__":
         message = r["folder_message"]
         assert message and message.count(r["folder"]) == 1 and "is a folder" in message
         assert ".tmp" not in message and "Errno" not in message
+        assert "nan.ply" in r["nan_message"] and "17 NaN or infinite value(s) in scale_*" in r["nan_message"]
+        assert "vertex 3" in r["nan_message"] and r["nan_unchanged"]
 
     def test_cameras_round_trip_through_both_formats(results):
         r = scenario(results, "cameras_round_trip")

@@ -243,3 +243,15 @@ def test_a_bug_is_one_line_and_the_traceback_comes_with_debug(tmp_path):
         assert ("Traceback" in done.stderr) == bool(debug)
         if not debug:
             assert len(done.stderr.strip().splitlines()) == 1 and "--debug" in done.stderr
+
+
+@pytest.mark.parametrize("command", [
+    ["train", "--preset", "tiny", "--data", "missing_data", "--steps", "1"],
+    ["eval", "--preset", "tiny", "--data", "missing_data", "--index", "missing.json"],
+    ["make-data", "--engine", "raycast", "--scenes", "1"],
+])
+def test_commands_that_add_to_their_folder_check_it_first(tmp_path, command):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    # The inputs are missing too: the output is checked before them.
+    one_line_error(yonosplat(*command, "--out", str(blocker / "out")), "a_file", "cannot be created")

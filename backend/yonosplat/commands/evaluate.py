@@ -66,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
         rescale_targets=args.rescale_targets, save_images=args.save_images, limit=args.limit, dtype=args.dtype,
         split=args.split,
     )
+    from ..io.output_set import check_writable
+
+    # metrics.json is rewritten after every scene so an interrupted run keeps what it finished:
+    # the folder is checked first, not replaced as a set.
+    check_writable(args.out)
     model = load_model(args.checkpoint, device=args.device, preset=args.preset, trust_checkpoint=args.trust_checkpoint)
     if not model.info.get("trained", False):
         print(f"warning: the model '{model.info['name']}' is untrained; its metrics mean nothing")

@@ -100,7 +100,10 @@ def _validate(args) -> tuple[int, int]:
 
 
 def run(args) -> int:
+    from ..io.output_set import check_writable
+
     width, height = _validate(args)
+    check_writable(args.out)  # this command adds to --out (existing scenes are kept), so no output set
     if args.engine == "raycast":
         return _run_raycast(args, width, height)
     if importlib.util.find_spec("bpy") is None:

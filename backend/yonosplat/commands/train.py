@@ -86,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
     from ..train.loop import TrainSettings, train
 
     # Every option is named like its TrainSettings field.
+    from ..io.output_set import check_writable
+
+    check_writable(args.out)  # the run folder grows during training (and --resume continues it)
     fields = {f.name for f in dataclasses.fields(TrainSettings)}
     settings = TrainSettings(**{k: v for k, v in vars(args).items() if k in fields})
     settings.data = list(settings.data)

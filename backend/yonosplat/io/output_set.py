@@ -33,6 +33,33 @@ def _nearest_existing(path: Path) -> Path:
     return Path(path.anchor or ".")
 
 
+def check_writable(out: str | os.PathLike, option: str = "--out", expected_bytes: int = 0) -> None:
+    """InputError naming ``out`` and the fix unless a folder can be made (or used) there and written.
+
+    No file may stand at ``out``; the nearest existing ancestor must be a folder in which a
+    file can be created (this catches read-only file systems); the disk must have
+    ``expected_bytes`` free.
+    """
+    out = Path(out).absolute()
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{option} {out}: a file of that name is in the way; give a folder path "
+                         f"(a new or empty folder, or one this command wrote before)")
+    base = _nearest_existing(out.parent)
+    if not base.is_dir():
+        raise InputError(f"{option} {out}: {base} is a file, so the folder cannot be created there; "
+                         f"choose another path")
+    try:
+        probe = tempfile.mkdtemp(prefix=".yonosplat-write-check.", dir=base)
+        os.rmdir(probe)
+    except OSError as exc:
+        raise InputError(f"{option} {out}: cannot write in {base} ({exc.strerror}); choose a writable "
+                         f"folder") from None
+    free = shutil.disk_usage(base).free
+    if expected_bytes and free < expected_bytes:
+        raise InputError(f"{option} {out}: about {expected_bytes / 2**20:.0f} MiB are needed but only "
+                         f"{free / 2**20:.0f} MiB are free on that disk; free some space or choose another disk")
+
+
 class OutputSet:
     """``out``: the folder; ``owned``: glob patterns of the entries the command writes there."""
 
@@ -46,30 +73,14 @@ class OutputSet:
 
     def check(self, expected_bytes: int = 0) -> None:
         """Raise InputError naming ``out`` and the fix if the outputs cannot be written there."""
-        out, option = self.out, self.option
-        if out.exists() and not out.is_dir():
-            raise InputError(f"{option} {out}: a file of that name is in the way; give a folder path "
-                             f"(a new or empty folder, or one this command wrote before)")
-        if out.is_dir():
-            foreign = sorted(p.name for p in out.iterdir() if not p.name.startswith(".") and not self._owns(p.name))
+        check_writable(self.out, self.option, expected_bytes)
+        if self.out.is_dir():
+            foreign = sorted(p.name for p in self.out.iterdir()
+                             if not p.name.startswith(".") and not self._owns(p.name))
             if foreign:
                 shown = ", ".join(foreign[:5]) + (" ..." if len(foreign) > 5 else "")
-                raise InputError(f"{option} {out}: holds files this command did not write ({shown}); the whole "
-                                 f"folder is replaced by the new outputs, so give a new or empty folder")
-        base = _nearest_existing(out.parent)
-        if not base.is_dir():
-            raise InputError(f"{option} {out}: {base} is a file, so the folder cannot be created there; "
-                             f"choose another path")
-        try:
-            probe = tempfile.mkdtemp(prefix=".yonosplat-write-check.", dir=base)
-            os.rmdir(probe)
-        except OSError as exc:
-            raise InputError(f"{option} {out}: cannot write in {base} ({exc.strerror}); choose a writable "
-                             f"folder") from None
-        free = shutil.disk_usage(base).free
-        if expected_bytes and free < expected_bytes:
-            raise InputError(f"{option} {out}: about {expected_bytes / 2**20:.0f} MiB are needed but only "
-                             f"{free / 2**20:.0f} MiB are free on that disk; free some space or choose another disk")
+                raise InputError(f"{self.option} {self.out}: holds files this command did not write ({shown}); the "
+                                 f"whole folder is replaced by the new outputs, so give a new or empty folder")
 
     @contextlib.contextmanager
     def staging(self) -> Iterator[Path]:
