@@ -19,6 +19,7 @@ import pytest
 from addon_release_session import placement_matrix
 from conftest import BLENDER_VERSIONS, blender_python
 from scenario_log import checked, load_results
+from splat_render import look_at_origin, psnr, render
 
 SESSION = Path(__file__).with_name("addon_release_session.py")
 
@@ -106,37 +107,6 @@ def test_import_then_export_reproduces_the_file(release):
             np.testing.assert_allclose(exported[key], source[key], atol=2e-6, err_msg=f"{style} {key}")
 
 
-def _render(cloud, c2w, K, size=(96, 72)):
-    import torch
-
-    from yonosplat.render import rasterize
-    from yonosplat.render.sh import evaluate_sh
-
-    t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in cloud.items()}
-    w2c = torch.as_tensor(np.linalg.inv(c2w)[None], dtype=torch.float32)
-    directions = t["means"] - torch.as_tensor(c2w[:3, 3], dtype=torch.float32)
-    directions = directions / directions.norm(dim=1, keepdim=True)
-    colours = evaluate_sh(t["sh"], directions, 3)
-    image, _, _ = rasterize(t["means"], t["rotations"], t["scales"], t["opacities"], colours, w2c,
-                            torch.as_tensor(K[None], dtype=torch.float32), size[0], size[1])
-    return image[0].numpy().astype(np.float64)
-
-
-def _psnr(a, b):
-    return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
-
-
-def _camera():
-    """An OpenCV camera at (0.2, -0.1, -3.2) looking at the origin."""
-    position = np.array([0.2, -0.1, -3.2])
-    z = -position / np.linalg.norm(position)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, np.cross(z, x), z, position
-    return c2w, np.array([[90.0, 0, 48.0], [0, 90.0, 36.0], [0, 0, 1]])
-
-
 @pytest.mark.parametrize("exported", ["placed_GEOMETRY_NODES", "placed_AUTO", "blender_placed"])
 def test_moved_object_exports_what_the_moved_camera_sees(release, exported):
     """Rotated, moved and scaled in Blender, the export renders through the same moved camera
@@ -149,18 +119,18 @@ def test_moved_object_exports_what_the_moved_camera_sees(release, exported):
         scenario(release, "import_export")
     out = release["_out"]
     source = _read(out / "source.ply")
-    c2w, K = _camera()
+    c2w, K = look_at_origin()
     placement = placement_matrix()
     moved_c2w = placement @ c2w
     moved_c2w[:3, :3] /= np.cbrt(np.linalg.det(placement[:3, :3]))  # a camera keeps unit axes
-    original = _render(source, c2w, K)
+    original = render(source, c2w, K)
     assert original.mean() > 0.05
-    moved = _render(_read(out / f"{exported}.ply"), moved_c2w, K)
-    assert _psnr(moved, original) >= 40.0
+    moved = render(_read(out / f"{exported}.ply"), moved_c2w, K)
+    assert psnr(moved, original) >= 40.0
     # Without the SH turn the view-dependent colour would be wrong: the test can fail.
     unturned = _read(out / f"{exported}.ply")
     unturned["sh"][:, 1:] = source["sh"][:, 1:]
-    assert _psnr(_render(unturned, moved_c2w, K), original) < 35.0
+    assert psnr(render(unturned, moved_c2w, K), original) < 35.0
 
 
 def test_native_object_has_blenders_importer_attributes(release):

@@ -1,7 +1,8 @@
-"""Import/export operators: Gaussian PLY files and camera files (transforms.json, COLMAP text).
+"""Import/export operators: Gaussian splat files (PLY, compressed PLY, SPZ, .splat) and camera
+files (transforms.json, COLMAP text).
 
-PLY goes through the backend's numpy-only ``yonosplat.io.ply`` and the splat object's
-``splats.build_splat_object`` / ``splats.splat_object_to_arrays``; cameras through
+Splat files go through the backend's numpy-only ``yonosplat.io.formats`` and the splat
+object's ``splats.build_splats`` / ``splats.splat_object_to_arrays``; cameras through
 ``camera_files`` (which wraps ``yonosplat.io.cameras``). Every import creates its data
 inside ``scene_builder.scene_transaction``, so a bad file leaves the scene unchanged.
 """
@@ -20,10 +21,6 @@ from . import camera_convert, camera_files, scene_builder
 from .splats import SPLAT_STYLES
 
 
-def _field(cloud, name: str):
-    return cloud[name] if isinstance(cloud, dict) else getattr(cloud, name)
-
-
 def _error_text(exc: BaseException) -> str:
     """The message without Python's decoration ("[Errno 21] ..." and a repeated file name)."""
     if isinstance(exc, OSError) and exc.strerror:
@@ -40,15 +37,11 @@ def _report_error(op, what: str, path: str, exc: BaseException):
     return {"CANCELLED"}
 
 
-class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
-    """Import a 3D Gaussian splatting PLY file as a splat object"""
+class _ImportSplats:
+    """Import a Gaussian splat file as a splat object (the format follows the file's extension)"""
 
-    bl_idname = "yonosplat.import_ply"
-    bl_label = "Import Gaussian PLY"
     bl_options = {"REGISTER", "UNDO"}
 
-    filename_ext = ".ply"
-    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
     z_up: BoolProperty(name="Z-Up", default=False,
                        description="The file is in an OpenCV world (y down): rotate it into Blender's Z-up")
     preview_density: FloatProperty(name="Preview Density", default=0.2, min=0.001, max=1.0)
@@ -56,23 +49,22 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
                               description="Blender's native splats (5.3+) or a geometry-nodes splat mesh")
 
     def execute(self, context):
-        from yonosplat.io.ply import read_ply
+        from yonosplat.io.formats import read_splats
 
         from .splats import build_splats
 
         path = bpy.path.abspath(self.filepath)
         try:
-            cloud = read_ply(path)
+            cloud = read_splats(path)
         except Exception as exc:
             return _report_error(self, "cannot import", path, exc)
-        name = os.path.splitext(os.path.basename(path))[0]
+        name = os.path.basename(path)
+        name = name[: -len(self.filename_ext)] if name.lower().endswith(self.filename_ext) else os.path.splitext(name)[0]
         try:
             with scene_builder.scene_transaction(context.scene):
-                obj = build_splats(
-                    name, context.collection, _field(cloud, "means"), _field(cloud, "scales"),
-                    _field(cloud, "rotations"), _field(cloud, "opacities"), _field(cloud, "sh"),
-                    style=self.splat_style, preview_density=self.preview_density,
-                )
+                obj = build_splats(name, context.collection, cloud.means, cloud.scales, cloud.rotations,
+                                   cloud.opacities, cloud.sh, style=self.splat_style,
+                                   preview_density=self.preview_density)
                 if self.z_up:
                     obj.matrix_world = Matrix(camera_convert.ZUP_FROM_OPENCV.tolist())
         except Exception as exc:
@@ -81,19 +73,12 @@ class YONOSPLAT_OT_import_ply(bpy.types.Operator, ImportHelper):
             other.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        count = len(_field(cloud, "means"))
-        self.report({"INFO"}, f"YoNoSplat: imported {count:,} Gaussians from {path}")
+        self.report({"INFO"}, f"YoNoSplat: imported {cloud.num_gaussians:,} Gaussians from {path}")
         return {"FINISHED"}
 
 
-class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
-    """Export the active Gaussian splat object (the add-on's or Blender's own) as a 3D Gaussian splatting PLY: what you see, with deletions and the object's transform applied"""
-
-    bl_idname = "yonosplat.export_ply"
-    bl_label = "Export Gaussian PLY"
-
-    filename_ext = ".ply"
-    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
+class _ExportSplats:
+    """Export the active Gaussian splat object (the add-on's or Blender's own): what you see, with deletions and the object's transform applied"""
 
     @classmethod
     def poll(cls, context):
@@ -105,7 +90,7 @@ class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
         return True
 
     def execute(self, context):
-        from yonosplat.io.ply import write_ply
+        from yonosplat.io.formats import as_cloud, write_splats
 
         from .splats import splat_object_to_arrays
 
@@ -113,11 +98,32 @@ class YONOSPLAT_OT_export_ply(bpy.types.Operator, ExportHelper):
         obj = context.active_object
         try:
             arrays = splat_object_to_arrays(obj)
-            write_ply(path, **arrays)
+            written = write_splats(path, as_cloud(**arrays))
         except Exception as exc:
             return _report_error(self, f"cannot export {obj.name!r} to", path, exc)
-        self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}")
+        note = f" ({written['quantised']})" if written["quantised"] else ""
+        self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}{note}")
         return {"FINISHED"}
+
+
+def _splat_operators(key: str, extension: str, label: str):
+    """The import and export operator classes of one splat format."""
+    glob = StringProperty(default=f"*{extension}", options={"HIDDEN"})
+    importer = type(f"YONOSPLAT_OT_import_{key}", (_ImportSplats, bpy.types.Operator, ImportHelper), {
+        "__doc__": f"Import a {label} file as a Gaussian splat object",
+        "bl_idname": f"yonosplat.import_{key}", "bl_label": f"Import {label}",
+        "filename_ext": extension, "__annotations__": {"filter_glob": glob}})
+    exporter = type(f"YONOSPLAT_OT_export_{key}", (_ExportSplats, bpy.types.Operator, ExportHelper), {
+        "__doc__": f"Export the active Gaussian splat object as {label}, in world space",
+        "bl_idname": f"yonosplat.export_{key}", "bl_label": f"Export {label}",
+        "filename_ext": extension, "__annotations__": {"filter_glob": glob}})
+    return importer, exporter
+
+
+# (operator key, extension, menu label); ply keeps the operator names it always had.
+SPLAT_FORMATS = (("ply", ".ply", "Gaussian PLY"), ("compressed_ply", ".compressed.ply", "Compressed PLY"),
+                 ("spz", ".spz", "SPZ"), ("splat", ".splat", ".splat"))
+SPLAT_OPERATORS = [cls for key, extension, label in SPLAT_FORMATS for cls in _splat_operators(key, extension, label)]
 
 
 CAMERA_FORMATS = [
@@ -185,16 +191,18 @@ class YONOSPLAT_OT_export_cameras(bpy.types.Operator, ExportHelper):
 
 
 def _menu_import(self, context):
-    self.layout.operator(YONOSPLAT_OT_import_ply.bl_idname, text="Gaussian Splats (.ply)")
+    for (key, extension, label) in SPLAT_FORMATS:
+        self.layout.operator(f"yonosplat.import_{key}", text=f"Gaussian Splats, {label} ({extension})")
     self.layout.operator(YONOSPLAT_OT_import_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
 
 
 def _menu_export(self, context):
-    self.layout.operator(YONOSPLAT_OT_export_ply.bl_idname, text="Gaussian Splats (.ply)")
+    for (key, extension, label) in SPLAT_FORMATS:
+        self.layout.operator(f"yonosplat.export_{key}", text=f"Gaussian Splats, {label} ({extension})")
     self.layout.operator(YONOSPLAT_OT_export_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
 
 
-classes = (YONOSPLAT_OT_import_ply, YONOSPLAT_OT_export_ply, YONOSPLAT_OT_import_cameras, YONOSPLAT_OT_export_cameras)
+classes = (*SPLAT_OPERATORS, YONOSPLAT_OT_import_cameras, YONOSPLAT_OT_export_cameras)
 
 
 def register():

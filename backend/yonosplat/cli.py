@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "make_data",
     "evaluate",
     "render",
+    "convert",
 ]
 
 

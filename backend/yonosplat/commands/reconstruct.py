@@ -14,7 +14,7 @@ from ..io.atomic import atomic_write
 from ..io.output_set import OutputSet
 
 # What `reconstruct` writes into --out (the folder is replaced by a new set as a whole).
-OUTPUTS = ("gaussians.ply", "transforms.json", "colmap", "preview.png", "report.json")
+OUTPUTS = ("gaussians.*", "transforms.json", "colmap", "preview.png", "report.json")
 # A generous size of the outputs per input view: one Gaussian per pixel of a 256x256
 # network input with SH degree 3 (62 float32 numbers each) in the PLY.
 BYTES_PER_VIEW = 256 * 256 * 62 * 4
@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-intrinsics", action="store_true", help="ignore the intrinsics in --cameras (predict focal)")
     add_model_arguments(p)
     p.add_argument("--prune", type=float, default=0.005, help="drop Gaussians below this opacity (default 0.005)")
+    p.add_argument("--format", default="ply", choices=["ply", "compressed-ply", "spz", "splat"],
+                   help="file format of the Gaussians (default ply: gaussians.ply; compressed-ply, spz and splat "
+                        "quantise, splat also drops the SH bands)")
     p.add_argument("--refine", type=int, default=0, metavar="STEPS",
                    help="post-optimise context poses, means and colours for STEPS Adam steps (paper: 200)")
     p.set_defaults(func=run)
@@ -105,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {warning}")
     warn_if_empty(scene)
     with outputs.staging() as folder:
-        write_outputs(scene, folder, load_seconds)
+        written = write_outputs(scene, folder, load_seconds, splat_format=args.format)
+    if written["quantised"]:
+        print(f"note: {written['quantised']}")
     print(f"{_count(scene.num_gaussians, 'Gaussian')} from {_count(scene.num_views, 'view')} -> {args.out}")
     return 0
 
@@ -121,20 +126,29 @@ def warn_if_empty(scene) -> None:
               f"(--prune); lower it to keep some")
 
 
-def write_outputs(scene, out: Path, model_load_seconds: float | None = None) -> None:
-    """gaussians.ply, transforms.json + colmap/, preview.png and report.json in `out`."""
+def write_outputs(scene, out: Path, model_load_seconds: float | None = None, splat_format: str = "ply") -> dict:
+    """gaussians.<format>, transforms.json + colmap/, preview.png and report.json in `out`;
+    returns what the splat format quantised ({"format", "quantised"})."""
     from ..io.cameras import write_camera_files
+    from ..io.formats import FORMATS, as_cloud, write_splats
     from ..io.ply import write_ply
     from ..render import render_preview
 
     out.mkdir(parents=True, exist_ok=True)
-    write_ply(out / "gaussians.ply", scene)
+    splat_file = out / f"gaussians{FORMATS[splat_format]}"
+    if splat_format == "ply":  # from the covariances, so scales and rotations reproduce them exactly
+        write_ply(splat_file, scene)
+        written = {"format": "PLY", "quantised": None}
+    else:
+        written = write_splats(splat_file, as_cloud(scene))
     write_camera_files(out, scene, scene.sources)
     render_preview(scene, out / "preview.png")
     report = dict(scene.info)
     if model_load_seconds is not None:
         report.setdefault("timings", {})["model_load_s"] = model_load_seconds
     report.update({"inputs": scene.sources, "poses_given": scene.poses_given,
-                   "intrinsics_given": scene.intrinsics_given, "sh_degree": scene.sh_degree})
+                   "intrinsics_given": scene.intrinsics_given, "sh_degree": scene.sh_degree,
+                   "gaussians_file": {"name": splat_file.name, **written}})
     with atomic_write(out / "report.json", "w") as handle:
         json.dump(report, handle, indent=2)
+    return written

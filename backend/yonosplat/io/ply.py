@@ -225,12 +225,17 @@ def read_ply(path: str | os.PathLike) -> GaussianCloud:
         raise InputError(f"{path}: no such file; pass the path of a Gaussian splat .ply") from None
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder; pass the path of a Gaussian splat .ply") from None
-    fmt, elements, body_start = _parse_header(path, raw)
+    fmt, elements, body_start = parse_ply_header(path, raw)
+    if any(name == "vertex" and any(p == "packed_position" for p, _ in props) for name, _, props in elements):
+        from .compressed_ply import read_compressed_ply  # a compressed PLY behind a plain .ply name
+
+        return read_compressed_ply(path, raw)
     vertex = _read_vertex_element(path, raw, fmt, elements, body_start)
     return _to_cloud(path, vertex)
 
 
-def _parse_header(path: Path, raw: bytes):
+def parse_ply_header(path: Path, raw: bytes):
+    """(format, [[element, count, [(property, type)]]], offset of the body), or InputError naming the file."""
     if not raw.startswith(b"ply"):
         raise InputError(f"{path}: not a PLY file (it does not start with 'ply'); pass a Gaussian splat .ply")
     end = raw.find(b"end_header", 0, _HEADER_LIMIT)

@@ -1,0 +1,40 @@
+"""`yonosplat convert IN OUT`: one Gaussian splat file format to another."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from ..io.formats import FORMATS
+
+    p = subparsers.add_parser(
+        "convert", help="convert a Gaussian splat file between formats",
+        description="Convert between Gaussian splat formats; the format comes from each file's extension "
+                    f"({', '.join(FORMATS.values())}; a .ply that holds a compressed PLY is recognised by its "
+                    "header). Says what the target format quantises or drops.")
+    p.add_argument("input", type=Path, help="the splat file to read")
+    p.add_argument("output", type=Path, help="the file to write (its extension picks the format)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+    from ..io.formats import format_of, read_splats, write_splats
+
+    format_of(args.output)  # an unknown target is reported before anything is read
+    if args.output.is_dir():
+        raise InputError(f"{args.output}: is a folder; give the output file's name")
+    if args.output.resolve() == args.input.resolve():
+        raise InputError(f"{args.output}: input and output are the same file; choose another output name")
+    start = time.perf_counter()
+    cloud = read_splats(args.input)
+    report = write_splats(args.output, cloud)
+    seconds = time.perf_counter() - start
+    print(f"{cloud.num_gaussians:,} Gaussians (SH degree {cloud.sh_degree}) -> {args.output} "
+          f"({report['format']}, {args.output.stat().st_size / 2**20:.2f} MiB, {seconds:.2f} s)")
+    if report["quantised"]:
+        print(f"note: {report['quantised']}")
+    return 0

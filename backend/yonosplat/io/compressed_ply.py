@@ -1,0 +1,198 @@
+"""PlayCanvas / SuperSplat compressed PLY (``.compressed.ply``), numpy only.
+
+A PLY with three elements: ``chunk`` (per 256 splats: float bounds of position, log
+scale and base colour), ``vertex`` (four uint32 words a splat) and an optional ``sh``
+(one uchar per f_rest, in the standard channel-major order). Within its chunk's bounds
+a splat stores position and log scale as 11/10/11 bits, its base colour (0.5 + SH_C0 *
+f_dc) and opacity as 8 bits each, and its rotation as the index of the largest
+quaternion component plus 10 bits for each of the other three. SH rest coefficients are
+stored as trunc((f / 8 + 0.5) * 256). Axes are the PLY's (no conversion).
+
+Splats keep their order (the chunks are consecutive runs of 256); SuperSplat sorts them
+along a Morton curve first, which tightens the bounds. Either way, the file reads back.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..reconstruction import SH_C0
+from .atomic import atomic_write
+from .ply import GaussianCloud, parse_ply_header
+
+CHUNK = 256
+CHUNK_PROPERTIES = ("min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
+                    "min_scale_x", "min_scale_y", "min_scale_z", "max_scale_x", "max_scale_y", "max_scale_z",
+                    "min_r", "min_g", "min_b", "max_r", "max_g", "max_b")
+VERTEX_PROPERTIES = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
+_ROTATION_SCALE = np.sqrt(2.0) * 0.5  # the three smaller components lie in [-1/sqrt2, 1/sqrt2]
+
+
+def is_compressed_ply(header_text: str) -> bool:
+    return "element chunk" in header_text and "packed_position" in header_text
+
+
+# ---------------------------------------------------------------------------------------- writing
+
+def _chunk_bounds(values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-chunk min and max of (N, C) values; the last chunk may be partial."""
+    chunks = -(-n // CHUNK)
+    padded = np.concatenate([values, np.repeat(values[-1:], chunks * CHUNK - n, axis=0)])
+    blocks = padded.reshape(chunks, CHUNK, -1)
+    return blocks.min(axis=1), blocks.max(axis=1)
+
+
+def _unit_in_chunk(values, low, high) -> np.ndarray:
+    """(values - min) / (max - min) per chunk, 0 for a flat range, clipped to [0, 1]."""
+    chunk_of = np.arange(len(values)) // CHUNK
+    low, high = low[chunk_of], high[chunk_of]
+    span = high - low
+    out = np.where(span < 1e-5, 0.0, (values - low) / np.where(span < 1e-5, 1.0, span))
+    return np.clip(out, 0.0, 1.0)
+
+
+def _unorm(values: np.ndarray, bits: int) -> np.ndarray:
+    top = (1 << bits) - 1
+    return np.clip(np.floor(values * top + 0.5), 0, top).astype(np.uint32)
+
+
+def _pack_11_10_11(unit: np.ndarray) -> np.ndarray:
+    return (_unorm(unit[:, 0], 11) << 21) | (_unorm(unit[:, 1], 10) << 11) | _unorm(unit[:, 2], 11)
+
+
+def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
+    """Write ``cloud`` as a compressed PLY (atomically); returns what was quantised."""
+    n = cloud.num_gaussians
+    if n == 0:
+        raise InputError(f"{path}: there are no Gaussians to write; a compressed PLY needs at least one")
+    means = np.asarray(cloud.means, dtype=np.float64)
+    log_scales = np.clip(np.log(np.maximum(np.asarray(cloud.scales, dtype=np.float64), 1e-30)), -20.0, 20.0)
+    colours = np.asarray(cloud.sh[:, 0], dtype=np.float64) * SH_C0 + 0.5
+    bounds = [_chunk_bounds(values, n) for values in (means, log_scales, colours)]
+
+    quats = np.asarray(cloud.rotations, dtype=np.float64)
+    quats = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
+    largest = np.argmax(np.abs(quats), axis=1)
+    quats *= np.where(np.take_along_axis(quats, largest[:, None], 1) < 0, -1.0, 1.0)
+    rotation = largest.astype(np.uint32)
+    for i in range(4):
+        field = _unorm(quats[:, i] * _ROTATION_SCALE + 0.5, 10)
+        rotation = np.where(largest != i, (rotation << 10) | field, rotation)
+
+    colour_unit = _unit_in_chunk(colours, *bounds[2])
+    colour = ((_unorm(colour_unit[:, 0], 8) << 24) | (_unorm(colour_unit[:, 1], 8) << 16)
+              | (_unorm(colour_unit[:, 2], 8) << 8) | _unorm(np.asarray(cloud.opacities, dtype=np.float64), 8))
+    vertex = np.stack([_pack_11_10_11(_unit_in_chunk(means, *bounds[0])), rotation,
+                       _pack_11_10_11(_unit_in_chunk(log_scales, *bounds[1])), colour], axis=1).astype("<u4")
+    chunks = np.concatenate([bounds[0][0], bounds[0][1], bounds[1][0], bounds[1][1], bounds[2][0], bounds[2][1]],
+                            axis=1).astype("<f4")
+
+    rest_count = 3 * (cloud.sh.shape[1] - 1)
+    header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (compressed PLY)",
+              f"element chunk {len(chunks)}", *(f"property float {p}" for p in CHUNK_PROPERTIES),
+              f"element vertex {n}", *(f"property uint {p}" for p in VERTEX_PROPERTIES)]
+    sh_bytes = b""
+    if rest_count:
+        rest = np.asarray(cloud.sh[:, 1:], dtype=np.float64).transpose(0, 2, 1).reshape(n, rest_count)
+        sh_bytes = np.clip(np.trunc((rest / 8.0 + 0.5) * 256.0), 0, 255).astype(np.uint8).tobytes()
+        header += [f"element sh {n}", *(f"property uchar f_rest_{i}" for i in range(rest_count))]
+    header.append("end_header")
+    with atomic_write(path, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(chunks.tobytes())
+        handle.write(vertex.tobytes())
+        handle.write(sh_bytes)
+    return {"format": "compressed PLY", "quantised": "positions and log scales to 11/10/11 bits within each chunk "
+            "of 256, colours and opacities to 8 bits, rotations to 10 bits a component, SH to 8 bits"}
+
+
+# ---------------------------------------------------------------------------------------- reading
+
+def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> GaussianCloud:
+    """Read a compressed PLY (the caller may pass the bytes it already read)."""
+    path = Path(path)
+    if raw is None:
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such file; pass the path of a .compressed.ply") from None
+    fmt, elements, body_start = parse_ply_header(path, raw)
+    if fmt != "binary_little_endian":
+        raise InputError(f"{path}: a compressed PLY must be binary little endian, this one is {fmt}")
+    by_name = {name: (count, props) for name, count, props in elements}
+    for name, wanted in (("chunk", CHUNK_PROPERTIES[:12]), ("vertex", VERTEX_PROPERTIES)):
+        if name not in by_name:
+            raise InputError(f"{path}: no '{name}' element; not a compressed PLY")
+        missing = [p for p in wanted if p not in [q for q, _ in by_name[name][1]]]
+        if missing:
+            raise InputError(f"{path}: the '{name}' element lacks {', '.join(missing)}; not a compressed PLY")
+    tables, offset = {}, body_start
+    for name, count, props in elements:
+        if any(isinstance(t, tuple) for _, t in props):
+            raise InputError(f"{path}: element {name!r} has list properties; not a compressed PLY")
+        dtype = np.dtype([(p, "<" + t) for p, t in props])
+        if len(raw) - offset < dtype.itemsize * count:
+            raise InputError(f"{path}: the file is truncated: element {name!r} promises {count:,} rows "
+                             f"({dtype.itemsize * count:,} bytes) but only {len(raw) - offset:,} bytes follow")
+        tables[name] = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
+        offset += dtype.itemsize * count
+    chunk, vertex = tables["chunk"], tables["vertex"]
+    n = len(vertex)
+    if len(chunk) != -(-n // CHUNK):
+        raise InputError(f"{path}: {len(chunk)} chunks for {n:,} splats; a compressed PLY has one chunk per "
+                         f"{CHUNK} splats ({-(-n // CHUNK)} here); the file is corrupt")
+    chunk_of = np.arange(n) // CHUNK
+
+    def lerp(prefix: str, packed):  # 11/10/11 bits: x at bit 21, y at 11, z at 0
+        out = np.empty((n, 3))
+        for column, (axis, width, at) in enumerate(zip("xyz", (11, 10, 11), (21, 11, 0))):
+            low = chunk[f"min_{prefix}{axis}"].astype(np.float64)[chunk_of]
+            high = chunk[f"max_{prefix}{axis}"].astype(np.float64)[chunk_of]
+            unit = ((packed >> at) & ((1 << width) - 1)) / float((1 << width) - 1)
+            out[:, column] = low + (high - low) * unit
+        return out
+
+    means = lerp("", vertex["packed_position"].astype(np.uint32))
+    log_scales = lerp("scale_", vertex["packed_scale"].astype(np.uint32))
+
+    rotation = vertex["packed_rotation"].astype(np.uint32)
+    largest = rotation >> 30
+    quats = np.zeros((n, 4))
+    rest = rotation.copy()
+    for i in (3, 2, 1, 0):
+        take = largest != i
+        quats[:, i] = np.where(take, ((rest & 1023) / 1023.0 - 0.5) / _ROTATION_SCALE, 0.0)
+        rest = np.where(take, rest >> 10, rest)
+    quats[np.arange(n), largest] = np.sqrt(np.maximum(0.0, 1.0 - np.sum(quats * quats, axis=1)))
+
+    packed = vertex["packed_color"].astype(np.uint32)
+    unit = np.stack([(packed >> s) & 255 for s in (24, 16, 8)], axis=1) / 255.0
+    names = [p for p, _ in by_name["chunk"][1]]
+    if "min_r" in names:
+        low = np.stack([chunk[f"min_{c}"] for c in "rgb"], axis=1).astype(np.float64)[chunk_of]
+        high = np.stack([chunk[f"max_{c}"] for c in "rgb"], axis=1).astype(np.float64)[chunk_of]
+        unit = low + (high - low) * unit
+    opacities = (packed & 255) / 255.0
+
+    coefficients = 1
+    sh_rest = None
+    if "sh" in tables:
+        sh_table = tables["sh"]
+        count = len(sh_table.dtype.names)
+        if count not in (9, 24, 45) or len(sh_table) != n:
+            raise InputError(f"{path}: the 'sh' element has {count} properties and {len(sh_table):,} rows; "
+                             f"9, 24 or 45 properties and one row per splat ({n:,}) were expected")
+        values = np.stack([sh_table[f"f_rest_{i}"] for i in range(count)], axis=1).astype(np.float64)
+        normalised = np.where(values == 0, 0.0, np.where(values == 255, 1.0, (values + 0.5) / 256.0))
+        coefficients = count // 3 + 1
+        sh_rest = ((normalised - 0.5) * 8.0).reshape(n, 3, coefficients - 1).transpose(0, 2, 1)
+    sh = np.empty((n, coefficients, 3), dtype=np.float32)
+    sh[:, 0] = (unit - 0.5) / SH_C0
+    if sh_rest is not None:
+        sh[:, 1:] = sh_rest
+    return GaussianCloud(means=means.astype(np.float32), scales=np.exp(log_scales).astype(np.float32),
+                         rotations=quats.astype(np.float32), opacities=opacities.astype(np.float32), sh=sh)

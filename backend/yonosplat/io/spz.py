@@ -1,0 +1,234 @@
+"""Niantic SPZ Gaussian splat files, numpy only (written from the format description of
+nianticlabs/spz; no code taken from it).
+
+Layout: a 16-byte header (magic "NGSP", version, point count, SH degree, fractional
+bits, flags, reserved), then, per attribute for all points: positions as 24-bit fixed
+point (3 bytes each), alpha (1 byte, activated opacity), colour (3 bytes, the SH DC band
+scaled by 0.15), log scales (3 bytes, (s + 10) * 16), rotation and the higher SH bands
+(1 byte per coefficient, 5 bits kept for degree 1 and 4 for the rest). Versions 1-3
+gzip the whole stream; version 4 has a 32-byte header and a zstd stream per attribute.
+Rotations are the x, y, z of a w >= 0 quaternion in version 2, and "smallest three"
+(2 bits for the largest component, 10 bits for each other) from version 3.
+
+SPZ stores right-up-back (RUB) axes; PLY files and this package use right-down-forward
+(RDF, OpenCV): both turn y and z around, so positions, rotations and SH flip signs.
+This module writes version 3 (gzip: read by every SPZ reader) and reads 2 to 4.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .atomic import atomic_write
+from .checks import require_finite
+from .ply import GaussianCloud
+
+MAGIC = 0x5053474E  # "NGSP" little endian
+WRITE_VERSION = 3
+COLOR_SCALE = 0.15
+SH1_BITS, SH_REST_BITS = 5, 4
+MAX_FRACTIONAL_BITS = 12  # 1/4096 units; fewer where the scene is too large for 24 bits
+_SQRT1_2 = np.float64(np.sqrt(0.5))
+
+# RDF <-> RUB: y and z change sign. For quaternions (x, y, z part) and for each SH
+# coefficient, the sign of the basis function under (x, y, z) -> (x, -y, -z).
+_FLIP_POSITION = np.array([1.0, -1.0, -1.0])
+_FLIP_SH = np.array([-1, -1, 1,  # y, z, x
+                     -1, 1, 1, -1, 1,  # xy, yz, 3z^2-1, xz, x^2-y^2
+                     -1, 1, -1, -1, 1, -1, 1], dtype=np.float64)
+
+
+def _u8(values: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(values), 0, 255).astype(np.uint8)
+
+
+def _quantize_sh(values: np.ndarray, bits: int) -> np.ndarray:
+    bucket = 1 << (8 - bits)
+    q = np.round(values * 128.0) + 128.0
+    q = np.floor((q + bucket // 2) / bucket) * bucket
+    return np.clip(q, 0, 255).astype(np.uint8)
+
+
+def _encode_smallest_three(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions in x, y, z, w order -> (N, 4) bytes."""
+    largest = np.argmax(np.abs(q), axis=1)
+    negate = np.take_along_axis(q, largest[:, None], 1)[:, 0] < 0
+    packed = largest.astype(np.uint32)
+    for i in range(4):  # the other components, in index order, 10 bits each
+        keep = largest != i
+        negative = (q[:, i] < 0) ^ negate
+        magnitude = np.floor(511.0 * np.abs(q[:, i]) / _SQRT1_2 + 0.5).astype(np.uint32)
+        field = (negative.astype(np.uint32) << 9) | np.minimum(magnitude, 511)
+        packed = np.where(keep, (packed << 10) | field, packed)
+    return packed.astype("<u4").view(np.uint8).reshape(-1, 4)
+
+
+def _decode_smallest_three(raw: np.ndarray) -> np.ndarray:
+    packed = raw.reshape(-1, 4).copy().view("<u4")[:, 0].astype(np.uint32)
+    largest = packed >> 30
+    q = np.zeros((len(packed), 4))
+    rest = packed.copy()
+    for i in (3, 2, 1, 0):  # the last component written sits in the lowest bits
+        take = largest != i
+        value = _SQRT1_2 * (rest & 511) / 511.0
+        value = np.where((rest >> 9) & 1, -value, value)
+        q[:, i] = np.where(take, value, 0.0)
+        rest = np.where(take, rest >> 10, rest)
+    missing = np.sqrt(np.maximum(0.0, 1.0 - np.sum(q * q, axis=1)))
+    q[np.arange(len(q)), largest] = missing
+    return q
+
+
+def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: int = 6) -> dict:
+    """Write ``cloud`` as SPZ version 3 (atomically); returns what was quantised, for messages."""
+    path = Path(path)
+    n = cloud.num_gaussians
+    degree = cloud.sh_degree
+    means = np.asarray(cloud.means, dtype=np.float64) * _FLIP_POSITION
+    extent = float(np.abs(means).max()) if n else 0.0
+    fractional_bits = MAX_FRACTIONAL_BITS
+    while fractional_bits > 0 and extent * (1 << fractional_bits) >= (1 << 23) - 1:
+        fractional_bits -= 1
+    if extent * (1 << fractional_bits) >= (1 << 23) - 1:
+        raise InputError(f"{path}: a position reaches {extent:g}, beyond what SPZ's 24-bit fixed point holds "
+                         f"({(1 << 23) - 1:,} units); scale the scene down first")
+    fixed = np.round(means * (1 << fractional_bits)).astype(np.int64) & 0xFFFFFF
+    positions = fixed.astype("<u4").view(np.uint8).reshape(n, 3, 4)[:, :, :3]
+
+    opacities = np.asarray(cloud.opacities, dtype=np.float64)
+    alphas = _u8(opacities * 255.0)
+    colors = _u8(np.asarray(cloud.sh[:, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
+    log_scales = np.log(np.maximum(np.asarray(cloud.scales, dtype=np.float64), 1e-30))
+    scales = _u8((log_scales + 10.0) * 16.0)
+    w, x, y, z = np.asarray(cloud.rotations, dtype=np.float64).T
+    xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
+    xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
+    rotations = _encode_smallest_three(xyzw)
+    rest = np.asarray(cloud.sh[:, 1:], dtype=np.float64) * _FLIP_SH[: cloud.sh.shape[1] - 1, None]
+    sh = np.empty(rest.shape, dtype=np.uint8)
+    if degree:
+        sh[:, :3] = _quantize_sh(rest[:, :3], SH1_BITS)
+        sh[:, 3:] = _quantize_sh(rest[:, 3:], SH_REST_BITS)
+
+    header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
+    body = b"".join(np.ascontiguousarray(a).tobytes() for a in (positions, alphas, colors, scales, rotations, sh))
+    with atomic_write(path, "wb") as handle:
+        handle.write(gzip.compress(header + body, compresslevel=compression_level, mtime=0))
+    return {"format": "spz", "quantised": f"positions to 1/{1 << fractional_bits}, colours and opacities to "
+            f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH1_BITS}/{SH_REST_BITS} bits"}
+
+
+def read_spz(path: str | os.PathLike) -> GaussianCloud:
+    """Read an SPZ file (versions 2 and 3 with gzip, 4 with zstd) into a GaussianCloud (PLY axes)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file; pass the path of an .spz file") from None
+    if raw[:4] == b"NGSP":
+        return _read_v4(path, raw)
+    try:
+        data = gzip.decompress(raw)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise InputError(f"{path}: not an SPZ file (neither gzip nor an 'NGSP' header: {exc}); pass a real .spz "
+                         f"file or re-export it") from None
+    if len(data) < 16:
+        raise InputError(f"{path}: the SPZ stream is only {len(data)} bytes; the file is truncated")
+    magic, version, n, degree, fractional_bits, flags, _ = struct.unpack("<IIIBBBB", data[:16])
+    _check_header(path, magic, version, degree, (2, 3))
+    rotation_bytes = 4 if version >= 3 else 3
+    sizes = _stream_sizes(n, degree, rotation_bytes)
+    needed = 16 + sum(sizes)
+    if len(data) < needed:
+        raise InputError(f"{path}: the header promises {n:,} splats ({needed:,} bytes) but the data holds "
+                         f"{len(data):,}; the file is truncated or its count is wrong")
+    streams, offset = [], 16
+    for size in sizes:
+        streams.append(np.frombuffer(data, dtype=np.uint8, count=size, offset=offset))
+        offset += size
+    return _decode(path, n, degree, fractional_bits, rotation_bytes, streams)
+
+
+def _check_header(path, magic, version, degree, versions) -> None:
+    if magic != MAGIC:
+        raise InputError(f"{path}: wrong magic number {magic:#010x} (SPZ files start with 'NGSP'); not an SPZ file")
+    if version not in versions:
+        raise InputError(f"{path}: SPZ version {version} is not supported (this reader knows 2, 3 and 4)")
+    if degree > 3:
+        raise InputError(f"{path}: SH degree {degree} in the header; SPZ holds degrees 0 to 3")
+
+
+def _stream_sizes(n: int, degree: int, rotation_bytes: int) -> list[int]:
+    coefficients = (degree + 1) ** 2 - 1
+    return [n * 9, n, n * 3, n * 3, n * rotation_bytes, n * coefficients * 3]
+
+
+def _read_v4(path: Path, raw: bytes) -> GaussianCloud:
+    if len(raw) < 32:
+        raise InputError(f"{path}: the SPZ header is cut short ({len(raw)} bytes); the file is truncated")
+    magic, version, n, degree, fractional_bits, flags, num_streams, toc = struct.unpack("<IIIBBBBI", raw[:20])
+    _check_header(path, magic, version, degree, (4,))
+    sizes = [s for s in _stream_sizes(n, degree, 4) if s]
+    if num_streams != len(sizes) or toc < 32 or toc + 16 * num_streams > len(raw):
+        raise InputError(f"{path}: the SPZ stream table does not match {n:,} splats of SH degree {degree}; "
+                         f"the file is corrupt")
+    try:
+        import zstandard
+    except ImportError:
+        raise InputError(f"{path}: this SPZ is version 4 (zstd streams); reading it needs the 'zstandard' "
+                         f"package (pip install zstandard)") from None
+    decompressor = zstandard.ZstdDecompressor()
+    streams, offset = [], toc + 16 * num_streams
+    for index, expected in enumerate(sizes):
+        compressed, uncompressed = struct.unpack_from("<QQ", raw, toc + 16 * index)
+        if uncompressed != expected or offset + compressed > len(raw):
+            raise InputError(f"{path}: SPZ stream {index} does not match the header's {n:,} splats; the file is "
+                             f"truncated or corrupt")
+        try:
+            data = decompressor.decompress(raw[offset: offset + compressed], max_output_size=expected)
+        except zstandard.ZstdError as exc:
+            raise InputError(f"{path}: SPZ stream {index} cannot be decompressed ({exc}); the file is corrupt") \
+                from None
+        if len(data) != expected:
+            raise InputError(f"{path}: SPZ stream {index} holds {len(data):,} bytes, {expected:,} expected")
+        streams.append(np.frombuffer(data, dtype=np.uint8))
+        offset += compressed
+    if degree == 0:
+        streams.append(np.zeros(0, dtype=np.uint8))
+    return _decode(path, n, degree, fractional_bits, 4, streams)
+
+
+def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianCloud:
+    positions, alphas, colors, scales, rotations, sh = streams
+    triples = np.zeros((n * 3, 4), dtype=np.uint8)
+    triples[:, :3] = positions.reshape(n * 3, 3)
+    fixed = triples.view("<i4")[:, 0]
+    fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)  # sign extension of 24 bits
+    means = fixed.reshape(n, 3) / float(1 << fractional_bits) * _FLIP_POSITION
+    if rotation_bytes == 4:
+        xyzw = _decode_smallest_three(rotations)
+    else:
+        xyz = rotations.reshape(n, 3) / 127.5 - 1.0
+        xyzw = np.concatenate([xyz, np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz * xyz, axis=1)))[:, None]], axis=1)
+    x, y, z, w = xyzw.T
+    quats = np.stack([w, x, -y, -z], axis=1)  # RUB -> RDF
+    quats /= np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
+    coefficients = (degree + 1) ** 2
+    out_sh = np.empty((n, coefficients, 3), dtype=np.float32)
+    out_sh[:, 0] = (colors.reshape(n, 3) / 255.0 - 0.5) / COLOR_SCALE
+    if degree:
+        rest = (sh.reshape(n, coefficients - 1, 3).astype(np.float64) - 128.0) / 128.0
+        out_sh[:, 1:] = rest * _FLIP_SH[: coefficients - 1, None]
+    cloud = GaussianCloud(means=means.astype(np.float32),
+                          scales=np.exp(scales.reshape(n, 3) / 16.0 - 10.0).astype(np.float32),
+                          rotations=quats.astype(np.float32), opacities=(alphas / 255.0).astype(np.float32),
+                          sh=out_sh)
+    require_finite(str(path), "positions", cloud.means, item="splat")
+    return cloud

@@ -1,0 +1,46 @@
+"""Renders of Gaussian arrays with the backend rasterizer, for tests that compare files
+through what they show (order-independent, and in the units a user sees)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+FIELDS = ("means", "scales", "rotations", "opacities", "sh")
+
+
+def arrays_of(cloud) -> dict:
+    """float64 arrays of a GaussianCloud or a dict."""
+    get = cloud.get if isinstance(cloud, dict) else (lambda key: getattr(cloud, key))
+    return {key: np.asarray(get(key), dtype=np.float64) for key in FIELDS}
+
+
+def look_at_origin(position=(0.2, -0.1, -3.2), focal=90.0, size=(96, 72)):
+    """(OpenCV c2w, K) of a camera at ``position`` looking at the origin."""
+    position = np.asarray(position, dtype=np.float64)
+    z = -position / np.linalg.norm(position)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, np.cross(z, x), z, position
+    return c2w, np.array([[focal, 0, size[0] / 2], [0, focal, size[1] / 2], [0, 0, 1]])
+
+
+def render(cloud, c2w, K, size=(96, 72)) -> np.ndarray:
+    import torch
+
+    from yonosplat.render import rasterize
+    from yonosplat.render.sh import evaluate_sh
+
+    t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in arrays_of(cloud).items()}
+    directions = t["means"] - torch.as_tensor(c2w[:3, 3], dtype=torch.float32)
+    directions = directions / directions.norm(dim=1, keepdim=True)
+    degree = int(round(np.sqrt(t["sh"].shape[1]))) - 1
+    colours = evaluate_sh(t["sh"], directions, degree)
+    image, _, _ = rasterize(t["means"], t["rotations"], t["scales"], t["opacities"], colours,
+                            torch.as_tensor(np.linalg.inv(c2w)[None], dtype=torch.float32),
+                            torch.as_tensor(K[None], dtype=torch.float32), size[0], size[1])
+    return image[0].numpy().astype(np.float64)
+
+
+def psnr(a, b) -> float:
+    return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
