@@ -169,6 +169,29 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
         return {"theirs": [(n, t) for n, (t, _) in a.items()], "ours": [(n, t) for n, (t, _) in b.items()],
                 "differences": differences, "their_type": theirs.data.type, "our_type": ours.data.type}
 
+    @scenario("formats")
+    def _():
+        """Every splat format through the add-on's own operators, and Blender 5.3's SPZ importer."""
+        record = {}
+        for key, extension in (("spz", ".spz"), ("compressed_ply", ".compressed.ply"), ("splat", ".splat")):
+            before = _snapshot()
+            bpy.ops.yonosplat.import_ply(filepath=str(source))
+            obj = new_objects(before)[0]
+            select_only(obj)
+            exported = out / f"exported{extension}"
+            getattr(bpy.ops.yonosplat, f"export_{key}")(filepath=str(exported))
+            before = _snapshot()
+            getattr(bpy.ops.yonosplat, f"import_{key}")(filepath=str(exported))
+            record[key] = {"type": new_objects(before)[0].type, "size": exported.stat().st_size}
+        if native:  # Blender's own reader of our SPZ, beside its reader of the source PLY
+            for label, operator, path in (("blender_spz", bpy.ops.wm.spz_import, out / "exported.spz"),
+                                          ("blender_ply", bpy.ops.wm.ply_import, source)):
+                before = _snapshot()
+                operator(filepath=str(path))
+                attributes = _attributes(new_objects(before)[0])
+                np.savez(out / f"{label}.npz", **{name: values for name, (_, values) in attributes.items()})
+        return record
+
     @scenario("cameras_round_trip")
     def _():
         cams = []

@@ -89,9 +89,9 @@ def test_reconstruct_failure_names_the_image_and_changes_nothing(release):
 
 
 def _read(path):
-    from yonosplat.io.ply import read_ply
+    from yonosplat.io.formats import read_splats
 
-    cloud = read_ply(path)
+    cloud = read_splats(path)
     return {k: np.asarray(getattr(cloud, k), dtype=np.float64) for k in ("means", "scales", "rotations", "opacities", "sh")}
 
 
@@ -170,3 +170,62 @@ def test_cameras_round_trip_through_both_formats(release):
 
 def test_disable_unregisters(release):
     assert scenario(release, "disable")["operators_left"] is False
+
+
+def test_every_format_imports_and_exports_through_the_addon(release):
+    r = scenario(release, "formats")
+    splat_type = "POINTCLOUD" if _native(release) else "MESH"
+    for key in ("spz", "compressed_ply", "splat"):
+        assert r[key]["type"] == splat_type and r[key]["size"] > 0, (key, r[key])
+    # Our own readers of what the add-on wrote: within each format's quantisation of the source.
+    source = _read(release["_out"] / "source.ply")
+    spz = _read(release["_out"] / "exported.spz")
+    assert np.abs(spz["means"] - source["means"]).max() <= 0.5 / 4096 + 1e-6
+    assert np.abs(spz["opacities"] - source["opacities"]).max() <= 0.5 / 255 + 1e-6
+
+
+def _covariances(arrays):
+    from yonosplat.io.rotations import quat_to_matrix
+
+    axes = quat_to_matrix(arrays["rotations"]) * np.asarray(arrays["scales"], dtype=np.float64)[:, None, :]
+    return axes @ np.swapaxes(axes, 1, 2)
+
+
+def test_blenders_spz_importer_reads_our_spz_as_its_ply_importer_reads_the_source(release):
+    """Blender 5.3 turns SPZ's right-up-back axes into its own Z-up: (x, y, z) of the file
+    become (x, -z, y). Our SPZ holds the PLY's right-down-forward data in right-up-back
+    axes, so Blender's SPZ object is its PLY object turned by (x, y, z) -> (x, z, -y)."""
+    scenario(release, "formats")
+    if not _native(release):
+        pytest.skip(f"Blender {release['_version']} has no SPZ importer")
+    from yonosplat.io.transform import transform_gaussians
+
+    spz = dict(np.load(release["_out"] / "blender_spz.npz"))
+    ply = dict(np.load(release["_out"] / "blender_ply.npz"))
+    assert sorted(spz) == sorted(ply)  # the same attributes, SH bands included
+
+    def arrays(attributes):
+        bands = [attributes["radiance:base"][:, :3]] + [attributes[f"radiance:sh_{k}"] for k in range(15)]
+        return {"means": attributes["position"], "scales": attributes["scale"], "rotations": attributes["rotation"],
+                "opacities": attributes["radiance:base"][:, 3], "sh": np.stack(bands, axis=1)}
+
+    turn = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
+    got = arrays(spz)
+    # Blender decodes our file to the very numbers our reader decodes (so axes, rotations
+    # and every SH sign agree) ...
+    decoded = transform_gaussians(_read(release["_out"] / "exported.spz"), turn)
+    for key in ("means", "scales", "opacities", "sh"):
+        np.testing.assert_allclose(got[key], decoded[key], atol=2e-5, err_msg=key)
+    np.testing.assert_allclose(_covariances(got), _covariances(decoded), atol=1e-7)  # quaternion signs may differ
+    # ... which, turned back into the PLY's frame, lie within SPZ's quantisation of what its
+    # PLY importer makes of the source.
+    back = transform_gaussians(got, np.linalg.inv(turn))
+    source = arrays(ply)
+    assert np.abs(back["means"] - source["means"]).max() <= 0.5 / 4096 + 1e-6
+    assert np.abs(np.log(back["scales"] / source["scales"])).max() <= 1 / 32 + 1e-6
+    assert np.abs(back["opacities"] - source["opacities"]).max() <= 0.5 / 255 + 1e-6
+    assert np.abs(back["sh"][:, 0] - source["sh"][:, 0]).max() <= 0.5 / 255 / 0.15 + 1e-5
+    representable = np.abs(source["sh"][:, 1:]) < 0.99  # SPZ's SH bytes span [-1, 127/128]
+    assert np.abs(back["sh"][:, 1:] - source["sh"][:, 1:])[representable].max() <= 8.5 / 128 + 1e-5
+    scale = np.abs(_covariances(source)).max()
+    assert np.abs(_covariances(back) - _covariances(source)).max() < 0.07 * scale  # 1/16 log-scale steps
