@@ -48,8 +48,7 @@ def _chunk_bounds(values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _unit_in_chunk(values, low, high) -> np.ndarray:
     """(values - min) / (max - min) per chunk, 0 for a flat range, clipped to [0, 1]."""
-    chunk_of = np.arange(len(values)) // CHUNK
-    low, high = low[chunk_of], high[chunk_of]
+    low, high = (np.repeat(bound, CHUNK, axis=0)[: len(values)] for bound in (low, high))
     span = high - low
     out = np.where(span < 1e-5, 0.0, (values - low) / np.where(span < 1e-5, 1.0, span))
     return np.clip(out, 0.0, 1.0)
@@ -97,8 +96,9 @@ def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
               f"element vertex {n}", *(f"property uint {p}" for p in VERTEX_PROPERTIES)]
     sh_bytes = b""
     if rest_count:
-        rest = np.asarray(cloud.sh[:, 1:], dtype=np.float64).transpose(0, 2, 1).reshape(n, rest_count)
-        sh_bytes = np.clip(np.trunc((rest / 8.0 + 0.5) * 256.0), 0, 255).astype(np.uint8).tobytes()
+        rest = np.asarray(cloud.sh[:, 1:], dtype=np.float32).transpose(0, 2, 1).reshape(n, rest_count)  # f_rest order
+        scaled = rest * np.float32(256.0 / 8.0) + np.float32(128.0)
+        sh_bytes = np.clip(np.trunc(scaled, out=scaled), 0, 255, out=scaled).astype(np.uint8).tobytes()
         header += [f"element sh {n}", *(f"property uchar f_rest_{i}" for i in range(rest_count))]
     header.append("end_header")
     with atomic_write(path, "wb") as handle:
@@ -145,13 +145,14 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
     if len(chunk) != -(-n // CHUNK):
         raise InputError(f"{path}: {len(chunk)} chunks for {n:,} splats; a compressed PLY has one chunk per "
                          f"{CHUNK} splats ({-(-n // CHUNK)} here); the file is corrupt")
-    chunk_of = np.arange(n) // CHUNK
+    def per_splat(values: np.ndarray) -> np.ndarray:  # a chunk's value for each of its splats
+        return np.repeat(values.astype(np.float64), CHUNK)[:n]
 
     def lerp(prefix: str, packed):  # 11/10/11 bits: x at bit 21, y at 11, z at 0
         out = np.empty((n, 3))
         for column, (axis, width, at) in enumerate(zip("xyz", (11, 10, 11), (21, 11, 0))):
-            low = chunk[f"min_{prefix}{axis}"].astype(np.float64)[chunk_of]
-            high = chunk[f"max_{prefix}{axis}"].astype(np.float64)[chunk_of]
+            low = per_splat(chunk[f"min_{prefix}{axis}"])
+            high = per_splat(chunk[f"max_{prefix}{axis}"])
             unit = ((packed >> at) & ((1 << width) - 1)) / float((1 << width) - 1)
             out[:, column] = low + (high - low) * unit
         return out
@@ -173,8 +174,8 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
     unit = np.stack([(packed >> s) & 255 for s in (24, 16, 8)], axis=1) / 255.0
     names = [p for p, _ in by_name["chunk"][1]]
     if "min_r" in names:
-        low = np.stack([chunk[f"min_{c}"] for c in "rgb"], axis=1).astype(np.float64)[chunk_of]
-        high = np.stack([chunk[f"max_{c}"] for c in "rgb"], axis=1).astype(np.float64)[chunk_of]
+        low = np.stack([per_splat(chunk[f"min_{c}"]) for c in "rgb"], axis=1)
+        high = np.stack([per_splat(chunk[f"max_{c}"]) for c in "rgb"], axis=1)
         unit = low + (high - low) * unit
     opacities = (packed & 255) / 255.0
 
@@ -186,10 +187,12 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
         if count not in (9, 24, 45) or len(sh_table) != n:
             raise InputError(f"{path}: the 'sh' element has {count} properties and {len(sh_table):,} rows; "
                              f"9, 24 or 45 properties and one row per splat ({n:,}) were expected")
-        values = np.stack([sh_table[f"f_rest_{i}"] for i in range(count)], axis=1).astype(np.float64)
-        normalised = np.where(values == 0, 0.0, np.where(values == 255, 1.0, (values + 0.5) / 256.0))
+        if sh_table.dtype.names != tuple(f"f_rest_{i}" for i in range(count)) or sh_table.dtype.itemsize != count:
+            raise InputError(f"{path}: the 'sh' element must hold uchar f_rest_0 .. f_rest_{count - 1} in order")
         coefficients = count // 3 + 1
-        sh_rest = ((normalised - 0.5) * 8.0).reshape(n, 3, coefficients - 1).transpose(0, 2, 1)
+        byte_value = ((np.r_[0.0, (np.arange(1, 255) + 0.5) / 256.0, 1.0] - 0.5) * 8.0).astype(np.float32)
+        values = byte_value[sh_table.view(np.uint8).reshape(n, count)]
+        sh_rest = values.reshape(n, 3, coefficients - 1).transpose(0, 2, 1)
     sh = np.empty((n, coefficients, 3), dtype=np.float32)
     sh[:, 0] = (unit - 0.5) / SH_C0
     if sh_rest is not None:

@@ -21,6 +21,7 @@ import gzip
 import os
 import struct
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,8 @@ _SQRT1_2 = np.float64(np.sqrt(0.5))
 # RDF <-> RUB: y and z change sign. For quaternions (x, y, z part) and for each SH
 # coefficient, the sign of the basis function under (x, y, z) -> (x, -y, -z).
 _FLIP_POSITION = np.array([1.0, -1.0, -1.0])
+_SH_OF_BYTE = ((np.arange(256) - 128.0) / 128.0).astype(np.float32)
+_COLOUR_OF_BYTE = ((np.arange(256) / 255.0 - 0.5) / COLOR_SCALE).astype(np.float32)
 _FLIP_SH = np.array([-1, -1, 1,  # y, z, x
                      -1, 1, 1, -1, 1,  # xy, yz, 3z^2-1, xz, x^2-y^2
                      -1, 1, -1, -1, 1, -1, 1], dtype=np.float64)
@@ -50,10 +53,31 @@ def _u8(values: np.ndarray) -> np.ndarray:
 
 
 def _quantize_sh(values: np.ndarray, bits: int) -> np.ndarray:
+    """To 8 bits, then to the centre of a bucket of 2^(8 - bits) (0 stays exact)."""
     bucket = 1 << (8 - bits)
-    q = np.round(values * 128.0) + 128.0
-    q = np.floor((q + bucket // 2) / bucket) * bucket
-    return np.clip(q, 0, 255).astype(np.uint8)
+    scaled = np.asarray(values, dtype=np.float32) * 128.0
+    np.rint(scaled, out=scaled)
+    np.clip(scaled, -128.0, 127.0, out=scaled)
+    byte = (scaled.astype(np.int16) + 128).astype(np.uint8)
+    to_bucket = np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
+    return to_bucket[byte]
+
+
+def _gzip(data: bytes, level: int, block: int = 1 << 23) -> bytes:
+    """One gzip member, its blocks deflated on all cores (as pigz does): each block but the
+    last ends with a sync flush, so the raw deflate streams join into one valid stream.
+    SPZ readers expect exactly one member."""
+    pieces = [data[i: i + block] for i in range(0, len(data), block)] or [b""]
+
+    def deflate(index: int) -> bytes:
+        compressor = zlib.compressobj(level, zlib.DEFLATED, -15)
+        last = index == len(pieces) - 1
+        return compressor.compress(pieces[index]) + compressor.flush(zlib.Z_FINISH if last else zlib.Z_SYNC_FLUSH)
+
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:  # zlib releases the GIL
+        body = b"".join(pool.map(deflate, range(len(pieces))))
+    header = b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\xff"  # deflate, no name, mtime 0, unknown OS
+    return header + body + struct.pack("<II", zlib.crc32(data), len(data) & 0xFFFFFFFF)
 
 
 def _encode_smallest_three(q: np.ndarray) -> np.ndarray:
@@ -86,8 +110,11 @@ def _decode_smallest_three(raw: np.ndarray) -> np.ndarray:
     return q
 
 
-def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: int = 6) -> dict:
-    """Write ``cloud`` as SPZ version 3 (atomically); returns what was quantised, for messages."""
+def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: int = 1) -> dict:
+    """Write ``cloud`` as SPZ version 3 (atomically); returns what was quantised, for messages.
+
+    gzip level 1 by default: the quantised bytes compress to within about 10 % of level 6
+    in a fraction of the time."""
     path = Path(path)
     n = cloud.num_gaussians
     degree = cloud.sh_degree
@@ -111,7 +138,7 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
     xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
     xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
     rotations = _encode_smallest_three(xyzw)
-    rest = np.asarray(cloud.sh[:, 1:], dtype=np.float64) * _FLIP_SH[: cloud.sh.shape[1] - 1, None]
+    rest = np.asarray(cloud.sh[:, 1:], dtype=np.float32) * _FLIP_SH[: cloud.sh.shape[1] - 1, None].astype(np.float32)
     sh = np.empty(rest.shape, dtype=np.uint8)
     if degree:
         sh[:, :3] = _quantize_sh(rest[:, :3], SH1_BITS)
@@ -120,7 +147,7 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
     header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
     body = b"".join(np.ascontiguousarray(a).tobytes() for a in (positions, alphas, colors, scales, rotations, sh))
     with atomic_write(path, "wb") as handle:
-        handle.write(gzip.compress(header + body, compresslevel=compression_level, mtime=0))
+        handle.write(_gzip(header + body, compression_level))
     return {"format": "spz", "quantised": f"positions to 1/{1 << fractional_bits}, colours and opacities to "
             f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH1_BITS}/{SH_REST_BITS} bits"}
 
@@ -221,11 +248,15 @@ def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> Gaussi
     quats = np.stack([w, x, -y, -z], axis=1)  # RUB -> RDF
     quats /= np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
     coefficients = (degree + 1) ** 2
-    out_sh = np.empty((n, coefficients, 3), dtype=np.float32)
-    out_sh[:, 0] = (colors.reshape(n, 3) / 255.0 - 0.5) / COLOR_SCALE
-    if degree:
-        rest = (sh.reshape(n, coefficients - 1, 3).astype(np.float64) - 128.0) / 128.0
-        out_sh[:, 1:] = rest * _FLIP_SH[: coefficients - 1, None]
+    # One gather through a table per coefficient (the colour's for band 0; the SH bytes'
+    # with the coefficient's RUB -> RDF sign after it) fills the whole (N, K, 3) array.
+    tables = np.concatenate([_COLOUR_OF_BYTE[None], _FLIP_SH[: coefficients - 1, None].astype(np.float32)
+                             * _SH_OF_BYTE[None]]).ravel()
+    index = np.empty((n, coefficients, 3), dtype=np.uint16)
+    index[:, 0] = colors.reshape(n, 3)
+    index[:, 1:] = sh.reshape(n, coefficients - 1, 3)
+    index += (np.arange(coefficients, dtype=np.uint16) * 256)[None, :, None]
+    out_sh = tables[index]
     cloud = GaussianCloud(means=means.astype(np.float32),
                           scales=np.exp(scales.reshape(n, 3) / 16.0 - 10.0).astype(np.float32),
                           rotations=quats.astype(np.float32), opacities=(alphas / 255.0).astype(np.float32),
