@@ -31,3 +31,35 @@ def test_this_machines_flags_are_read():
 
     if platform.system() == "Linux":
         assert "sse2" in cpu_flags() or "fp" in cpu_flags() or "neon" in cpu_flags() or "asimd" in cpu_flags()
+
+
+def _reconstruct(tmp_path, *extra):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    samples = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "assets" / "samples" / "scene"
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "yonosplat.cli", "reconstruct", str(samples / "view_00.jpg"),
+                           "--preset", "tiny", "--out", str(out), *extra], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads((out / "report.json").read_text()), done
+
+
+def test_reconstruct_defaults_to_auto_and_reports_the_choice(tmp_path):
+    report, _ = _reconstruct(tmp_path)
+    chosen, why = auto_dtype("cpu")
+    assert report["dtype"] == {"fp32": "float32", "bf16": "bfloat16"}[chosen]
+    assert report["dtype_reason"] == why
+
+
+def test_explicit_bf16_without_native_bf16_warns_in_one_line(tmp_path):
+    report, done = _reconstruct(tmp_path, "--dtype", "bf16")
+    assert report["dtype"] == "bfloat16"  # it runs as asked
+    warned = [line for line in done.stderr.splitlines() if "emulated" in line]
+    if auto_dtype("cpu")[0] == "bf16":
+        assert warned == []
+    else:
+        assert len(warned) == 1 and warned[0].startswith("warning: bf16 on this cpu is emulated")
+        assert "UserWarning" not in done.stderr

@@ -233,4 +233,5 @@ def test_connection(backend_mode: str, worker_command: str, checkpoint: str | No
         "torch": torch.__version__,
         "device": str(parameter.device) if parameter is not None else device,
         "model": checkpoint or preset or "default",
+        "dtype": f"{model.info.get('dtype')} ({model.info.get('dtype_reason')})",
     }

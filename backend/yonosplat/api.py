@@ -22,6 +22,7 @@ from .errors import Cancelled, InputError
 from .geometry import check_rigid, matrix_to_quat, normalize_poses, quat_to_matrix
 from .io.images import load_images, prepare_views
 from .model import YoNoSplat, get_preset, to_world
+from .precision import auto_dtype
 from .reconstruction import Reconstruction
 from .weights import find_official
 
@@ -45,15 +46,18 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return device
 
 
-def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
+def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device | str | None = None) -> torch.dtype:
+    """torch dtype of "fp32" / "bf16" / "auto" (bf16 where ``device`` multiplies bf16 natively)."""
     if dtype is None:
         return torch.float32
+    if isinstance(dtype, str) and dtype.lower() == "auto":
+        return DTYPES[auto_dtype(torch.device(device or "cpu").type)[0]]
     if isinstance(dtype, torch.dtype):
         return dtype
     try:
         return DTYPES[str(dtype).lower()]
     except KeyError:
-        raise InputError(f"unknown dtype {dtype!r}; choose fp32 or bf16") from None
+        raise InputError(f"unknown dtype {dtype!r}; choose auto, fp32 or bf16") from None
 
 
 def load_model(
@@ -61,7 +65,7 @@ def load_model(
     device: str | torch.device = "auto",
     preset: str | None = None,
     trust_checkpoint: bool = False,
-    dtype: str | torch.dtype | None = None,
+    dtype: str | torch.dtype | None = "auto",
 ) -> YoNoSplat:
     """Load a network ready for `reconstruct`.
 
@@ -71,9 +75,11 @@ def load_model(
     preset: with no checkpoint, a freshly initialised (seeded, untrained) network of that
         size -- for tests; with an official .ckpt, the layout to build (default official).
     trust_checkpoint: allow full unpickling of .ckpt files (runs code from the file).
-    dtype: "fp32" (default) or "bf16": bf16 stores the transformers' weights in bfloat16
-        (half the memory; `reconstruct` then always runs in bf16 autocast, the fast path on
-        CPUs with AMX and on GPUs). An fp32 model can still run in bf16 through autocast.
+    dtype: "auto" (default), "fp32" or "bf16". bf16 stores the transformers' weights in
+        bfloat16 (half the memory; `reconstruct` then always runs in bf16 autocast, the fast
+        path on CPUs with AMX or AVX512_BF16 and on GPUs). "auto" picks bf16 exactly there and
+        fp32 elsewhere, where bf16 is emulated and several times slower; ``info`` records the
+        choice ("dtype") and why ("dtype_reason"). An fp32 model can still run in bf16 through autocast.
 
     The returned module has an ``info`` dict: name, trained, source.
     """
@@ -94,7 +100,17 @@ def load_model(
         return load_model(device=device, preset="tiny")
     model.info = info
     model = model.eval().to(resolve_device(device))
-    weights_dtype = resolve_dtype(dtype)
+    device_type = next(model.parameters()).device.type
+    weights_dtype = resolve_dtype(dtype, device_type)
+    if isinstance(dtype, str) and dtype.lower() == "auto":
+        model.info["dtype_reason"] = auto_dtype(device_type)[1]
+    elif weights_dtype == torch.bfloat16 and auto_dtype(device_type)[0] != "bf16":
+        warnings.warn(f"bf16 on this {device_type} is emulated (no native bf16 matrix products) and several times "
+                      f"slower than fp32; --dtype auto picks fp32 here", stacklevel=2)
+        model.info["dtype_reason"] = "asked for; emulated on this hardware"
+    else:
+        model.info["dtype_reason"] = "asked for"
+    model.info["dtype"] = "bf16" if weights_dtype == torch.bfloat16 else "fp32"
     if weights_dtype != torch.float32:
         model.store_matmul_weights(weights_dtype)
     return model
@@ -163,6 +179,8 @@ def reconstruct(
     _check_cancel(cancel)
 
     device = next(model.parameters()).device
+    if isinstance(dtype, str) and dtype.lower() == "auto":
+        dtype = None  # load_model chose for this machine: its weights' dtype decides
     try:  # a model loaded with bf16 weights runs in bf16 (and only in bf16)
         autocast = model.inference_dtype(None if dtype is None else resolve_dtype(dtype)) or torch.float32
     except ValueError as exc:
@@ -210,6 +228,7 @@ def reconstruct(
         "preset": model.cfg.name,
         "device": str(device),
         "dtype": str(autocast).replace("torch.", ""),
+        "dtype_reason": info.get("dtype_reason", "asked for"),
         "views": views,
         "gaussians": result.num_gaussians,
         "gaussians_before_pruning": int(out.opacities.numel()),

@@ -11,6 +11,7 @@ import errno
 import importlib
 import sys
 import traceback
+import warnings
 
 from . import __version__
 from .errors import Cancelled, YoNoSplatError
@@ -44,8 +45,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)  # no source line: the user did nothing wrong in it
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    warnings.showwarning = _one_line_warning
     try:
         return int(args.func(args) or 0)
     except Cancelled:

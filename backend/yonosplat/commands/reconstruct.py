@@ -49,9 +49,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-checkpoint", action="store_true",
                    help="allow full unpickling of a .ckpt file (runs code from it: only for files you trust)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"],
-                   help="network precision (bf16: weights stored in bfloat16, bf16 autocast; several times "
-                        "faster on CPUs with AMX and on GPUs)")
+    p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="network precision (default auto: bf16 where the hardware multiplies bf16 natively, i.e. "
+                        "CPUs with AMX or AVX512_BF16 and bf16-capable GPUs, else fp32; bf16 elsewhere is emulated "
+                        "and several times slower)")
 
 
 def match_cameras(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -246,6 +246,8 @@ class WorkerServer:
             "architecture": getattr(config, "name", None),
             "checkpoint": self.checkpoint,
             "parameters": int(sum(p.numel() for p in model.parameters())),
+            "dtype": model_info.get("dtype"),
+            "dtype_reason": model_info.get("dtype_reason"),
         }
         return info
 
