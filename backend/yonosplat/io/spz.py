@@ -52,15 +52,20 @@ def _u8(values: np.ndarray) -> np.ndarray:
     return np.clip(np.round(values), 0, 255).astype(np.uint8)
 
 
-def _quantize_sh(values: np.ndarray, bits: int) -> np.ndarray:
-    """To 8 bits, then to the centre of a bucket of 2^(8 - bits) (0 stays exact)."""
-    bucket = 1 << (8 - bits)
-    scaled = np.asarray(values, dtype=np.float32) * 128.0
+def _sh_bytes(rest: np.ndarray) -> np.ndarray:
+    """(N, K-1, 3) SH coefficients (PLY axes) -> SPZ bytes: the RUB sign, 8 bits, then the centre
+    of a bucket of 2^(8 - bits) (degree 1 keeps SH1_BITS, the rest SH_REST_BITS; 0 stays exact)."""
+    scale = (_FLIP_SH[: rest.shape[1]] * 128.0).astype(np.float32)[:, None]
+    scaled = np.multiply(rest, scale, dtype=np.float32)
     np.rint(scaled, out=scaled)
     np.clip(scaled, -128.0, 127.0, out=scaled)
-    byte = (scaled.astype(np.int16) + 128).astype(np.uint8)
-    to_bucket = np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
-    return to_bucket[byte]
+    scaled += 128.0
+    byte = scaled.astype(np.uint8)
+    for bits, band in ((SH1_BITS, byte[:, :3]), (SH_REST_BITS, byte[:, 3:])):
+        bucket = 1 << (8 - bits)
+        to_bucket = np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
+        band[...] = to_bucket[band]
+    return byte
 
 
 def _gzip(data: bytes, level: int, block: int = 1 << 23) -> bytes:
@@ -138,11 +143,7 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
     xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
     xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
     rotations = _encode_smallest_three(xyzw)
-    rest = np.asarray(cloud.sh[:, 1:], dtype=np.float32) * _FLIP_SH[: cloud.sh.shape[1] - 1, None].astype(np.float32)
-    sh = np.empty(rest.shape, dtype=np.uint8)
-    if degree:
-        sh[:, :3] = _quantize_sh(rest[:, :3], SH1_BITS)
-        sh[:, 3:] = _quantize_sh(rest[:, 3:], SH_REST_BITS)
+    sh = _sh_bytes(cloud.sh[:, 1:])
 
     header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
     body = b"".join(np.ascontiguousarray(a).tobytes() for a in (positions, alphas, colors, scales, rotations, sh))
