@@ -299,7 +299,7 @@ def write_procedural_dataset(out: str | Path, scenes: int, frames: int = 24, siz
                              seed: int = 0, test_fraction: float = 0.1, chunk_size: int = 16,
                              progress=None) -> dict[str, int]:
     """Write `scenes` procedural scenes as RE10K chunks under out/train and out/test."""
-    from .re10k import split_folder, write_chunk, write_index
+    from .re10k import write_chunk, write_index
 
     out = Path(out)
     width, height = size

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor
 
 from ..geometry import build_covariance, matrix_to_quat, quat_to_matrix
