@@ -255,3 +255,20 @@ def test_commands_that_add_to_their_folder_check_it_first(tmp_path, command):
     blocker.write_text("x")
     # The inputs are missing too: the output is checked before them.
     one_line_error(yonosplat(*command, "--out", str(blocker / "out")), "a_file", "cannot be created")
+
+
+def test_an_old_set_left_aside_by_a_run_killed_mid_swap_is_put_back(tmp_path):
+    """Where no atomic exchange exists, the old set is moved aside before the new one moves in;
+    a kill between the two renames leaves it there, and the next run restores it first."""
+    from yonosplat.io.output_set import OutputSet, _aside
+
+    out = tmp_path / "out"
+    (tmp_path / ".out.old-set").mkdir()
+    (tmp_path / ".out.old-set" / "report.json").write_text("old")
+    assert _aside(out) == tmp_path / ".out.old-set"
+    outputs = OutputSet(out, ("report.json",))
+    outputs.check()
+    with pytest.raises(RuntimeError), outputs.staging() as folder:
+        (folder / "report.json").write_text("new")
+        raise RuntimeError("the run fails before its set is complete")
+    assert (out / "report.json").read_text() == "old" and not _aside(out).exists()

@@ -22,6 +22,7 @@ import numpy as np
 from ..errors import InputError
 from ..reconstruction import SH_C0
 from .atomic import atomic_write
+from .checks import read_input_file
 from .ply import GaussianCloud, parse_ply_header
 
 CHUNK = 256
@@ -116,10 +117,7 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
     """Read a compressed PLY (the caller may pass the bytes it already read)."""
     path = Path(path)
     if raw is None:
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such file; pass the path of a .compressed.ply") from None
+        raw = read_input_file(path, "a .compressed.ply")
     fmt, elements, body_start = parse_ply_header(path, raw)
     if fmt != "binary_little_endian":
         raise InputError(f"{path}: a compressed PLY must be binary little endian, this one is {fmt}")

@@ -87,7 +87,10 @@ class OutputSet:
         """A new empty folder beside ``out``; it becomes ``out`` when the block succeeds."""
         out = self.out
         out.parent.mkdir(parents=True, exist_ok=True)
-        for stale in out.parent.glob(f".{out.name}.*.partial"):  # left by a killed run
+        aside = _aside(out)
+        if not out.exists() and aside.is_dir():  # a run killed between the two renames: the old set is back
+            os.rename(aside, out)
+        for stale in out.parent.glob(f".{out.name}.*.partial"):  # new sets of killed runs
             shutil.rmtree(stale, ignore_errors=True)
         staged = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
         try:
@@ -105,12 +108,16 @@ def _replace_folder(new: Path, out: Path) -> None:
     if _exchange(new, out):
         return
     # No atomic exchange here: move the old set aside first, so that a crash between the
-    # two renames leaves it complete beside ``out``.
-    aside = out.with_name(f".{out.name}.old.partial")
+    # two renames leaves it complete beside ``out`` (the next run puts it back).
+    aside = _aside(out)
     shutil.rmtree(aside, ignore_errors=True)
     os.rename(out, aside)
     os.rename(new, out)
     os.rename(aside, new)
+
+
+def _aside(out: Path) -> Path:
+    return out.with_name(f".{out.name}.old-set")
 
 
 def _exchange(a: Path, b: Path) -> bool:

@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import InputError
 from ..reconstruction import SH_C0, GaussianArrays
 from .atomic import atomic_write
-from .checks import require_finite
+from .checks import read_input_file, require_finite
 from .rotations import covariance_to_scale_rotation, quat_to_matrix
 
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
@@ -219,12 +219,7 @@ def read_ply(path: str | os.PathLike) -> GaussianCloud:
     Gaussian properties (x y z f_dc_0..2 opacity scale_0..2 rot_0..3).
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file; pass the path of a Gaussian splat .ply") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder; pass the path of a Gaussian splat .ply") from None
+    raw = read_input_file(path, "a Gaussian splat .ply")
     fmt, elements, body_start = parse_ply_header(path, raw)
     if any(name == "vertex" and any(p == "packed_position" for p, _ in props) for name, _, props in elements):
         from .compressed_ply import read_compressed_ply  # a compressed PLY behind a plain .ply name

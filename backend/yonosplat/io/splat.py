@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError
 from ..reconstruction import SH_C0
 from .atomic import atomic_write
-from .checks import require_finite
+from .checks import read_input_file, require_finite
 from .ply import GaussianCloud
 
 RECORD = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("colour", "u1", 4), ("rotation", "u1", 4)])
@@ -43,10 +43,7 @@ def write_splat(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
 
 def read_splat(path: str | os.PathLike) -> GaussianCloud:
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file; pass the path of a .splat file") from None
+    raw = read_input_file(path, "a .splat file")
     if len(raw) % RECORD.itemsize:
         raise InputError(f"{path}: {len(raw):,} bytes is not a whole number of 32-byte .splat records; the file is "
                          f"truncated or not a .splat file")

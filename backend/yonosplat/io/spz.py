@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
-from .checks import require_finite
+from .checks import read_input_file, require_finite
 from .ply import GaussianCloud
 
 MAGIC = 0x5053474E  # "NGSP" little endian
@@ -156,10 +156,7 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
 def read_spz(path: str | os.PathLike) -> GaussianCloud:
     """Read an SPZ file (versions 2 and 3 with gzip, 4 with zstd) into a GaussianCloud (PLY axes)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file; pass the path of an .spz file") from None
+    raw = read_input_file(path, "an .spz file")
     if raw[:4] == b"NGSP":
         return _read_v4(path, raw)
     try:
