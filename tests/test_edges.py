@@ -76,8 +76,9 @@ def test_folder_with_other_files_is_refused_and_kept(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "my_notes.txt").write_text("mine")
-    one_line_error(yonosplat("reconstruct", *IMAGES, "--preset", "tiny", "--out", str(out)), "my_notes.txt")
-    assert sorted(p.name for p in out.iterdir()) == ["my_notes.txt"]
+    (out / ".gitkeep").write_text("")
+    one_line_error(yonosplat("reconstruct", *IMAGES, "--preset", "tiny", "--out", str(out)), ".gitkeep, my_notes.txt")
+    assert sorted(p.name for p in out.iterdir()) == [".gitkeep", "my_notes.txt"]
 
 
 def test_colmap_as_a_plain_file_in_an_old_output_set_is_replaced(tmp_path):

@@ -75,8 +75,8 @@ class OutputSet:
         """Raise InputError naming ``out`` and the fix if the outputs cannot be written there."""
         check_writable(self.out, self.option, expected_bytes)
         if self.out.is_dir():
-            foreign = sorted(p.name for p in self.out.iterdir()
-                             if not p.name.startswith(".") and not self._owns(p.name))
+            # Hidden files count too (.gitkeep, .DS_Store): the swap would drop them.
+            foreign = sorted(p.name for p in self.out.iterdir() if not self._owns(p.name))
             if foreign:
                 shown = ", ".join(foreign[:5]) + (" ..." if len(foreign) > 5 else "")
                 raise InputError(f"{self.option} {self.out}: holds files this command did not write ({shown}); the "
