@@ -217,7 +217,7 @@ def _backend_psnr(reference, rendered, means, scene, w2c, K, directions):
         from scipy.spatial.transform import Rotation
 
         from yonosplat.render import rasterize
-        from yonosplat.render.sh import evaluate_sh
+        from yonosplat.core.sh import evaluate_sh
     except ImportError as missing:
         print(f"backend rasterizer comparison skipped: {missing}")
         return None

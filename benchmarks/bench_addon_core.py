@@ -64,7 +64,7 @@ def controlled_fidelity(bpy, runner, scene_builder, package, samples: int) -> di
     opacities = rng.uniform(0.3, 1.0, count).astype(np.float32)
     sh = (rng.normal(size=(count, 1, 3)) * 0.8).astype(np.float32)
     recon = Reconstruction(
-        means=means, covariances=np.zeros((count, 3, 3), np.float32), scales=scales, rotations=quats,
+        means=means, scales=scales, rotations=quats,
         opacities=opacities, sh=sh, view_index=np.zeros(count, np.int32), c2w=c2w[None], intrinsics=K[None],
         image_sizes=np.array([[width, height]], np.int32), predicted_focal=K[None, [0, 1], [0, 1]],
         model_intrinsics=K[None], model_size=(width, height))

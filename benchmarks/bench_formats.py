@@ -20,15 +20,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "backend"))
 
 from yonosplat.io.formats import read_splats, write_splats  # noqa: E402
-from yonosplat.io.ply import GaussianCloud  # noqa: E402
+from yonosplat.io.ply import GaussianScene  # noqa: E402
 
 
-def scene(count: int) -> GaussianCloud:
+def scene(count: int) -> GaussianScene:
     rng = np.random.default_rng(0)
     q = rng.normal(size=(count, 4))
     sh = rng.normal(size=(count, 16, 3)) * 0.05
     sh[:, 0] = rng.normal(size=(count, 3)) * 0.8
-    return GaussianCloud(means=rng.uniform(-5, 5, (count, 3)).astype(np.float32),
+    return GaussianScene(means=rng.uniform(-5, 5, (count, 3)).astype(np.float32),
                          scales=rng.uniform(0.002, 0.05, (count, 3)).astype(np.float32),
                          rotations=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
                          opacities=rng.uniform(0.02, 0.98, count).astype(np.float32), sh=sh.astype(np.float32))

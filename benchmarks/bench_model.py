@@ -219,7 +219,7 @@ def compare_renders(config: dict) -> dict:
     import torch
 
     torch.set_num_threads(config["threads"])
-    from yonosplat.geometry import invert_rigid
+    from yonosplat.core.geometry import invert_rigid
     from yonosplat.render import rasterize
 
     fp32, bf16 = np.load(config["fp32"]), np.load(config["bf16"])

@@ -114,7 +114,7 @@ def _reference(ply: Path, frame: dict) -> np.ndarray:
 
     from yonosplat.io.ply import read_ply
     from yonosplat.render import rasterize
-    from yonosplat.render.sh import evaluate_sh
+    from yonosplat.core.sh import evaluate_sh
 
     cloud = read_ply(ply)
     t = {k: torch.as_tensor(np.asarray(getattr(cloud, k)), dtype=torch.float32)

@@ -83,7 +83,7 @@ def bench_rasterize(n: int, size: int, repeats: int) -> dict:
 
 def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
     from yonosplat.io.ply import read_ply, write_ply
-    from yonosplat.io.rotations import quat_to_matrix
+    from yonosplat.core.geometry import quat_to_matrix
 
     rng = np.random.default_rng(0)
     means = rng.normal(size=(n, 3)).astype(np.float32)

@@ -137,7 +137,6 @@ n, k, views = int(sys.argv[1]), int(sys.argv[2]), 6
 rng = np.random.default_rng(0)
 scene = Reconstruction(
     means=rng.normal(size=(n, 3)).astype(np.float32),
-    covariances=np.tile(np.eye(3, dtype=np.float32) * 1e-4, (n, 1, 1)),
     scales=np.full((n, 3), 0.01, np.float32),
     rotations=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
     opacities=rng.uniform(size=n).astype(np.float32),

@@ -39,7 +39,7 @@ def look_at_origin(angle: float, radius: float = 2.0) -> torch.Tensor:
 
 
 def synthetic_batch(views: int, targets: int, size: int) -> dict:
-    from yonosplat.geometry import normalize_poses
+    from yonosplat.core.geometry import normalize_poses
 
     angles = torch.linspace(-0.4, 0.4, views + targets)
     c2w = torch.stack([look_at_origin(float(a)) for a in angles])

@@ -9,7 +9,7 @@ FIELDS = ("means", "scales", "rotations", "opacities", "sh")
 
 
 def arrays_of(cloud) -> dict:
-    """float64 arrays of a GaussianCloud or a dict."""
+    """float64 arrays of a GaussianScene or a dict."""
     get = cloud.get if isinstance(cloud, dict) else (lambda key: getattr(cloud, key))
     return {key: np.asarray(get(key), dtype=np.float64) for key in FIELDS}
 
@@ -29,7 +29,7 @@ def render(cloud, c2w, K, size=(96, 72)) -> np.ndarray:
     import torch
 
     from yonosplat.render import rasterize
-    from yonosplat.render.sh import evaluate_sh
+    from yonosplat.core.sh import evaluate_sh
 
     t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in arrays_of(cloud).items()}
     directions = t["means"] - torch.as_tensor(c2w[:3, 3], dtype=torch.float32)

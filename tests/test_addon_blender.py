@@ -190,8 +190,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
                         _look_at_c2w(np.array([2.5, -0.5, -1.5]), [0.1, 0, 0.2])]).astype(np.float32)
         g = _random_gaussians(50, seed=3)
         recon = Reconstruction(
-            means=g["means"] * 0.3, covariances=np.tile(np.eye(3, dtype=np.float32), (50, 1, 1)) * 1e-4,
-            scales=g["scales"], rotations=g["rotations"], opacities=g["opacities"], sh=g["sh"],
+            means=g["means"] * 0.3, scales=g["scales"], rotations=g["rotations"], opacities=g["opacities"], sh=g["sh"],
             view_index=np.zeros(50, np.int32), c2w=c2w, intrinsics=Ks, image_sizes=sizes,
             predicted_focal=Ks[:, [0, 1], [0, 1]], model_intrinsics=Ks, model_size=(224, 224),
         )
@@ -619,7 +618,7 @@ if __name__ != "__main__":
 
     def test_unmatched_scene_cameras_get_a_clear_report(results):
         r = scenario(results, "scene_cameras_mismatch")
-        assert r["message"] and "3 selected camera(s) (other_a, other_b, other_c) do not match 2 image(s)" in r["message"]
+        assert r["message"] and "3 camera(s) in the selection (other_a, other_b, other_c) do not match 2 image(s)" in r["message"]
         assert r["unchanged"]
 
     def test_known_scene_cameras_stay_and_the_result_lands_in_their_frame(results):

@@ -185,7 +185,7 @@ def test_every_format_imports_and_exports_through_the_addon(release):
 
 
 def _covariances(arrays):
-    from yonosplat.io.rotations import quat_to_matrix
+    from yonosplat.core.geometry import quat_to_matrix
 
     axes = quat_to_matrix(arrays["rotations"]) * np.asarray(arrays["scales"], dtype=np.float64)[:, None, :]
     return axes @ np.swapaxes(axes, 1, 2)
@@ -198,7 +198,10 @@ def test_blenders_spz_importer_reads_our_spz_as_its_ply_importer_reads_the_sourc
     scenario(release, "formats")
     if not _native(release):
         pytest.skip(f"Blender {release['_version']} has no SPZ importer")
-    from yonosplat.io.transform import transform_gaussians
+    from yonosplat.core import GaussianScene
+
+    def transform_gaussians(arrays, matrix):
+        return GaussianScene(**arrays).transformed(matrix).arrays()
 
     spz = dict(np.load(release["_out"] / "blender_spz.npz"))
     ply = dict(np.load(release["_out"] / "blender_ply.npz"))

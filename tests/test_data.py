@@ -14,7 +14,7 @@ from yonosplat.data.dataset import (SamplingConfig, ViewCountBatchSampler, ViewD
                                     list_scenes)
 from yonosplat.data.sampling import farthest_point_sampling, sample_views
 from yonosplat.errors import InputError
-from yonosplat.geometry import max_pairwise_distance
+from yonosplat.core.geometry import max_pairwise_distance
 
 
 def _look_at(eye, target):

@@ -18,10 +18,11 @@ from PIL import Image
 
 from yonosplat.checkpoint import save_checkpoint
 from yonosplat.data import re10k
-from yonosplat.evaluation.refine import Splats, render_splats
+from yonosplat.core import GaussianScene
+from yonosplat.evaluation.refine import render_at
 from yonosplat.evaluation.table import metrics_table
 from yonosplat.model import YoNoSplat, get_preset
-from yonosplat.reconstruction import SH_C0
+from yonosplat.core.sh import SH_C0
 
 BACKEND = Path(__file__).resolve().parents[1] / "backend"
 WIDTH, HEIGHT = 64, 48  # stored frames; the network below takes 56x42 crops
@@ -34,9 +35,10 @@ def _frames(seed: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = 300
     depth = torch.rand(n, 1, generator=gen) * 4 + 2
     uv = (torch.rand(n, 2, generator=gen) - 0.5) * torch.tensor([1.6, 1.2])
-    splats = Splats(torch.cat([uv * depth, depth], 1), torch.randn(n, 4, generator=gen),
-                    torch.rand(n, 3, generator=gen) * 0.1 + 0.08, torch.rand(n, generator=gen) * 0.3 + 0.7,
-                    (torch.rand(n, 1, 3, generator=gen) - 0.5) / SH_C0)
+    splats = GaussianScene(means=torch.cat([uv * depth, depth], 1), rotations=torch.randn(n, 4, generator=gen),
+                           scales=torch.rand(n, 3, generator=gen) * 0.1 + 0.08,
+                           opacities=torch.rand(n, generator=gen) * 0.3 + 0.7,
+                           sh=(torch.rand(n, 1, 3, generator=gen) - 0.5) / SH_C0)
     c2w = np.tile(np.eye(4), (count, 1, 1))
     for i in range(count):
         angle = np.radians(2.0 * i)
@@ -45,7 +47,7 @@ def _frames(seed: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     K_norm = np.array([[0.9, 0, 0.5], [0, 0.9 * WIDTH / HEIGHT, 0.5], [0, 0, 1]])
     K_pixels = torch.tensor(K_norm * [[WIDTH], [HEIGHT], [1]], dtype=torch.float32).expand(count, 3, 3)
     with torch.no_grad():
-        images = render_splats(splats, torch.tensor(c2w, dtype=torch.float32), K_pixels, WIDTH, HEIGHT)
+        images = render_at(splats, torch.tensor(c2w, dtype=torch.float32), K_pixels, WIDTH, HEIGHT)
     return (images.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), c2w, np.tile(K_norm, (count, 1, 1))
 
 

@@ -14,9 +14,9 @@ import torch
 
 from gsplat.cuda import _torch_impl as gsplat_ref
 from test_rasterizer import look_at_viewmat, random_scene
-from yonosplat.geometry import build_covariance
+from yonosplat.core.geometry import build_covariance
 from yonosplat.render.projection import DILATION_PX2, project
-from yonosplat.render.sh import evaluate_sh
+from yonosplat.core.sh import evaluate_sh
 
 
 def _cameras():

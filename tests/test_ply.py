@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from yonosplat.errors import InputError
-from yonosplat.io.ply import GaussianCloud, read_ply, write_ply
-from yonosplat.io.rotations import covariance_to_scale_rotation, matrix_to_quat, quat_to_matrix
+from yonosplat.core import GaussianScene
+from yonosplat.io.ply import read_ply, write_ply
+from yonosplat.core.geometry import covariance_to_scale_rotation, matrix_to_quat, quat_to_matrix
 from yonosplat.reconstruction import Reconstruction
 
 
@@ -65,32 +66,30 @@ def test_header_and_sh_layout_match_3dgs(tmp_path):
     np.testing.assert_array_equal(body[:, 3:6], 0.0)
 
 
-def test_reconstruction_rotations_come_from_world_covariance(tmp_path):
+def test_reconstruction_round_trips_with_its_derived_covariances(tmp_path):
     g = random_gaussians(200, 1, seed=4)
-    cov = covariances_of(g["scales"], g["rotations"]).astype(np.float32)
     n = 200
     rec = Reconstruction(
-        means=g["means"], covariances=cov, scales=g["scales"],
-        rotations=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),  # deliberately wrong: must not be used
-        opacities=g["opacities"], sh=g["sh"], view_index=np.zeros(n, np.int32), c2w=np.eye(4, dtype=np.float32)[None],
+        means=g["means"], scales=g["scales"], rotations=g["rotations"], opacities=g["opacities"], sh=g["sh"],
+        view_index=np.zeros(n, np.int32), c2w=np.eye(4, dtype=np.float32)[None],
         intrinsics=np.eye(3, dtype=np.float32)[None], image_sizes=np.array([[8, 8]], np.int32),
         predicted_focal=np.ones((1, 2), np.float32), model_intrinsics=np.eye(3, dtype=np.float32)[None],
         model_size=(8, 8))
+    cov = covariances_of(g["scales"], g["rotations"])
+    np.testing.assert_allclose(rec.covariances, cov, rtol=1e-5, atol=1e-7 * float(np.abs(cov).max()))
     cloud = read_ply(write_ply(tmp_path / "rec.ply", rec))
-    np.testing.assert_allclose(cloud.covariances(), cov, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
-    assert not np.allclose(cloud.rotations, rec.rotations)
+    np.testing.assert_allclose(cloud.rotations, rec.rotations, atol=1e-7)
+    np.testing.assert_allclose(cloud.scales, rec.scales, rtol=1e-6)
+    np.testing.assert_allclose(cloud.covariances, rec.covariances, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
 
 
-def test_consistent_rotations_are_kept_and_wrong_ones_recomputed(tmp_path):
+def test_covariances_alone_are_decomposed(tmp_path):
     g = random_gaussians(100, 0, seed=6)
     cov = covariances_of(g["scales"], g["rotations"])
-    rotations = g["rotations"].copy()
-    rotations[::2] = [1, 0, 0, 0]  # half of them disagree with the covariance
-    cloud = read_ply(write_ply(tmp_path / "m.ply", means=g["means"], covariances=cov, scales=g["scales"],
-                               rotations=rotations, opacities=g["opacities"], sh=g["sh"]))
-    np.testing.assert_allclose(cloud.covariances(), cov, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
-    np.testing.assert_array_equal(cloud.rotations[1::2], g["rotations"][1::2])  # the consistent ones, as given
-    assert not np.allclose(cloud.rotations[::2], [1, 0, 0, 0])
+    cloud = read_ply(write_ply(tmp_path / "m.ply", means=g["means"], covariances=cov, opacities=g["opacities"],
+                               sh=g["sh"]))
+    np.testing.assert_allclose(cloud.covariances, cov, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
+    assert np.allclose(np.linalg.det(quat_to_matrix(cloud.rotations)), 1.0, atol=1e-5)
 
 
 def test_numpy_rotation_helpers_invert_each_other():
@@ -218,7 +217,7 @@ def test_write_rejects_bad_arrays_and_leaves_no_file(tmp_path):
 def test_cloud_is_a_dataclass_with_base_colours(tmp_path):
     g = random_gaussians(5, 0)
     cloud = read_ply(write_ply(tmp_path / "c.ply", **g))
-    assert isinstance(cloud, GaussianCloud)
+    assert isinstance(cloud, GaussianScene)
     np.testing.assert_allclose(cloud.colors, np.clip(0.28209479177387814 * g["sh"][:, 0] + 0.5, 0, 1), atol=1e-6)
 
 

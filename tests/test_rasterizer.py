@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from yonosplat.geometry import build_covariance
+from yonosplat.core.geometry import build_covariance
 from yonosplat.render import rasterize
 
 SH_C0 = 0.28209479177387814
@@ -393,7 +393,7 @@ def test_render_preview_shows_each_input_view(tmp_path):
     c2w = np.stack([np.linalg.inv(look_at_viewmat(e, [0, 0, 4.0]).double().numpy()) for e in ([0, 0, 0], [1, 0, 0.5])])
     Ks = np.array([[[400.0, 0, 240.0], [0, 400.0, 160.0], [0, 0, 1]]] * 2, np.float32)
     rec = Reconstruction(
-        means=means.numpy(), covariances=build_covariance(scales, quats).numpy(), scales=scales.numpy(),
+        means=means.numpy(), scales=scales.numpy(),
         rotations=quats.numpy(), opacities=opacities.numpy(), sh=sh.numpy(), view_index=np.zeros(300, np.int32),
         c2w=c2w.astype(np.float32), intrinsics=Ks, image_sizes=np.array([[480, 320]] * 2, np.int32),
         predicted_focal=np.ones((2, 2), np.float32), model_intrinsics=Ks, model_size=(224, 224))

@@ -11,15 +11,17 @@ import torch
 
 from yonosplat.errors import Cancelled, InputError
 from yonosplat.evaluation.refine import (
-    Splats, align_target_poses, pose_delta, post_optimize, refine_reconstruction, render_splats,
+    align_target_poses, pose_delta, post_optimize, refine_reconstruction, render_at,
 )
-from yonosplat.geometry import build_covariance, rotation_angle_deg
-from yonosplat.reconstruction import SH_C0, Reconstruction
+from yonosplat.core import GaussianScene
+from yonosplat.core.geometry import rotation_angle_deg
+from yonosplat.core.sh import SH_C0
+from yonosplat.reconstruction import Reconstruction
 
 WIDTH, HEIGHT = 32, 24
 
 
-def _scene(seed: int = 0, count: int = 250) -> Splats:
+def _scene(seed: int = 0, count: int = 250) -> GaussianScene:
     """Small opaque coloured blobs filling the view of the identity camera at depths 1 to 6
     (the depth spread separates sideways motion from turning)."""
     gen = torch.Generator().manual_seed(seed)
@@ -30,7 +32,7 @@ def _scene(seed: int = 0, count: int = 250) -> Splats:
     scales = (torch.rand(count, 3, generator=gen) * 0.04 + 0.03) * depth / 3
     opacities = torch.rand(count, generator=gen) * 0.4 + 0.6
     sh = (torch.rand(count, 1, 3, generator=gen) - 0.5) / SH_C0
-    return Splats(means, quats, scales, opacities, sh)
+    return GaussianScene(means, scales, quats, opacities, sh)
 
 
 def _intrinsics(count: int) -> torch.Tensor:
@@ -55,7 +57,7 @@ def test_alignment_shrinks_target_pose_error_five_fold():
     true_c2w = torch.eye(4)[None]
     K = _intrinsics(1)
     with torch.no_grad():
-        image = render_splats(splats, true_c2w, K, WIDTH, HEIGHT)
+        image = render_at(splats, true_c2w, K, WIDTH, HEIGHT)
     # About 3 degrees and 0.1 units (3% of the depth) off.
     start = true_c2w @ pose_delta(torch.tensor([[0.03, -0.04, 0.02]]), torch.tensor([[0.07, -0.05, 0.05]]))
 
@@ -79,30 +81,30 @@ def test_post_optimisation_raises_context_psnr():
     c2w[1, :3, 3] = torch.tensor([0.5, 0.0, 0.0])
     K = _intrinsics(2)
     with torch.no_grad():
-        images = render_splats(truth, c2w, K, WIDTH, HEIGHT)
+        images = render_at(truth, c2w, K, WIDTH, HEIGHT)
     # A network-like estimate: centres, colours and the second camera somewhat off.
     gen = torch.Generator().manual_seed(5)
-    noisy = Splats(truth.means + 0.03 * torch.randn(truth.means.shape, generator=gen), truth.quats, truth.scales,
-                   truth.opacities, truth.sh + 0.3 * torch.randn(truth.sh.shape, generator=gen))
+    noisy = GaussianScene(truth.means + 0.03 * torch.randn(truth.means.shape, generator=gen), truth.scales,
+                          truth.rotations, truth.opacities, truth.sh + 0.3 * torch.randn(truth.sh.shape, generator=gen))
     start = c2w.clone()
     start[1] = c2w[1] @ pose_delta(torch.tensor([0.01, 0.015, 0.0]), torch.tensor([0.02, 0.0, -0.02]))
     with torch.no_grad():
-        before = _psnr(render_splats(noisy, start, K, WIDTH, HEIGHT), images)
+        before = _psnr(render_at(noisy, start, K, WIDTH, HEIGHT), images)
     result = post_optimize(noisy, start, K, images, steps=30)
     with torch.no_grad():
-        after = _psnr(render_splats(result.splats, result.c2w, K, WIDTH, HEIGHT), images)
+        after = _psnr(render_at(result.splats, result.c2w, K, WIDTH, HEIGHT), images)
     assert after > before + 1.0, (before, after)
     assert torch.equal(result.c2w[0], start[0])  # view 0 anchors the frame
     assert not torch.equal(result.splats.means, noisy.means)
 
 
-def _reconstruction(splats: Splats, c2w: torch.Tensor, images: np.ndarray) -> Reconstruction:
+def _reconstruction(splats: GaussianScene, c2w: torch.Tensor, images: np.ndarray) -> Reconstruction:
     n = splats.means.shape[0]
     views = c2w.shape[0]
     K = _intrinsics(views).numpy()
     return Reconstruction(
-        means=splats.means.numpy(), covariances=build_covariance(splats.scales, splats.quats).numpy(),
-        scales=splats.scales.numpy(), rotations=splats.quats.numpy(), opacities=splats.opacities.numpy(),
+        means=splats.means.numpy(),
+        scales=splats.scales.numpy(), rotations=splats.rotations.numpy(), opacities=splats.opacities.numpy(),
         sh=splats.sh.numpy(), view_index=np.zeros(n, np.int32), c2w=c2w.numpy(), intrinsics=K,
         image_sizes=np.tile([WIDTH, HEIGHT], (views, 1)).astype(np.int32), predicted_focal=K[:, [0, 1], [0, 1]],
         model_intrinsics=K, model_size=(WIDTH, HEIGHT), images=images,
@@ -113,9 +115,9 @@ def test_refine_reconstruction_improves_its_own_views_and_cancels():
     truth = _scene(2, count=150)
     c2w = torch.eye(4)[None]
     with torch.no_grad():
-        rendered = render_splats(truth, c2w, _intrinsics(1), WIDTH, HEIGHT)
+        rendered = render_at(truth, c2w, _intrinsics(1), WIDTH, HEIGHT)
     images = (rendered.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-    off = Splats(truth.means, truth.quats, truth.scales, truth.opacities, truth.sh * 0.6)
+    off = GaussianScene(truth.means, truth.scales, truth.rotations, truth.opacities, truth.sh * 0.6)
     scene = _reconstruction(off, c2w, images)
 
     stages = []
@@ -145,7 +147,7 @@ def test_alignment_with_an_lpips_term(tmp_path):
     true_c2w = torch.eye(4)[None]
     K = _intrinsics(1)
     with torch.no_grad():
-        image = render_splats(splats, true_c2w, K, WIDTH, HEIGHT)
+        image = render_at(splats, true_c2w, K, WIDTH, HEIGHT)
     start = true_c2w @ pose_delta(torch.tensor([[0.02, 0.0, 0.0]]), torch.tensor([[0.05, 0.0, 0.0]]))
     result = align_target_poses(splats, start, K, image, steps=3, lpips_weight=0.5, lpips_model=metric)
     assert result.losses[-1] < result.losses[0]
@@ -167,7 +169,7 @@ def test_refine_a_real_reconstruction_from_the_network():
     c2w[1, :3, 3] = torch.tensor([0.5, 0.0, 0.0])
     K = torch.tensor([[38.0, 0, 21], [0, 38.0, 14], [0, 0, 1]]).expand(2, 3, 3)
     with torch.no_grad():
-        images = (render_splats(truth, c2w, K, 42, 28).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+        images = (render_at(truth, c2w, K, 42, 28).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
     # Caller units ten times larger than the renders': the rates must follow the scale.
     poses = c2w.double().numpy()
     poses[:, :3, 3] *= 10

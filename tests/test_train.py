@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from yonosplat.geometry import invert_rigid, quat_to_matrix
+from yonosplat.core.geometry import invert_rigid, quat_to_matrix
 from yonosplat.train.losses import geodesic_angle, pose_loss, relative_poses
 from yonosplat.train.mix_forcing import targets_in_predicted_frame
 from yonosplat.train.schedule import gt_pose_probability, lr_factor
@@ -135,7 +135,7 @@ def write_dataset(root: Path, scenes: int = 2, frames: int = 8, size: int = 56) 
     """RE10K-style chunks (one per scene) under root/train, from 400 random Gaussians per
     scene seen by cameras on an arc; returns root."""
     from yonosplat.data import re10k
-    from yonosplat.geometry import invert_rigid as inverse
+    from yonosplat.core.geometry import invert_rigid as inverse
     from yonosplat.render import rasterize
 
     mapping = {}

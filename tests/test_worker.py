@@ -166,7 +166,6 @@ def _small_reconstruction(n: int = 50, views: int = 2) -> Reconstruction:
     rng = np.random.default_rng(1)
     return Reconstruction(
         means=rng.normal(size=(n, 3)).astype(np.float32),
-        covariances=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
         scales=rng.uniform(0.01, 0.1, (n, 3)).astype(np.float32),
         rotations=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
         opacities=rng.uniform(size=n).astype(np.float32),

@@ -19,45 +19,20 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .errors import Cancelled, InputError
-from .geometry import check_rigid, matrix_to_quat, normalize_poses, quat_to_matrix
+from .core.geometry import check_rigid, normalize_poses
 from .io.images import load_images, prepare_views
 from .model import YoNoSplat, get_preset, to_world
-from .precision import auto_dtype
+from .precision import auto_dtype, dtype_name, parse_dtype, resolve_device
 from .reconstruction import Reconstruction
 from .weights import find_official
 
 DEFAULT_MODEL = Path(__file__).parent / "weights" / "default.safetensors"
-DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
-          "fp16": torch.float16, "float16": torch.float16}
 
 ProgressFn = Callable[[str, float], None]
 
 
 class CancelFlag(Protocol):
     def is_set(self) -> bool: ...
-
-
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device} was asked for, but this torch build sees no CUDA GPU; use --device cpu")
-    return device
-
-
-def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device | str | None = None) -> torch.dtype:
-    """torch dtype of "fp32" / "bf16" / "auto" (bf16 where ``device`` multiplies bf16 natively)."""
-    if dtype is None:
-        return torch.float32
-    if isinstance(dtype, str) and dtype.lower() == "auto":
-        return DTYPES[auto_dtype(torch.device(device or "cpu").type)[0]]
-    if isinstance(dtype, torch.dtype):
-        return dtype
-    try:
-        return DTYPES[str(dtype).lower()]
-    except KeyError:
-        raise InputError(f"unknown dtype {dtype!r}; choose auto, fp32 or bf16") from None
 
 
 def load_model(
@@ -83,6 +58,9 @@ def load_model(
 
     The returned module has an ``info`` dict: name, trained, source.
     """
+    # A bad device or dtype fails before a long checkpoint load.
+    target = resolve_device(device)
+    asked = dtype_name(dtype)
     if checkpoint is not None:
         model, info = load_checkpoint(checkpoint, trust=trust_checkpoint, preset=preset or "official")
     elif preset is not None:
@@ -97,12 +75,12 @@ def load_model(
     else:
         warnings.warn("no trained default model is bundled; using an UNTRAINED tiny network, whose output is "
                       "meaningless. Pass a checkpoint (see `yonosplat download-weights`).", stacklevel=2)
-        return load_model(device=device, preset="tiny")
+        return load_model(device=device, preset="tiny", dtype=dtype)
     model.info = info
-    model = model.eval().to(resolve_device(device))
+    model = model.eval().to(target)
     device_type = next(model.parameters()).device.type
-    weights_dtype = resolve_dtype(dtype, device_type)
-    if isinstance(dtype, str) and dtype.lower() == "auto":
+    weights_dtype = parse_dtype(dtype, device_type)
+    if asked == "auto":
         model.info["dtype_reason"] = auto_dtype(device_type)[1]
     elif weights_dtype == torch.bfloat16 and auto_dtype(device_type)[0] != "bf16":
         warnings.warn(f"bf16 on this {device_type} is emulated (no native bf16 matrix products) and several times "
@@ -179,10 +157,10 @@ def reconstruct(
     _check_cancel(cancel)
 
     device = next(model.parameters()).device
-    if isinstance(dtype, str) and dtype.lower() == "auto":
+    if dtype is not None and dtype_name(dtype) == "auto":
         dtype = None  # load_model chose for this machine: its weights' dtype decides
     try:  # a model loaded with bf16 weights runs in bf16 (and only in bf16)
-        autocast = model.inference_dtype(None if dtype is None else resolve_dtype(dtype)) or torch.float32
+        autocast = model.inference_dtype(None if dtype is None else parse_dtype(dtype)) or torch.float32
     except ValueError as exc:
         raise InputError(str(exc)) from None
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
@@ -292,15 +270,8 @@ def _validate_poses(c2w, views: int) -> tuple[np.ndarray | None, torch.Tensor | 
 
 
 def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras: np.ndarray) -> Reconstruction:
-    """Tensors (batch 1) -> numpy, with a similarity transform into the caller's frame."""
-    scale = float(np.cbrt(np.linalg.det(to_caller[:3, :3])))
-    rot = to_caller[:3, :3] / scale
-    means = gaussians.means[0].double().cpu().numpy() @ to_caller[:3, :3].T + to_caller[:3, 3]
-    cov = gaussians.covariances[0].double().cpu().numpy()
-    cov = (scale**2) * (rot @ cov @ rot.T)
-    rotations = gaussians.rotations[0].double()
-    if not np.allclose(rot, np.eye(3)):
-        rotations = matrix_to_quat(torch.from_numpy(rot) @ quat_to_matrix(rotations))
+    """Tensors (batch 1) -> numpy, moved by a similarity transform into the caller's frame."""
+    scene = gaussians[0].to_numpy().transformed(to_caller)
     views, pixels = out.local_means.shape[1:3]
     width, height = prepared.model_size
     focal_model = out.focal[0].double().cpu().numpy() * [width, height]
@@ -311,12 +282,7 @@ def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras:
     focal_original = np.stack([[focal_model[i, 0] / c.scale_x, focal_model[i, 1] / c.scale_y]
                                for i, c in enumerate(prepared.crops)])
     return Reconstruction(
-        means=means.astype(np.float32),
-        covariances=cov.astype(np.float32),
-        scales=(gaussians.scales[0].double().cpu().numpy() * scale).astype(np.float32),
-        rotations=rotations.cpu().numpy().astype(np.float32),
-        opacities=gaussians.opacities[0].float().cpu().numpy(),
-        sh=gaussians.sh[0].float().cpu().numpy(),
+        **scene.arrays(),
         view_index=np.repeat(np.arange(views, dtype=np.int32), pixels),
         c2w=cameras,
         intrinsics=original_K.astype(np.float32),

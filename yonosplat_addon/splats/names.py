@@ -31,7 +31,7 @@ SHADING_VERSION = 5
 VERSION_PROPERTY = "yonosplat_shading_version"
 
 # Real spherical harmonics constants (3DGS sign convention), defined once in the backend.
-from yonosplat.io.rotations import SH_C0, SH_C1, SH_C2, SH_C3  # noqa: E402, F401
+from yonosplat.core.sh import SH_C0, SH_C1, SH_C2, SH_C3  # noqa: E402, F401
 
 
 def sh_rest_name(k: int) -> str:

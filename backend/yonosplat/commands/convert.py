@@ -30,10 +30,10 @@ def run(args: argparse.Namespace) -> int:
     if args.output.resolve() == args.input.resolve():
         raise InputError(f"{args.output}: input and output are the same file; choose another output name")
     start = time.perf_counter()
-    cloud = read_splats(args.input)
-    report = write_splats(args.output, cloud)
+    scene = read_splats(args.input)
+    report = write_splats(args.output, scene)
     seconds = time.perf_counter() - start
-    print(f"{cloud.num_gaussians:,} Gaussians (SH degree {cloud.sh_degree}) -> {args.output} "
+    print(f"{scene.num_gaussians:,} Gaussians (SH degree {scene.sh_degree}) -> {args.output} "
           f"({report['format']}, {args.output.stat().st_size / 2**20:.2f} MiB, {seconds:.2f} s)")
     if report["quantised"]:
         print(f"note: {report['quantised']}")

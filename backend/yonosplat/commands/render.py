@@ -6,6 +6,9 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
+
+from ..core import Cameras
 from ..errors import InputError
 from ..io.output_set import OutputSet
 
@@ -33,51 +36,30 @@ def parse_background(text: str) -> tuple[float, float, float]:
     return values
 
 
-def output_names(frames) -> list[str]:
+def output_names(file_paths) -> list[str]:
     """PNG name per frame: the stem of its file_path; repeated stems get a numbered suffix."""
     names, seen = [], {}
-    for frame in frames:
-        stem = Path(frame.file_path).stem or "frame"
+    for file_path in file_paths:
+        stem = Path(file_path).stem or "frame"
         count = seen.get(stem, 0)
         seen[stem] = count + 1
         names.append(f"{stem}.png" if count == 0 else f"{stem}_{count}.png")
     return names
 
 
-def resolve_device(name: str):
+def render_frames(scene, cameras, out_dir: Path, background, device, progress=None) -> list[Path]:
+    """Render every camera, one at a time (their sizes may differ), and write the PNGs; returns their paths."""
     import torch
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise InputError(f"--device {name!r}: not a device; use auto, cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"--device {name}: CUDA is not available here; use --device cpu")
-    return device
+    from ..core.arrays import to_uint8
+    from ..render import render
+    from ..render.preview import write_png
 
-
-def render_frames(cloud, frames, out_dir: Path, background, device, progress=None) -> list[Path]:
-    """Render every frame and write the PNGs; returns their paths."""
-    import numpy as np
-    import torch
-
-    from ..render import rasterize
-    from ..render.preview import to_uint8, write_png
-
-    def tensor(array):
-        return torch.as_tensor(np.ascontiguousarray(array), dtype=torch.float32, device=device)
-
-    means, quats, scales = tensor(cloud.means), tensor(cloud.rotations), tensor(cloud.scales)
-    opacities, sh = tensor(cloud.opacities), tensor(cloud.sh)
-    bg = tensor(np.asarray(background, dtype=np.float32)[None])
+    scene = scene.to_torch(device)
     written = []
-    for index, (frame, name) in enumerate(zip(frames, output_names(frames))):
-        viewmat = tensor(np.linalg.inv(frame.c2w))[None]
+    for index, name in enumerate(output_names(cameras.names)):
         with torch.no_grad():
-            colours, _, _ = rasterize(means, quats, scales, opacities, sh, viewmat, tensor(frame.K)[None],
-                                      frame.width, frame.height, sh_degree=cloud.sh_degree, backgrounds=bg)
+            colours = render(scene, cameras[index], background=background).colors
         written.append(write_png(out_dir / name, to_uint8(colours[0])))
         if progress is not None:
             progress(index + 1)
@@ -89,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..io.cameras import read_transforms
     from ..io.ply import read_ply
+    from ..precision import resolve_device
 
     # Cheap checks of the output and every input first, so mistakes are reported before torch loads.
     outputs = OutputSet(args.out, ("*.png",))
@@ -99,8 +82,10 @@ def run(args: argparse.Namespace) -> int:
     outputs.check(expected_bytes=sum(4 * f.width * f.height for f in frames))
     device = resolve_device(args.device)
     start = time.perf_counter()
+    cameras = Cameras(np.stack([f.c2w for f in frames]), np.stack([f.K for f in frames]),
+                      np.array([[f.width, f.height] for f in frames]), [f.file_path for f in frames])
     with tqdm(total=len(frames), desc="render", unit="frame") as bar, outputs.staging() as folder:
-        render_frames(cloud, frames, folder, background, device, progress=lambda done: bar.update(1))
+        render_frames(cloud, cameras, folder, background, device, progress=lambda done: bar.update(1))
     seconds = time.perf_counter() - start
     print(f"{len(frames)} frames of {cloud.num_gaussians} Gaussians -> {args.out} "
           f"({seconds:.2f} s, {len(frames) / max(seconds, 1e-9):.2f} frames/s)")

@@ -5,7 +5,7 @@ Each item is one scene. Sampling follows the paper's recipe (see sampling.py), t
   * images are resized to cover the model size and centre-cropped, K adjusted
     (yonosplat.io.images.prepare_views);
   * poses are divided by the largest distance between CONTEXT camera centres and
-    expressed relative to context view 0 (yonosplat.geometry.normalize_poses); targets
+    expressed relative to context view 0 (yonosplat.core.geometry.normalize_poses); targets
     go through the same transform, so they live in the same frame and scale;
   * with probability ``flip_probability`` the item is mirrored left-right (below);
   * near/far are 0.1/100 divided by the scale;
@@ -37,7 +37,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
-from ..geometry import invert_rigid, normalize_poses
+from ..core.geometry import invert_rigid, normalize_poses
 from ..io.images import prepare_depths, prepare_views
 from . import nerfstudio, re10k
 from .sampling import sample_views

@@ -23,67 +23,36 @@ import torch
 from torch import Tensor
 
 from ..errors import Cancelled, InputError
-from ..geometry import invert_rigid, max_pairwise_distance
+from ..core import Cameras, GaussianScene
+from ..core.geometry import max_pairwise_distance
 
-from ..io.rotations import SH_C0
 Progress = Callable[[str, float], None]
-
-
-@dataclass
-class Splats:
-    """Gaussians as flat torch tensors, the renderer's layout."""
-
-    means: Tensor  # (N, 3)
-    quats: Tensor  # (N, 4) wxyz, world frame
-    scales: Tensor  # (N, 3)
-    opacities: Tensor  # (N,)
-    sh: Tensor  # (N, K, 3)
-
-    @classmethod
-    def from_any(cls, gaussians, device: str | torch.device | None = None) -> "Splats":
-        """Accept `Splats`, a `Reconstruction` (numpy) or the network's `Gaussians` (batch of one)."""
-        if isinstance(gaussians, Splats):
-            fields = [gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, gaussians.sh]
-        else:
-            fields = [gaussians.means, gaussians.rotations, gaussians.scales, gaussians.opacities, gaussians.sh]
-        tensors = [torch.as_tensor(np.asarray(f) if not isinstance(f, Tensor) else f) for f in fields]
-        if tensors[0].ndim == 3:  # batched network output
-            if tensors[0].shape[0] != 1:
-                raise InputError(f"refinement takes one scene at a time, got a batch of {tensors[0].shape[0]}")
-            tensors = [t[0] for t in tensors]
-        target = device if device is not None else tensors[0].device
-        tensors = [t.detach().to(target, torch.float32) for t in tensors]
-        return cls(*tensors)
-
-    @property
-    def sh_degree(self) -> int:
-        return int(round(self.sh.shape[1] ** 0.5)) - 1
 
 
 DEFAULT_DEPTH_RANGE = (0.01, 1e10)
 
 
-def render_splats(splats: Splats, c2w: Tensor, K: Tensor, width: int, height: int, means: Tensor | None = None,
-                  sh: Tensor | None = None, background: Tensor | None = None,
-                  depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE) -> Tensor:
-    """(C, H, W, 3) images of ``splats`` seen by c2w (C, 4, 4) cameras with pixel K (C, 3, 3).
+def scene_tensors(gaussians: GaussianScene, device=None) -> GaussianScene:
+    """A detached float32 torch copy of a scene (numpy, torch, or the network's batch of one)."""
+    if gaussians.means.ndim == 3:  # batched network output
+        if gaussians.means.shape[0] != 1:
+            raise InputError(f"refinement takes one scene at a time, got a batch of {gaussians.means.shape[0]}")
+        gaussians = gaussians[0]
+    if device is None:
+        device = gaussians.means.device if isinstance(gaussians.means, Tensor) else "cpu"
+    scene = gaussians.to_torch(device)
+    return dataclasses.replace(scene, **{name: getattr(scene, name).detach() for name in GaussianScene.PER_GAUSSIAN})
 
-    ``means``/``sh`` override the stored ones (the tensors being optimised); Gaussians
-    outside ``depth_range`` (near, far) in camera z are not drawn.
-    """
-    from ..render import rasterize
 
-    means = splats.means if means is None else means
-    sh = splats.sh if sh is None else sh
-    if sh.shape[1] == 1:  # base colour only: hand the renderer RGB, as the network defines it
-        colors, degree = (SH_C0 * sh[:, 0] + 0.5).clamp_min(0), None
-    else:
-        colors, degree = sh, splats.sh_degree
-    backgrounds = None if background is None else background.expand(c2w.shape[0], 3)
-    rendered, _, _ = rasterize(means, splats.quats, splats.scales, splats.opacities, colors, invert_rigid(c2w), K,
-                               int(width), int(height), sh_degree=degree, backgrounds=backgrounds,
-                               near_plane=float(depth_range[0]), far_plane=float(depth_range[1]))
-    return rendered
+def render_at(scene: GaussianScene, c2w: Tensor, K: Tensor, width: int, height: int,
+              background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE) -> Tensor:
+    """(C, H, W, 3) images of ``scene`` from c2w (C, 4, 4) cameras with pixel K (C, 3, 3);
+    Gaussians outside ``depth_range`` (near, far) in camera z are not drawn."""
+    from ..render import render
+
+    sizes = np.tile([int(width), int(height)], (c2w.shape[0], 1))
+    return render(scene, Cameras(c2w, K, sizes), background=background, near_plane=float(depth_range[0]),
+                  far_plane=float(depth_range[1])).colors
 
 
 def _skew(w: Tensor) -> Tensor:
@@ -113,9 +82,9 @@ def _images_tensor(images, device, what: str, count: int, width: int | None = No
 
 
 def _optimisation_inputs(gaussians, c2w, K, images, what: str):
-    """Splats, float32 poses and pixel K on the splats' device, and the images as (V, H, W, 3)
+    """The scene, float32 poses and pixel K on the scene's device, and the images as (V, H, W, 3)
     float, checked against the number of poses -- the common start of every refinement."""
-    splats = Splats.from_any(gaussians)
+    splats = scene_tensors(gaussians)
     device = splats.means.device
     poses = torch.as_tensor(c2w, dtype=torch.float32).to(device)
     intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
@@ -167,8 +136,7 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     for step in range(steps + 1):
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation, translation)
-        rendered = render_splats(splats, c2w, intrinsics, width, height, background=background,
-                                 depth_range=depth_range)
+        rendered = render_at(splats, c2w, intrinsics, width, height, background, depth_range)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:  # the last pass only measures the final loss
@@ -186,7 +154,7 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
 
 @dataclass
 class PostOptResult:
-    splats: Splats  # Gaussians with optimised means and colours
+    splats: GaussianScene  # torch; the Gaussians with optimised means and colours
     c2w: Tensor  # (V, 4, 4) optimised context poses
     losses: list[float]
     seconds: float
@@ -227,8 +195,8 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
     for step in range(steps + 1):
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation * free, translation * free)
-        rendered = render_splats(splats, c2w, intrinsics, width, height, means=means, sh=sh, background=background,
-                                 depth_range=depth_range)
+        rendered = render_at(dataclasses.replace(splats, means=means, sh=sh), c2w, intrinsics, width, height,
+                             background, depth_range)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:
@@ -284,7 +252,7 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
     scale = scale if np.isfinite(scale) and scale > 1e-6 else 1.0
 
     intrinsics = torch.as_tensor(reconstruction.model_intrinsics).to(device)
-    result = post_optimize(Splats.from_any(reconstruction, device), c2w.to(device), intrinsics, views, steps=steps,
+    result = post_optimize(scene_tensors(reconstruction, device), c2w.to(device), intrinsics, views, steps=steps,
                            scene_scale=scale, progress=progress, cancel=cancel)
     info = dict(reconstruction.info)
     info["refine"] = {

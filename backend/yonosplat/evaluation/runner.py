@@ -33,12 +33,14 @@ import numpy as np
 import torch
 
 from ..errors import Cancelled, InputError
-from ..geometry import max_pairwise_distance, normalize_poses
+from ..core.arrays import to_uint8
+from ..core.geometry import max_pairwise_distance, normalize_poses
 from ..io.atomic import atomic_write
+from ..precision import dtype_name, resolve_device
 from . import pose as pose_metrics
 from .lpips import LPIPSStatus, load_lpips
 from .metrics import finite_or_none, psnr, ssim
-from .refine import Splats, align_target_poses, post_optimize, render_splats
+from .refine import align_target_poses, post_optimize, render_at, scene_tensors
 
 Progress = Callable[[str, float], None]
 METRICS_FILE = "metrics.json"
@@ -152,10 +154,6 @@ def _save_png(path: Path, image: np.ndarray) -> None:
         Image.fromarray(image).save(handle, format="PNG")
 
 
-def _to_uint8(images: torch.Tensor) -> np.ndarray:
-    return (images.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-
-
 def evaluate_scene(model, record, context: list[int], targets: list[int], settings: EvalSettings,
                    lpips: LPIPSStatus, device: torch.device, cancel=None, progress: Progress | None = None):
     """Metrics of one scene; returns (entry for metrics.json, rendered targets (T, H, W, 3) uint8)."""
@@ -171,6 +169,12 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         raise InputError(f"scene {record.key!r}: frames {bad} asked for by the index, but it has {frames} frames")
     if len(context) < (2 if settings.pose_free else 1):
         raise InputError(f"scene {record.key!r}: pose-free evaluation needs at least 2 context views, got {len(context)}")
+    if settings.pose_free:  # the targets are placed by the context's ground-truth baseline
+        try:
+            normalize_poses(torch.from_numpy(record.c2w[context]).double())
+        except ValueError:
+            raise InputError(f"scene {record.key!r}: the context frames {context} have coincident camera centres "
+                             "in the dataset; choose context frames further apart in the index") from None
     context_images = record.images(context)
     target_images = record.images(targets)
     context_K = [_pixel_K(record.intrinsics[i], im) for i, im in zip(context, context_images)]
@@ -192,7 +196,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
     if lpips_weight is None:
         lpips_weight = 0.05 if lpips.model is not None else 0.0
 
-    splats = Splats.from_any(scene, device)
+    splats = scene_tensors(scene, device)
     context_c2w = torch.from_numpy(scene.c2w).float().to(device)
     depth_range = _scene_depth_range(settings, record.c2w[context], scene.c2w.astype(np.float64))
     if settings.post_opt_steps > 0:
@@ -232,7 +236,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         raise Cancelled("evaluation cancelled")
     t = time.perf_counter()
     with torch.no_grad():
-        rendered = render_splats(splats, target_c2w, K, width, height, depth_range=depth_range).clamp(0, 1)
+        rendered = render_at(splats, target_c2w, K, width, height, depth_range=depth_range).clamp(0, 1)
     times["render_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -252,7 +256,7 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
     times["total_s"] = time.perf_counter() - start
     entry["times"] = times
     report("scene done", 1.0)
-    return entry, _to_uint8(rendered)
+    return entry, to_uint8(rendered)
 
 
 def _mean(values) -> float | None:
@@ -303,8 +307,10 @@ def run_evaluation(model, data: str | Path, index: str | Path, out: str | Path, 
 
     if settings.pose_protocol not in pose_metrics.PROTOCOLS:
         raise InputError(f"--pose-protocol {settings.pose_protocol!r}: choose one of {', '.join(pose_metrics.PROTOCOLS)}")
+    if settings.dtype is not None:
+        dtype_name(settings.dtype)  # a bad --dtype fails before the first scene, not in it
     out = Path(out)
-    device = torch.device(device)
+    device = resolve_device(device)
     views = read_eval_index(index)
     source = SceneSource(data, settings.split)
     missing = sorted(k for k in views if k not in source.chunk_of)

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..reconstruction import SH_C0
+from ..core.sh import SH_C0
 from .atomic import atomic_write
 from .checks import read_input_file
-from .ply import GaussianCloud, parse_ply_header
+from .ply import GaussianScene, parse_ply_header
 
 CHUNK = 256
 CHUNK_PROPERTIES = ("min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
@@ -64,17 +64,17 @@ def _pack_11_10_11(unit: np.ndarray) -> np.ndarray:
     return (_unorm(unit[:, 0], 11) << 21) | (_unorm(unit[:, 1], 10) << 11) | _unorm(unit[:, 2], 11)
 
 
-def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
-    """Write ``cloud`` as a compressed PLY (atomically); returns what was quantised."""
-    n = cloud.num_gaussians
+def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
+    """Write ``scene`` as a compressed PLY (atomically); returns what was quantised."""
+    n = scene.num_gaussians
     if n == 0:
         raise InputError(f"{path}: there are no Gaussians to write; a compressed PLY needs at least one")
-    means = np.asarray(cloud.means, dtype=np.float64)
-    log_scales = np.clip(np.log(np.maximum(np.asarray(cloud.scales, dtype=np.float64), 1e-30)), -20.0, 20.0)
-    colours = np.asarray(cloud.sh[:, 0], dtype=np.float64) * SH_C0 + 0.5
+    means = np.asarray(scene.means, dtype=np.float64)
+    log_scales = np.clip(np.log(np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-30)), -20.0, 20.0)
+    colours = np.asarray(scene.sh[:, 0], dtype=np.float64) * SH_C0 + 0.5
     bounds = [_chunk_bounds(values, n) for values in (means, log_scales, colours)]
 
-    quats = np.asarray(cloud.rotations, dtype=np.float64)
+    quats = np.asarray(scene.rotations, dtype=np.float64)
     quats = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
     largest = np.argmax(np.abs(quats), axis=1)
     quats *= np.where(np.take_along_axis(quats, largest[:, None], 1) < 0, -1.0, 1.0)
@@ -85,19 +85,19 @@ def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
 
     colour_unit = _unit_in_chunk(colours, *bounds[2])
     colour = ((_unorm(colour_unit[:, 0], 8) << 24) | (_unorm(colour_unit[:, 1], 8) << 16)
-              | (_unorm(colour_unit[:, 2], 8) << 8) | _unorm(np.asarray(cloud.opacities, dtype=np.float64), 8))
+              | (_unorm(colour_unit[:, 2], 8) << 8) | _unorm(np.asarray(scene.opacities, dtype=np.float64), 8))
     vertex = np.stack([_pack_11_10_11(_unit_in_chunk(means, *bounds[0])), rotation,
                        _pack_11_10_11(_unit_in_chunk(log_scales, *bounds[1])), colour], axis=1).astype("<u4")
     chunks = np.concatenate([bounds[0][0], bounds[0][1], bounds[1][0], bounds[1][1], bounds[2][0], bounds[2][1]],
                             axis=1).astype("<f4")
 
-    rest_count = 3 * (cloud.sh.shape[1] - 1)
+    rest_count = 3 * (scene.sh.shape[1] - 1)
     header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (compressed PLY)",
               f"element chunk {len(chunks)}", *(f"property float {p}" for p in CHUNK_PROPERTIES),
               f"element vertex {n}", *(f"property uint {p}" for p in VERTEX_PROPERTIES)]
     sh_bytes = b""
     if rest_count:
-        rest = np.asarray(cloud.sh[:, 1:], dtype=np.float32).transpose(0, 2, 1).reshape(n, rest_count)  # f_rest order
+        rest = np.asarray(scene.sh[:, 1:], dtype=np.float32).transpose(0, 2, 1).reshape(n, rest_count)  # f_rest order
         scaled = rest * np.float32(256.0 / 8.0) + np.float32(128.0)
         sh_bytes = np.clip(np.trunc(scaled, out=scaled), 0, 255, out=scaled).astype(np.uint8).tobytes()
         header += [f"element sh {n}", *(f"property uchar f_rest_{i}" for i in range(rest_count))]
@@ -113,7 +113,7 @@ def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
 
 # ---------------------------------------------------------------------------------------- reading
 
-def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> GaussianCloud:
+def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> GaussianScene:
     """Read a compressed PLY (the caller may pass the bytes it already read)."""
     path = Path(path)
     if raw is None:
@@ -195,5 +195,5 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
     sh[:, 0] = (unit - 0.5) / SH_C0
     if sh_rest is not None:
         sh[:, 1:] = sh_rest
-    return GaussianCloud(means=means.astype(np.float32), scales=np.exp(log_scales).astype(np.float32),
+    return GaussianScene(means=means.astype(np.float32), scales=np.exp(log_scales).astype(np.float32),
                          rotations=quats.astype(np.float32), opacities=opacities.astype(np.float32), sh=sh)

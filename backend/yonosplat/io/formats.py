@@ -15,8 +15,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..core import GaussianScene
 from ..errors import InputError
-from .ply import GaussianCloud, read_ply, write_ply
+from .ply import read_ply, write_ply
 
 FORMATS = {"ply": ".ply", "compressed-ply": ".compressed.ply", "spz": ".spz", "splat": ".splat"}
 
@@ -29,8 +30,8 @@ def format_of(path: str | os.PathLike) -> str:
     raise InputError(f"{path}: unknown splat file type; use one of {', '.join(FORMATS.values())}")
 
 
-def read_splats(path: str | os.PathLike) -> GaussianCloud:
-    """Any supported splat file -> GaussianCloud (PLY axes, activated values)."""
+def read_splats(path: str | os.PathLike) -> GaussianScene:
+    """Any supported splat file -> GaussianScene (PLY axes, activated values)."""
     kind = format_of(path)
     if kind in ("ply", "compressed-ply"):
         return read_ply(path)  # it recognises a compressed PLY by its header, whatever the name
@@ -43,33 +44,23 @@ def read_splats(path: str | os.PathLike) -> GaussianCloud:
     return read_splat(path)
 
 
-def write_splats(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
-    """Write ``cloud`` in the format of ``path``'s extension (atomically).
+def write_splats(path: str | os.PathLike, scene: GaussianScene) -> dict:
+    """Write ``scene`` in the format of ``path``'s extension (atomically).
 
     Returns {"format": ..., "quantised": what was dropped or rounded, or None when lossless}.
     """
     kind = format_of(path)
     if kind == "ply":
-        write_ply(path, cloud)
+        write_ply(path, scene)
         return {"format": "PLY", "quantised": None}
     if kind == "compressed-ply":
         from .compressed_ply import write_compressed_ply
 
-        return write_compressed_ply(path, cloud)
+        return write_compressed_ply(path, scene)
     if kind == "spz":
         from .spz import write_spz
 
-        return write_spz(path, cloud)
+        return write_spz(path, scene)
     from .splat import write_splat
 
-    return write_splat(path, cloud)
-
-
-def as_cloud(data=None, **arrays) -> GaussianCloud:
-    """A GaussianCloud from one (a Reconstruction, a cloud) or from arrays (means, scales,
-    rotations, opacities, sh)."""
-    if isinstance(data, GaussianCloud):
-        return data
-    if data is not None:
-        arrays = {key: getattr(data, key) for key in ("means", "scales", "rotations", "opacities", "sh")}
-    return GaussianCloud(**arrays)
+    return write_splat(path, scene)

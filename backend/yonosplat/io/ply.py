@@ -7,22 +7,22 @@ of the Gaussian's *world-frame* orientation, f_rest channel-major (index c*(K-1)
 normals zero. Viewers (SuperSplat, gsplat, nerfstudio, the 3DGS SIBR viewer) read it.
 
 The reader also takes ASCII and big-endian files, header comments, extra properties
-(returned in ``GaussianCloud.extra``) and any property order.
+(returned in ``GaussianScene.extra``) and any property order.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from ..reconstruction import SH_C0, GaussianArrays
+from ..core import GaussianScene
+from ..core.geometry import covariance_to_scale_rotation
+from ..core.sh import rgb_to_sh
 from .atomic import atomic_write
 from .checks import read_input_file, require_finite
-from .rotations import covariance_to_scale_rotation, quat_to_matrix
 
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
 _HEADER_LIMIT = 1 << 20  # no real header is anywhere near 1 MiB
@@ -36,47 +36,26 @@ _PLY_TYPES = {
 _NORMALS = ("nx", "ny", "nz")
 
 
-@dataclass
-class GaussianCloud(GaussianArrays):
-    """Gaussians read from a PLY, with activations applied."""
-
-    means: np.ndarray  # (N, 3) float32
-    scales: np.ndarray  # (N, 3) float32 standard deviations (exp of the stored logs)
-    rotations: np.ndarray  # (N, 4) float32 unit wxyz, world frame
-    opacities: np.ndarray  # (N,) float32 in [0, 1] (sigmoid of the stored logits)
-    sh: np.ndarray  # (N, K, 3) float32
-    extra: dict[str, np.ndarray] = field(default_factory=dict)  # other vertex properties, by name
-
-    def covariances(self) -> np.ndarray:
-        """(N, 3, 3) float32 world covariances R diag(s^2) R^T."""
-        rs = quat_to_matrix(self.rotations) * self.scales.astype(np.float64)[:, None, :]
-        return (rs @ np.swapaxes(rs, -1, -2)).astype(np.float32)
-
-
 # ----------------------------------------------------------------------------------------
 # Writing
 # ----------------------------------------------------------------------------------------
 
-def write_ply(path: str | os.PathLike, data=None, *, means=None, scales=None, rotations=None, covariances=None,
-              opacities=None, sh=None, extra: dict[str, np.ndarray] | None = None) -> Path:
+def write_ply(path: str | os.PathLike, scene: GaussianScene | None = None, *, means=None, scales=None,
+              rotations=None, covariances=None, opacities=None, sh=None, extra: dict[str, np.ndarray] | None = None) -> Path:
     """Write Gaussians as a binary 3DGS PLY (atomically) and return the path.
 
-    ``data`` may be a `Reconstruction` (its world covariances decide the stored scales and
-    rotations) or a `GaussianCloud`; otherwise pass arrays: means (N,3), opacities (N,)
-    in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and covariances (N,3,3) and/or
-    scales (N,3) + rotations (N,4) wxyz in the world frame. With both, the covariances win:
-    rows whose scales/rotations do not reproduce them are eigen-decomposed.
+    ``scene``: a `GaussianScene` (a `Reconstruction` is one). Or pass arrays: means (N,3),
+    opacities (N,) in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and either
+    scales (N,3) + rotations (N,4) wxyz in the world frame, or covariances (N,3,3), which
+    are eigen-decomposed into scales and rotations.
     """
-    if data is not None:
-        if isinstance(data, GaussianCloud):
-            means, scales, rotations, opacities, sh = data.means, data.scales, data.rotations, data.opacities, data.sh
-            extra = dict(data.extra) if extra is None else extra
-        elif hasattr(data, "covariances") and hasattr(data, "view_index"):  # a Reconstruction
-            means, covariances, opacities, sh = data.means, data.covariances, data.opacities, data.sh
-            # Its world-frame scales/rotations are only used where they reproduce the covariance.
-            scales, rotations = data.scales, data.rotations
-        else:
-            raise InputError(f"write_ply({path}): expected a Reconstruction or GaussianCloud, got {type(data).__name__}")
+    if scene is not None:
+        if not isinstance(scene, GaussianScene):
+            raise InputError(f"write_ply({path}): expected a GaussianScene (e.g. a Reconstruction), "
+                             f"got {type(scene).__name__}")
+        scene = scene.to_numpy()
+        means, scales, rotations, opacities, sh = scene.means, scene.scales, scene.rotations, scene.opacities, scene.sh
+        extra = dict(scene.extra) if extra is None else extra
     table = _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra or {})
     header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (3DGS layout, world-frame rotations)",
               f"element vertex {len(table)}"]
@@ -102,7 +81,7 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
     opacities = np.asarray(opacities, dtype=np.float64).reshape(-1)
     sh = np.asarray(sh, dtype=np.float32)
     if sh.ndim == 2 and sh.shape == (n, 3):  # plain colours in [0, 1]
-        sh = ((sh - 0.5) / SH_C0)[:, None, :]
+        sh = rgb_to_sh(sh)[:, None, :]
     if sh.ndim != 3 or sh.shape[0] != n or sh.shape[2] != 3 or sh.shape[1] not in (1, 4, 9, 16):
         fail(f"sh must be (N, K, 3) with K in 1, 4, 9, 16, got {sh.shape}")
     if opacities.shape != (n,):
@@ -113,7 +92,7 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
             fail(f"covariances must be ({n}, 3, 3), got {covariances.shape}")
         if not np.isfinite(covariances).all():
             fail("covariances contain NaN or infinite values")
-        scales, rotations = _scales_rotations_of(covariances, scales, rotations)
+        scales, rotations = covariance_to_scale_rotation(covariances)
     elif scales is None or rotations is None:
         fail("pass covariances, or both scales and rotations")
     scales = np.asarray(scales, dtype=np.float64)
@@ -161,35 +140,6 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
     return full
 
 
-def _scales_rotations_of(covariances: np.ndarray, scales, rotations) -> tuple[np.ndarray, np.ndarray]:
-    """Scales and world rotations that reproduce ``covariances``.
-
-    Candidate scales/rotations (a Reconstruction carries both) are kept for the rows where
-    R diag(s^2) R^T matches the covariance to 1e-4 relative; every other row is
-    eigen-decomposed. The covariance is the authority either way; the check just avoids
-    a million-row eigen-decomposition when the answer is already known.
-    """
-    n = covariances.shape[0]
-    if scales is None or rotations is None or np.shape(scales) != (n, 3) or np.shape(rotations) != (n, 4):
-        return covariance_to_scale_rotation(covariances)
-    rs = quat_to_matrix(rotations, dtype=np.float32) * np.asarray(scales, dtype=np.float32)[:, None, :]
-    # The six distinct entries of R diag(s^2) R^T, as row products (much faster than a
-    # million batched 3x3 matmuls in numpy); float32 is ample for a 1e-4 relative check.
-    error = np.zeros(n, dtype=np.float32)
-    for i in range(3):
-        for j in range(i, 3):
-            entry = np.einsum("nk,nk->n", rs[:, i], rs[:, j])
-            np.maximum(error, np.abs(entry - covariances[:, i, j]), out=error)
-    size = np.abs(covariances).max(axis=(1, 2))
-    bad = ~(error <= 1e-4 * size + 1e-30)
-    scales = np.asarray(scales, dtype=np.float64)
-    rotations = np.asarray(rotations, dtype=np.float64)
-    if bad.any():
-        scales, rotations = scales.copy(), rotations.copy()
-        scales[bad], rotations[bad] = covariance_to_scale_rotation(covariances[bad])
-    return scales, rotations
-
-
 def _unit_quaternions(quats: np.ndarray) -> np.ndarray:
     """Normalise quaternions; ones already unit to float32 precision are left untouched so
     that write -> read -> write round trips are bit exact. Zero quaternions become identity."""
@@ -212,7 +162,7 @@ def _type_name(dtype: np.dtype) -> str:
 # Reading
 # ----------------------------------------------------------------------------------------
 
-def read_ply(path: str | os.PathLike) -> GaussianCloud:
+def read_ply(path: str | os.PathLike) -> GaussianScene:
     """Read a 3DGS Gaussian PLY (binary little/big endian or ASCII).
 
     Raises InputError naming the file when it is not a PLY, is truncated, or lacks the
@@ -226,7 +176,7 @@ def read_ply(path: str | os.PathLike) -> GaussianCloud:
 
         return read_compressed_ply(path, raw)
     vertex = _read_vertex_element(path, raw, fmt, elements, body_start)
-    return _to_cloud(path, vertex)
+    return _to_scene(path, vertex)
 
 
 def parse_ply_header(path: Path, raw: bytes):
@@ -338,7 +288,7 @@ def _column_reader(vertex: np.ndarray):
     return stack
 
 
-def _to_cloud(path: Path, vertex: np.ndarray) -> GaussianCloud:
+def _to_scene(path: Path, vertex: np.ndarray) -> GaussianScene:
     names = set(vertex.dtype.names)
     required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
                 "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -377,7 +327,7 @@ def _to_cloud(path: Path, vertex: np.ndarray) -> GaussianCloud:
                          f"natural logs of standard deviations")
     known = set(required) | set(rest_names) | set(_NORMALS)
     extra = {p: np.array(vertex[p]) for p in vertex.dtype.names if p not in known}
-    return GaussianCloud(
+    return GaussianScene(
         means=means,
         scales=scales,
         rotations=_unit_quaternions(raw_rotations).astype(np.float32),

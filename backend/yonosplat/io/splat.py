@@ -13,35 +13,35 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..reconstruction import SH_C0
+from ..core.sh import SH_C0
 from .atomic import atomic_write
 from .checks import read_input_file, require_finite
-from .ply import GaussianCloud
+from ..core import GaussianScene
 
 RECORD = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("colour", "u1", 4), ("rotation", "u1", 4)])
 
 
-def write_splat(path: str | os.PathLike, cloud: GaussianCloud) -> dict:
-    """Write ``cloud`` as .splat (atomically); returns what was dropped and quantised."""
-    n = cloud.num_gaussians
+def write_splat(path: str | os.PathLike, scene: GaussianScene) -> dict:
+    """Write ``scene`` as .splat (atomically); returns what was dropped and quantised."""
+    n = scene.num_gaussians
     table = np.empty(n, dtype=RECORD)
-    table["position"] = cloud.means
-    table["scale"] = cloud.scales
+    table["position"] = scene.means
+    table["scale"] = scene.scales
     colour = np.empty((n, 4))
-    colour[:, :3] = (0.5 + SH_C0 * np.asarray(cloud.sh[:, 0], dtype=np.float64)) * 255.0
-    colour[:, 3] = np.asarray(cloud.opacities, dtype=np.float64) * 255.0
+    colour[:, :3] = (0.5 + SH_C0 * np.asarray(scene.sh[:, 0], dtype=np.float64)) * 255.0
+    colour[:, 3] = np.asarray(scene.opacities, dtype=np.float64) * 255.0
     table["colour"] = np.clip(np.round(colour), 0, 255)
-    quats = np.asarray(cloud.rotations, dtype=np.float64)
+    quats = np.asarray(scene.rotations, dtype=np.float64)
     quats = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
     table["rotation"] = np.clip(np.round(quats * 128.0 + 128.0), 0, 255)
     with atomic_write(path, "wb") as handle:
         handle.write(table.tobytes())
-    dropped = f"SH degree {cloud.sh_degree} bands dropped (.splat keeps the base colour only); " \
-        if cloud.sh_degree else ""
+    dropped = f"SH degree {scene.sh_degree} bands dropped (.splat keeps the base colour only); " \
+        if scene.sh_degree else ""
     return {"format": ".splat", "quantised": f"{dropped}colours, opacities and rotations to 8 bits"}
 
 
-def read_splat(path: str | os.PathLike) -> GaussianCloud:
+def read_splat(path: str | os.PathLike) -> GaussianScene:
     path = Path(path)
     raw = read_input_file(path, "a .splat file")
     if len(raw) % RECORD.itemsize:
@@ -58,6 +58,6 @@ def read_splat(path: str | os.PathLike) -> GaussianCloud:
     norm = np.linalg.norm(quats, axis=1, keepdims=True)
     quats = np.where(norm > 0, quats / np.where(norm > 0, norm, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
     colour = table["colour"].astype(np.float64) / 255.0
-    return GaussianCloud(means=table["position"].astype(np.float32), scales=table["scale"].astype(np.float32),
+    return GaussianScene(means=table["position"].astype(np.float32), scales=table["scale"].astype(np.float32),
                          rotations=quats.astype(np.float32), opacities=colour[:, 3].astype(np.float32),
                          sh=((colour[:, :3] - 0.5) / SH_C0)[:, None, :].astype(np.float32))

@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import read_input_file, require_finite
-from .ply import GaussianCloud
+from ..core import GaussianScene
 
 MAGIC = 0x5053474E  # "NGSP" little endian
 WRITE_VERSION = 3
@@ -115,15 +115,15 @@ def _decode_smallest_three(raw: np.ndarray) -> np.ndarray:
     return q
 
 
-def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: int = 1) -> dict:
-    """Write ``cloud`` as SPZ version 3 (atomically); returns what was quantised, for messages.
+def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: int = 1) -> dict:
+    """Write ``scene`` as SPZ version 3 (atomically); returns what was quantised, for messages.
 
     gzip level 1 by default: the quantised bytes compress to within about 10 % of level 6
     in a fraction of the time."""
     path = Path(path)
-    n = cloud.num_gaussians
-    degree = cloud.sh_degree
-    means = np.asarray(cloud.means, dtype=np.float64) * _FLIP_POSITION
+    n = scene.num_gaussians
+    degree = scene.sh_degree
+    means = np.asarray(scene.means, dtype=np.float64) * _FLIP_POSITION
     extent = float(np.abs(means).max()) if n else 0.0
     fractional_bits = MAX_FRACTIONAL_BITS
     while fractional_bits > 0 and extent * (1 << fractional_bits) >= (1 << 23) - 1:
@@ -134,16 +134,16 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
     fixed = np.round(means * (1 << fractional_bits)).astype(np.int64) & 0xFFFFFF
     positions = fixed.astype("<u4").view(np.uint8).reshape(n, 3, 4)[:, :, :3]
 
-    opacities = np.asarray(cloud.opacities, dtype=np.float64)
+    opacities = np.asarray(scene.opacities, dtype=np.float64)
     alphas = _u8(opacities * 255.0)
-    colors = _u8(np.asarray(cloud.sh[:, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
-    log_scales = np.log(np.maximum(np.asarray(cloud.scales, dtype=np.float64), 1e-30))
+    colors = _u8(np.asarray(scene.sh[:, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
+    log_scales = np.log(np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-30))
     scales = _u8((log_scales + 10.0) * 16.0)
-    w, x, y, z = np.asarray(cloud.rotations, dtype=np.float64).T
+    w, x, y, z = np.asarray(scene.rotations, dtype=np.float64).T
     xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
     xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
     rotations = _encode_smallest_three(xyzw)
-    sh = _sh_bytes(cloud.sh[:, 1:])
+    sh = _sh_bytes(scene.sh[:, 1:])
 
     header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
     body = b"".join(np.ascontiguousarray(a).tobytes() for a in (positions, alphas, colors, scales, rotations, sh))
@@ -153,8 +153,8 @@ def write_spz(path: str | os.PathLike, cloud: GaussianCloud, compression_level: 
             f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH1_BITS}/{SH_REST_BITS} bits"}
 
 
-def read_spz(path: str | os.PathLike) -> GaussianCloud:
-    """Read an SPZ file (versions 2 and 3 with gzip, 4 with zstd) into a GaussianCloud (PLY axes)."""
+def read_spz(path: str | os.PathLike) -> GaussianScene:
+    """Read an SPZ file (versions 2 and 3 with gzip, 4 with zstd) into a GaussianScene (PLY axes)."""
     path = Path(path)
     raw = read_input_file(path, "an .spz file")
     if raw[:4] == b"NGSP":
@@ -195,7 +195,7 @@ def _stream_sizes(n: int, degree: int, rotation_bytes: int) -> list[int]:
     return [n * 9, n, n * 3, n * 3, n * rotation_bytes, n * coefficients * 3]
 
 
-def _read_v4(path: Path, raw: bytes) -> GaussianCloud:
+def _read_v4(path: Path, raw: bytes) -> GaussianScene:
     if len(raw) < 32:
         raise InputError(f"{path}: the SPZ header is cut short ({len(raw)} bytes); the file is truncated")
     magic, version, n, degree, fractional_bits, flags, num_streams, toc = struct.unpack("<IIIBBBBI", raw[:20])
@@ -230,7 +230,7 @@ def _read_v4(path: Path, raw: bytes) -> GaussianCloud:
     return _decode(path, n, degree, fractional_bits, 4, streams)
 
 
-def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianCloud:
+def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianScene:
     positions, alphas, colors, scales, rotations, sh = streams
     triples = np.zeros((n * 3, 4), dtype=np.uint8)
     triples[:, :3] = positions.reshape(n * 3, 3)
@@ -255,9 +255,9 @@ def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> Gaussi
     index[:, 1:] = sh.reshape(n, coefficients - 1, 3)
     index += (np.arange(coefficients, dtype=np.uint16) * 256)[None, :, None]
     out_sh = tables[index]
-    cloud = GaussianCloud(means=means.astype(np.float32),
+    scene = GaussianScene(means=means.astype(np.float32),
                           scales=np.exp(scales.reshape(n, 3) / 16.0 - 10.0).astype(np.float32),
                           rotations=quats.astype(np.float32), opacities=(alphas / 255.0).astype(np.float32),
                           sh=out_sh)
-    require_finite(str(path), "positions", cloud.means, item="splat")
-    return cloud
+    require_finite(str(path), "positions", scene.means, item="splat")
+    return scene

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry import invert_rigid
+from ..core.geometry import invert_rigid
 from .config import ModelConfig
 from .encoder import DinoEncoder
 from .heads import CameraHead, PixelHead, TokenDecoder

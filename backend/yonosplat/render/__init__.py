@@ -1,14 +1,56 @@
-"""Differentiable Gaussian rendering: `rasterize` (pure PyTorch on CPU, gsplat on CUDA)
-and `render_preview` (a PNG of a reconstruction seen from its input cameras)."""
+"""Differentiable Gaussian rendering.
+
+* `render(scene, cameras)`: a `GaussianScene` seen by `Cameras` -- what every caller uses.
+* `rasterize(...)`: the tensor-level API beneath it, with gsplat's conventions (pure
+  PyTorch anywhere, gsplat on CUDA when installed). A new backend goes behind it.
+* `render_preview`: preview.png of a reconstruction seen from its input cameras.
+"""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import torch
 from torch import Tensor
 
-from ..geometry import build_covariance
-from .sh import num_sh_coeffs
+from ..core import Cameras, GaussianScene
+from ..core.geometry import build_covariance
+from ..core.sh import num_sh_coeffs
 
-__all__ = ["rasterize", "render_preview"]
+__all__ = ["Rendering", "rasterize", "render", "render_preview"]
+
+
+class Rendering(NamedTuple):
+    colors: Tensor  # (C, H, W, 3)
+    alphas: Tensor  # (C, H, W, 1)
+    depths: Tensor  # (C, H, W, 1) alpha-normalised camera z; 0 where nothing was drawn
+
+
+def render(scene: GaussianScene, cameras: Cameras, background=None, near_plane: float = 0.01,
+           far_plane: float = 1e10, backend: str = "auto", device=None) -> Rendering:
+    """Render ``scene`` from every camera; differentiable in the scene's and cameras' tensors.
+
+    The cameras must share one image size (``cameras.resized(w, h)`` gives them one).
+    numpy inputs become float32 tensors on ``device`` (default: the scene's device, else
+    the CPU). ``background``: an RGB colour in [0, 1], or (C, 3) colours; None is black.
+    """
+    if len(cameras) == 0:
+        raise ValueError("render: no cameras")
+    width, height = (int(v) for v in cameras.sizes[0])
+    if not (cameras.widths == width).all() or not (cameras.heights == height).all():
+        raise ValueError("render: the cameras have different image sizes; render them one at a time or "
+                         "resize them with cameras.resized(width, height)")
+    if device is None:
+        device = scene.means.device if isinstance(scene.means, Tensor) else torch.device("cpu")
+    scene, cameras = scene.to_torch(device), cameras.to_torch(device)  # no copies when already there
+    backgrounds = None
+    if background is not None:
+        backgrounds = torch.as_tensor(background, dtype=torch.float32, device=device).reshape(-1, 3)
+        backgrounds = backgrounds.expand(len(cameras), 3)
+    return Rendering(*rasterize(scene.means, scene.rotations, scene.scales, scene.opacities, scene.sh,
+                                cameras.w2c(), cameras.K, width, height, sh_degree=scene.sh_degree,
+                                backgrounds=backgrounds, near_plane=near_plane, far_plane=far_plane,
+                                backend=backend))
 
 
 def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacities: Tensor, colors: Tensor,

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from ..core.arrays import to_uint8
 from ..io.atomic import atomic_write
 
 
@@ -32,28 +33,12 @@ def render_preview(reconstruction, path: str | os.PathLike, max_views: int = 3, 
 
 def render_view(rec, view: int, max_side: int, background=(0.0, 0.0, 0.0)) -> np.ndarray:
     """uint8 (H, W, 3) image of the reconstruction seen by input camera ``view``."""
-    from . import rasterize
+    from . import render
 
-    width, height = (int(v) for v in rec.image_sizes[view])
-    scale = min(1.0, max_side / max(width, height))
-    out_w, out_h = max(1, round(width * scale)), max(1, round(height * scale))
-    K = rec.intrinsics[view].astype(np.float64).copy()
-    K[0] *= out_w / width
-    K[1] *= out_h / height
-    K[2] = [0, 0, 1]
-    viewmat = np.linalg.inv(rec.c2w[view].astype(np.float64))
+    camera = rec.cameras[view].fit_within(max_side)
     with torch.no_grad():
-        colours, _, _ = rasterize(
-            torch.as_tensor(rec.means, dtype=torch.float32), None, None,
-            torch.as_tensor(rec.opacities, dtype=torch.float32), torch.as_tensor(rec.sh, dtype=torch.float32),
-            torch.as_tensor(viewmat, dtype=torch.float32)[None], torch.as_tensor(K, dtype=torch.float32)[None],
-            out_w, out_h, sh_degree=rec.sh_degree, covars=torch.as_tensor(rec.covariances, dtype=torch.float32),
-            backgrounds=torch.tensor([background], dtype=torch.float32), backend="torch")
+        colours = render(rec, camera, background=background, backend="torch").colors
     return to_uint8(colours[0])
-
-
-def to_uint8(image: torch.Tensor) -> np.ndarray:
-    return (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:

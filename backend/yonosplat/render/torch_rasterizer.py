@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .projection import project
-from .sh import evaluate_sh
+from ..core.sh import evaluate_sh
 from .splatting import composite
 
 

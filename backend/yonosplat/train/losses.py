@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..geometry import invert_rigid
+from ..core.geometry import invert_rigid
 from ..model.ice import pixel_rays
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..geometry import invert_rigid, max_pairwise_distance
+from ..core.geometry import invert_rigid, max_pairwise_distance
 
 
 def targets_in_predicted_frame(gt_context: Tensor, gt_targets: Tensor, pred_context: Tensor) -> tuple[Tensor, Tensor]:

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from ..geometry import denormalize_intrinsics, invert_rigid
-from .losses import LossWeights, intrinsics_loss, mse_loss, opacity_loss, pointmap_loss, pose_loss, psnr
+from ..core import Cameras, GaussianScene
+from ..core.geometry import denormalize_intrinsics
+from ..evaluation.metrics import psnr
+from .losses import LossWeights, intrinsics_loss, mse_loss, opacity_loss, pointmap_loss, pose_loss
 from .mix_forcing import targets_in_predicted_frame
 
 
@@ -28,27 +31,14 @@ class StepResult:
     renders: Tensor | None = field(repr=False)  # (B, T, 3, H, W) detached; None when nothing was rendered
 
 
-def render_views(gaussians, b: int, c2w: Tensor, intrinsics: Tensor, height: int, width: int,
-                 sh_degree: int, near: float) -> Tensor:
-    """Render the Gaussians of batch element ``b`` at cameras c2w (T, 4, 4) -> (T, 3, H, W)."""
-    from ..render import rasterize
+def render_views(scene: GaussianScene, c2w: Tensor, intrinsics: Tensor, height: int, width: int,
+                 near: float) -> Tensor:
+    """Render one scene at cameras c2w (T, 4, 4) with normalised intrinsics (T, 3, 3) -> (T, 3, H, W)."""
+    from ..render import render
 
-    Ks = denormalize_intrinsics(intrinsics.float(), width, height)
-    colors, _alphas, _depths = rasterize(
-        gaussians.means[b].float(),
-        None,
-        None,
-        gaussians.opacities[b].float(),
-        gaussians.sh[b].float(),
-        invert_rigid(c2w.float()),
-        Ks,
-        width,
-        height,
-        sh_degree=sh_degree,
-        covars=gaussians.covariances[b].float(),
-        near_plane=near,
-    )
-    return colors.permute(0, 3, 1, 2)
+    cameras = Cameras(c2w.float(), denormalize_intrinsics(intrinsics.float(), width, height),
+                      np.tile([width, height], (c2w.shape[0], 1)))
+    return render(scene, cameras, near_plane=near).colors.permute(0, 3, 1, 2)
 
 
 def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = LossWeights(),
@@ -89,7 +79,8 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     logged = {k: float(v.detach()) for k, v in parts.items()}
     if weights.depth > 0 and "loss_depth" not in logged:
         logged["loss_depth"] = float("nan")  # every step logs the same keys (DDP averages them by key)
-    logged["psnr"] = float(psnr(rendered.detach(), gt_images)) if render else float("nan")
+    logged["psnr"] = float(psnr(rendered.detach().flatten(0, 1), gt_images.flatten(0, 1)).mean()) if render \
+        else float("nan")
     logged["pose_rot_rad"] = float(rot_err.detach())
     logged["pose_trans_huber"] = float(trans_err.detach())
     return StepResult(loss=total, parts=logged, renders=rendered.detach() if render else None)
@@ -114,6 +105,6 @@ def _render_targets(out, batch: dict, use_gt_poses: bool, sh_degree: int) -> Ten
     renders = []
     for i in range(b):
         base_near = float(tgt["near"][i].min()) if "near" in tgt else 0.01
-        renders.append(render_views(gaussians, i, target_c2w[i], tgt["intrinsics"][i], height, width,
-                                    sh_degree, base_near * float(scale[i])))
+        renders.append(render_views(gaussians[i], target_c2w[i], tgt["intrinsics"][i], height, width,
+                                    base_near * float(scale[i])))
     return torch.stack(renders)
