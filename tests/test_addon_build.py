@@ -24,7 +24,7 @@ def test_manifest_fields(repo_root):
     for reason in manifest["permissions"].values():
         assert reason and not reason.endswith(".")  # Blender rejects reasons ending in a period
     assert manifest["license"] and all(lic.startswith("SPDX:") for lic in manifest["license"])
-    assert "/tests/" in manifest["build"]["paths_exclude_pattern"]
+    assert {"/tests/", "/datagen/"} <= set(manifest["build"]["paths_exclude_pattern"])
 
 
 def test_zip_holds_the_extension_and_no_development_files(extension_zip):
@@ -33,7 +33,8 @@ def test_zip_holds_the_extension_and_no_development_files(extension_zip):
     assert "yonosplat_addon/__init__.py" in names and "yonosplat_addon/splats/__init__.py" in names
     assert "backend/yonosplat/__init__.py" in names and "backend/yonosplat/io/atomic.py" in names
     top = {name.split("/")[0] for name in names}
-    assert not top & {".venv", "out", ".git", "tests", "benchmarks", ".ci"}, top
+    assert not top & {".venv", "out", ".git", "tests", "benchmarks", ".ci", "datagen"}, top
+    assert not [n for n in names if "datagen" in n]  # the Blender-only data generator is not shipped
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc") or "/." in "/" + n]
     assert not list(extension_zip.parent.glob(".*.tmp"))  # written under a temporary name
 

@@ -4,37 +4,21 @@ real files in both formats, read back with the project's own readers."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from yonosplat.data import nerfstudio, re10k
 from yonosplat.data.dataset import SamplingConfig, ViewDataset
+from yonosplat_datagen import camera_paths  # numpy only (the package's bpy modules are not imported)
 
-REPO = Path(__file__).resolve().parents[1]
-ADDON = REPO / "yonosplat_addon"
 CLI = [sys.executable, "-m", "yonosplat.cli", "make-data"]
 TINY = ["--scenes", "1", "--frames", "4", "--size", "64", "--samples", "4", "--seed", "3", "--test-fraction", "0"]
 
-
-
-def _load_camera_paths():
-    """datagen/camera_paths.py by file (numpy only), without putting yonosplat_addon/ on sys.path."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("datagen_camera_paths", ADDON / "datagen" / "camera_paths.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-camera_paths = _load_camera_paths()
 
 
 def _run(args, timeout=300):
@@ -108,8 +92,8 @@ def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
     out, _ = tiny_dataset
     script = (
         "import json, sys, bpy\n"
-        "from datagen.generate import scene_rng\n"
-        "from datagen.scene import build_random_scene\n"
+        "from yonosplat_datagen.generate import scene_rng\n"
+        "from yonosplat_datagen.scene import build_random_scene\n"
         "for seed in map(int, sys.argv[1:]):\n"
         "    spec = build_random_scene(scene_rng(seed, 0), 4, 64, 64)\n"
         "    objects = sorted((o.name, [round(x, 6) for x in o.location], [m.name for m in getattr(o.data, 'materials', [])])"
@@ -121,9 +105,8 @@ def test_same_seed_gives_same_scene_and_cameras(tiny_dataset):
     )
 
     def build(*seeds):
-        env = {**os.environ, "PYTHONPATH": str(ADDON)}
         done = subprocess.run([sys.executable, "-c", script, *map(str, seeds)], capture_output=True, text=True,
-                              timeout=120, env=env)
+                              timeout=120)
         assert done.returncode == 0, done.stderr[-2000:]
         return [json.loads(x[len("RESULT"):]) for x in done.stdout.splitlines() if x.startswith("RESULT")]
 
@@ -152,16 +135,19 @@ def test_bad_arguments_get_clear_errors(tmp_path):
     assert "--scenes must be at least 1" in result.stderr and "--frames must be at least 2" in result.stderr
 
 
-def test_python_without_bpy_gets_clear_error(tmp_path, monkeypatch, capsys):
-    # Stand in for an interpreter without the bpy wheel: only the lookup of bpy fails.
+@pytest.mark.parametrize("module", ["bpy", "yonosplat_datagen"])
+def test_python_without_bpy_or_the_generator_gets_clear_error(tmp_path, monkeypatch, capsys, module):
+    # Stand in for an interpreter without the bpy wheel or the generator package: only that lookup fails.
     import importlib.util
 
     from yonosplat import cli
 
     real_find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "bpy" else real_find_spec(name, *a))
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == module else real_find_spec(name, *a))
     assert cli.main(["make-data", "--out", str(tmp_path / "x"), "--scenes", "1"]) == 2
-    assert "bpy is not importable in" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{module} is not importable in" in err
+    assert "yonosplat-datagen" in err and "bpy==5.0.1" in err and "--engine raycast needs neither" in err
     assert not (tmp_path / "x").exists()
 
 
@@ -266,3 +252,11 @@ def test_a_render_folder_with_wrong_depth_maps_is_named(tmp_path):
     (tmp_path / "depth_0001.npy").write_bytes(b"truncated")
     with pytest.raises(InputError, match="cannot be read"):
         _depth_maps(tmp_path, meta)
+
+
+def test_scene_names_match_the_generator():
+    from yonosplat_datagen.generate import scene_key as generator_key
+
+    from yonosplat.commands.make_data import scene_key
+
+    assert scene_key(7, 12) == generator_key(7, 12) == "synth_s7_00012"

@@ -5,8 +5,8 @@
 
 The zip holds the manifest at its top level, the add-on (``__init__.py``,
 ``yonosplat_addon/``) and the backend source (``backend/``), and leaves out
-development material: .venv, out, .git, caches, tests, benchmarks, hidden files. It is written under
-a temporary name and renamed into place.
+development material: .venv, out, .git, caches, tests, benchmarks, the training-data
+generator (datagen/), hidden files. It is written under a temporary name and renamed into place.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # Top-level entries never shipped, and name patterns skipped at any depth.
-EXCLUDED_TOP = {".venv", "out", ".git", ".ci", "tests", "benchmarks", "runs", ".gl", ".whl", ".github", "shared"}
+EXCLUDED_TOP = {".venv", "out", ".git", ".ci", "tests", "benchmarks", "datagen", "runs", ".gl", ".whl", ".github",
+                "shared"}
 EXCLUDED_NAMES = [".*", "__pycache__", ".pytest_cache", "*.egg-info", "*.pyc", "*.pyo", "*.blend1", ".DS_Store", ".*.tmp"]
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-command set-up: creates .venv/ at the repository root with the pinned
-# dependencies, installs the backend package (editable) and runs the demo.
+# dependencies, installs the backend and the training-data generator (datagen/)
+# editable, makes the add-on importable there, and runs the demo.
 #   bash tools/setup.sh            # set up and run the demo (outputs under out/)
 #   bash tools/setup.sh --no-demo  # set up only (used by tools/test.sh)
 set -euo pipefail
@@ -19,8 +20,13 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 
+# The backend never looks for the add-on; this checkout's .venv can import
+# yonosplat_addon (the demo's Blender scene step) through a path file.
+SITE="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')"
+echo "$ROOT" > "$SITE/yonosplat-checkout.pth"
+
 STAMP=.venv/.yonosplat-requirements
-WANT="$(cat tools/requirements.txt backend/pyproject.toml | sha256sum | cut -d' ' -f1)"
+WANT="$(cat tools/requirements.txt backend/pyproject.toml datagen/pyproject.toml | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
     echo "==> installing pinned dependencies (tools/requirements.txt)"
     .venv/bin/python -m pip install --quiet --upgrade pip
@@ -29,8 +35,9 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
     # torchvision would replace the CPU torch wheel, so no dependencies.
     .venv/bin/python -m pip install --quiet --no-deps lpips==0.1.4
     .venv/bin/python -m pip install --quiet --no-deps -e backend
+    .venv/bin/python -m pip install --quiet --no-deps -e datagen
     .venv/bin/python - <<'PY'
-import bpy, cv2, numpy, torch, safetensors, skimage, yonosplat
+import bpy, cv2, numpy, torch, safetensors, skimage, yonosplat, yonosplat_datagen
 assert numpy.__version__.startswith("1.26"), numpy.__version__
 assert torch.__version__.startswith("2.13.0"), torch.__version__
 print("    torch", torch.__version__, "| bpy", bpy.app.version_string, "| numpy", numpy.__version__, "| cv2", cv2.__version__)

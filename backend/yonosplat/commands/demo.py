@@ -1,16 +1,20 @@
-"""`yonosplat demo`: reconstruct the bundled sample images and, when bpy is available,
-build the Blender scene and a Cycles render of it."""
+"""`yonosplat demo`: reconstruct the bundled sample images and, when bpy and the YoNoSplat
+add-on (``yonosplat_addon``) are importable, build the Blender scene and a Cycles render of it.
+
+The backend never locates the add-on itself: a checkout's .venv (tools/setup.sh) makes it
+importable, and anywhere else the scene step is skipped."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
-SAMPLES = Path(__file__).resolve().parent.parent / "assets" / "samples" / "scene"
-REPO_ROOT = Path(__file__).resolve().parents[3]
+SAMPLES = Path(__file__).resolve().parent.parent / "assets" / "samples" / "scene"  # package data
+ADDON = "yonosplat_addon"  # known only by module name: imported when installed, never found by path
 
 
 def register(subparsers) -> None:
@@ -29,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from ..io.output_set import OutputSet
     from .reconstruct import OUTPUTS, match_cameras, warn_if_empty, write_outputs
 
-    outputs = OutputSet(args.out, OUTPUTS + ("scene.blend", "render.png", "demo.json"))
+    outputs = OutputSet(args.out, OUTPUTS + ("scene.blend", "render.png", "rasterizer.png", "demo.json"))
     outputs.check()
 
     model = api.load_model(args.checkpoint, device=args.device)
@@ -48,18 +52,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.no_blender:
         return 0
-    try:
-        import importlib.util
-        has_bpy = importlib.util.find_spec("bpy") is not None
-    except ValueError:
-        has_bpy = False
-    if not has_bpy:
-        print("bpy is not installed in this Python: skipped the Blender scene (pip install bpy==5.0.1)")
+    # The scene step runs in a child of this same Python, so what it imports must be findable here.
+    missing = [name for name in ("bpy", ADDON) if not _importable(name)]
+    if missing:
+        print(f"skipped the Blender scene: {' and '.join(missing)} not importable in {sys.executable}; it needs "
+              f"bpy (pip install bpy==5.0.1) and the YoNoSplat add-on importable as {ADDON} "
+              "(as in a checkout's .venv made by tools/setup.sh)")
         return 0
     # bpy runs in its own process so its state (and memory) stays out of this one.
-    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from yonosplat_addon.demo import write_demo; "
+    code = ("import importlib, json, sys; write_demo = importlib.import_module(sys.argv[1]).write_demo; "
             "print(json.dumps(write_demo(sys.argv[2], checkpoint=sys.argv[3] or None, device=sys.argv[4]), default=str))")
-    done = subprocess.run([sys.executable, "-c", code, str(REPO_ROOT), str(args.out.resolve()),
+    done = subprocess.run([sys.executable, "-c", code, f"{ADDON}.demo", str(args.out.resolve()),
                            args.checkpoint or "", args.device], capture_output=True, text=True)
     if done.returncode != 0:
         print(done.stderr[-3000:], file=sys.stderr)
@@ -69,3 +72,10 @@ def run(args: argparse.Namespace) -> int:
     for key, value in written.items():
         print(f"{key}: {value}")
     return 0
+
+
+def _importable(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ValueError:  # a module already in sys.modules without a spec
+        return False

@@ -1,8 +1,9 @@
 """`yonosplat make-data`: render procedural Blender scenes into training datasets.
 
-The rendering runs in a child process (``python -m datagen`` from yonosplat_addon/,
-which imports bpy); this process never imports bpy. It reads the child's progress lines,
-and packs each finished scene into the requested formats:
+The rendering runs in a child process, ``python -m yonosplat_datagen`` in this same Python:
+the generator is the separate package yonosplat-datagen (datagen/ in a checkout), which
+imports bpy; this process never imports bpy. It reads the child's progress lines, and
+packs each finished scene into the requested formats:
 
     OUT/re10k/{train,test}/NNNNNN.torch + index.json    (RE10K chunks, with `depths`)
     OUT/nerfstudio/{train,test}/<scene>/transforms.json + images/ + depth/
@@ -38,7 +39,7 @@ STAGING = ".renders"
 
 
 def scene_key(seed: int, index: int) -> str:
-    """Must match yonosplat_addon/datagen/generate.py (the child checks nothing; we check it)."""
+    """Must match yonosplat_datagen.generate.scene_key (the child checks nothing; we check it)."""
     return f"synth_s{seed}_{index:05d}"
 
 
@@ -48,13 +49,14 @@ def split_for(index: int, test_fraction: float) -> str:
     return "test" if int((index + 1) * test_fraction) > int(index * test_fraction) else "train"
 
 
-def datagen_root() -> Path:
-    """yonosplat_addon/ of this checkout: the folder that holds the `datagen` package."""
-    root = Path(__file__).resolve().parents[3] / "yonosplat_addon"
-    if not (root / "datagen" / "generate.py").is_file():
-        raise InputError(f"the scene generator is missing: expected {root / 'datagen'}; "
-                        "make-data runs from a source checkout of the project")
-    return root
+def check_blender_engine() -> None:
+    """The child is this Python, so what it will import must be findable here."""
+    missing = [name for name in ("yonosplat_datagen", "bpy") if importlib.util.find_spec(name) is None]
+    if missing:
+        raise InputError(f"{' and '.join(missing)} {'is' if len(missing) == 1 else 'are'} not importable in "
+                         f"{sys.executable}; make-data --engine blender renders with the yonosplat-datagen package "
+                         "and Blender's Python module bpy in this Python: pip install ./datagen from a checkout of "
+                         "the project, and pip install bpy==5.0.1 (Python 3.11). --engine raycast needs neither")
 
 
 def register(subparsers) -> None:
@@ -106,9 +108,7 @@ def run(args) -> int:
     check_writable(args.out)  # this command adds to --out (existing scenes are kept), so no output set
     if args.engine == "raycast":
         return _run_raycast(args, width, height)
-    if importlib.util.find_spec("bpy") is None:
-        raise InputError(f"bpy is not importable in {sys.executable}; make-data renders with Blender's Python "
-                        "module: install it into this environment (pip install bpy==5.0.1, Python 3.11)")
+    check_blender_engine()
     formats = FORMATS if args.format == "both" else (args.format,)
     out = Path(args.out)
     _check_same_settings(out, args, width, height)
@@ -121,7 +121,7 @@ def run(args) -> int:
         return 0
     staging = out / STAGING
     staging.mkdir(exist_ok=True)
-    command = [sys.executable, "-m", "datagen", "--out", str(staging), "--seed", str(args.seed),
+    command = [sys.executable, "-m", "yonosplat_datagen", "--out", str(staging), "--seed", str(args.seed),
                "--indices", ",".join(map(str, todo)), "--frames", str(args.frames),
                "--size", str(width), str(height), "--samples", str(args.samples), "--device", args.device]
     if args.no_denoise:
@@ -149,11 +149,9 @@ def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
     """Run the child, show progress, pack scenes as they finish; returns the render device."""
     from tqdm import tqdm
 
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(datagen_root())] + [p for p in [env.get("PYTHONPATH")] if p])
     device = "unknown"
     with open(log_path, "w") as log, tqdm(total=n_scenes * frames, unit="frame", desc="rendering") as bar:
-        child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+        child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=log, text=True)
         try:
             done = 0
             for line in child.stdout:
@@ -170,7 +168,8 @@ def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
                     folder = Path(event["folder"])
                     if folder.name != scene_key(seed, event["scene"]):
                         raise InputError(f"the generator wrote {folder.name}, expected {scene_key(seed, event['scene'])}; "
-                                        "yonosplat_addon/datagen and the backend disagree on scene names")
+                                        "the yonosplat-datagen package and the backend disagree on scene names "
+                                        "(install matching versions of both)")
                     packer.add(folder, split_of[event["scene"]])
                     shutil.rmtree(folder, ignore_errors=True)
                     done += 1
@@ -200,7 +199,7 @@ def _stop(child: subprocess.Popen) -> None:
 
 def _depth_maps(folder: Path, meta: dict) -> np.ndarray | None:
     """The render folder's depth maps (F, H, W), or None when it has none (Blender before 5.0
-    renders no depth pass, see datagen/render.py)."""
+    renders no depth pass, see yonosplat_datagen/render.py)."""
     names = meta.get("depths") or []
     if not names:
         return None

@@ -8,5 +8,6 @@
     procedural.py  fast ray-cast training scenes in torch (the lead's; written as RE10K chunks)
 
 Synthetic data comes from ``yonosplat make-data`` (commands/make_data.py), which renders
-with Blender in a child process (yonosplat_addon/datagen) and writes both formats.
+with Blender in a child process (the separate yonosplat-datagen package, datagen/ in a
+checkout) and writes both formats.
 """

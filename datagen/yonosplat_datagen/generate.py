@@ -2,9 +2,9 @@
 
 Run with a Python that has bpy (the project's .venv, or Blender itself)::
 
-    python -m datagen --out STAGING --seed 0 --first 0 --count 10 --frames 24 --size 224
-    python -m datagen --out STAGING --seed 0 --indices 3,7 ...
-    blender --background --python yonosplat_addon/datagen/__main__.py -- --out STAGING ...
+    python -m yonosplat_datagen --out STAGING --seed 0 --first 0 --count 10 --frames 24 --size 224
+    python -m yonosplat_datagen --out STAGING --seed 0 --indices 3,7 ...
+    blender --background --python datagen/yonosplat_datagen/__main__.py -- --out STAGING ...
 
 ``yonosplat make-data`` runs this as a child process and packs the folders into RE10K
 chunks and nerfstudio scenes. Each scene ``i`` depends only on (seed, i), so scenes can
@@ -115,7 +115,7 @@ def render_scene(out_root: str, seed: int, index: int, frames: int, width: int, 
 
 
 def parse_args(argv):
-    parser = argparse.ArgumentParser(prog="datagen", description="Render procedural scenes for YoNoSplat training.")
+    parser = argparse.ArgumentParser(prog="yonosplat_datagen", description="Render procedural scenes for YoNoSplat training.")
     parser.add_argument("--out", required=True, help="folder receiving one sub-folder per scene")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--first", type=int, default=0, help="index of the first scene")

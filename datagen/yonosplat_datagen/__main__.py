@@ -1,12 +1,12 @@
-"""Entry point: ``python -m datagen`` (with yonosplat_addon/ on sys.path) or
-``blender --background --python yonosplat_addon/datagen/__main__.py -- ARGS``."""
+"""Entry point: ``python -m yonosplat_datagen`` (a Python with bpy and this package installed) or
+``blender --background --python datagen/yonosplat_datagen/__main__.py -- ARGS``."""
 
 import os
 import sys
 
 if __package__ in (None, ""):  # run as a script file (Blender --python): import the package by path
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from datagen.generate import main
+    from yonosplat_datagen.generate import main
 else:
     from .generate import main
 
