@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from yonosplat.errors import InputError
 
 from yonosplat_addon import camera_convert as cc
 from yonosplat_addon import scene_cameras
@@ -86,9 +87,9 @@ def test_matching_by_name_then_by_order_else_error():
     # By order when names do not match but counts do.
     matched = scene_cameras.match_cameras(cams, ["p.png", "q.png", "r.png"])
     assert [c.name for c in matched] == ["b", "a.jpg", "c"]
-    with pytest.raises(ValueError, match=r"2 selected camera\(s\) \(b, c\) do not match 3 image\(s\)"):
+    with pytest.raises(InputError, match=r"2 camera\(s\) in the selection \(b, c\) do not match 3 image\(s\)"):
         scene_cameras.match_cameras([snapshot("b"), snapshot("c")], ["p.png", "q.png", "r.png"])
-    with pytest.raises(ValueError, match="no camera is selected"):
+    with pytest.raises(InputError, match="no camera is selected"):
         scene_cameras.match_cameras([], ["p.png"])
 
 

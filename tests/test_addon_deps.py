@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import numpy
+import pytest
+from yonosplat.errors import Cancelled
 
-from yonosplat_addon import backend_path, deps_install
+from yonosplat_addon import backend_path, deps_install, runner
 
 
 def test_pip_command_pins_cpu_torch_and_blenders_numpy(tmp_path):
@@ -34,9 +37,10 @@ def test_pip_install_runs_in_a_subprocess_with_progress_and_outcome(tmp_path):
     argv = [sys.executable, "-m", "pip", "install", "--no-index", "--no-build-isolation",
             "--disable-pip-version-check", "--target", str(target), str(package)]
     job = deps_install.PipInstall(argv).start()
-    assert job.done.wait(300)
-    assert job.returncode == 0, "\n".join(job.lines)
-    assert job.status == "finished" and job.outcome().startswith("dependencies installed")
+    assert job.wait(300)
+    assert job.error is None, "\n".join(job.lines)
+    assert job.outcome.startswith("dependencies installed")
+    assert job.stage.startswith("Successfully installed")  # pip's last step, as progress
     assert any(line.startswith("Successfully installed") for line in job.lines)
     probe = subprocess.run([sys.executable, "-c", "import yonosplat_probe; print(yonosplat_probe.VALUE)"],
                            capture_output=True, text=True, env={"PYTHONPATH": str(target)})
@@ -46,11 +50,22 @@ def test_pip_install_runs_in_a_subprocess_with_progress_and_outcome(tmp_path):
 def test_failing_pip_gives_a_clear_outcome(tmp_path):
     argv = [sys.executable, "-m", "pip", "install", "--no-index", "--target", str(tmp_path / "t"),
             "no-such-package-yonosplat"]
-    assert deps_install.run_blocking(argv) != 0
+    job = deps_install.PipInstall(argv, bootstrap_pip=False)
+    with pytest.raises(runner.SetupError, match=r"pip failed \(exit code") as info:
+        job.run_sync()
+    assert "no-such-package-yonosplat" in str(info.value).lower()
+
+
+def test_cancel_stops_pip(tmp_path):
+    # A "pip" that would run for a minute: cancelling must end it and report Cancelled.
+    argv = [sys.executable, "-c", "import time; print('Collecting slow', flush=True); time.sleep(60)"]
     job = deps_install.PipInstall(argv, bootstrap_pip=False).start()
-    job.done.wait(120)
-    assert job.status.startswith("failed (exit code")
-    assert job.outcome().startswith("pip failed (exit code") and "no-such-package-yonosplat" in job.outcome().lower()
+    deadline = time.monotonic() + 30
+    while job._process is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    job.cancel()
+    assert job.wait(30)
+    assert isinstance(job.error, Cancelled)
 
 
 def test_missing_modules_are_found_without_importing_them(repo_root):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from yonosplat.errors import InputError
-from yonosplat.io.cameras import (CameraFrame, read_colmap_text, read_transforms, write_camera_files,
+from yonosplat.io.cameras import (CameraFrame, match_frames, read_colmap_text, read_transforms, write_camera_files,
                                   write_colmap_text, write_transforms)
-from yonosplat.io.rotations import quat_to_matrix
+from yonosplat.core.geometry import quat_to_matrix
 from yonosplat.reconstruction import Reconstruction
 
 
@@ -154,7 +154,7 @@ def test_write_camera_files_for_a_reconstruction(tmp_path):
     n = 30
     rng = np.random.default_rng(2)
     rec = Reconstruction(
-        means=rng.normal(size=(n, 3)).astype(np.float32), covariances=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
+        means=rng.normal(size=(n, 3)).astype(np.float32),
         scales=np.ones((n, 3), np.float32), rotations=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
         opacities=np.full(n, 0.5, np.float32), sh=rng.normal(size=(n, 1, 3)).astype(np.float32),
         view_index=np.zeros(n, np.int32), c2w=c2w.astype(np.float32), intrinsics=Ks.astype(np.float32),
@@ -170,3 +170,35 @@ def test_write_camera_files_for_a_reconstruction(tmp_path):
     points = (tmp_path / "colmap" / "sparse" / "0" / "points3D.txt").read_text().splitlines()
     assert len([p for p in points if not p.startswith("#")]) == n
     assert isinstance(frames[0], CameraFrame)
+
+
+def test_frames_match_images_by_relative_path_then_file_name_then_stem():
+    frames = ["./left/a.png", "right/a.png", "b.jpg", "c", "d.001"]
+    # Relative path first (a.png alone would be ambiguous), then file name, then stem.
+    assert match_frames(frames, ["right/a.png", "left/a.png", "b.jpg"], "t.json") == [1, 0, 2]
+    assert match_frames(frames, ["b.png", "c.jpg", "/data/d.001.png"], "t.json") == [2, 3, 4]
+    assert match_frames(frames, ["d.png"], "t.json") == [4]  # the camera's own stem
+    assert match_frames(["clip.avi#frame0003"], ["clip.avi#frame0003"], "t.json") == [0]
+
+
+def test_ambiguous_or_missing_names_are_input_errors_naming_image_and_source():
+    with pytest.raises(InputError, match=r"t\.json: image 'a\.png' matches 2 cameras by file name \(x/a\.png, y/a\.png\)"):
+        match_frames(["x/a.png", "y/a.png"], ["a.png"], "t.json")
+    with pytest.raises(InputError, match=r"matches 2 cameras by stem \(a\.jpg, a\.tif\)"):
+        match_frames(["a.jpg", "a.tif"], ["a.png"], "t.json")
+    with pytest.raises(InputError, match=r"images 'a\.png' and 'a\.jpg' both match camera 'a'"):
+        match_frames(["a", "b"], ["a.png", "a.jpg"], "t.json")
+    with pytest.raises(InputError) as info:
+        match_frames(["a.png", "b.png"], ["a.png", "elsewhere.png"], "/x/t.json")
+    message = str(info.value)
+    assert "2 camera(s) in /x/t.json (a.png, b.png) do not match 2 image(s)" in message
+    assert "no camera for elsewhere.png" in message and "order" not in message
+
+
+def test_unmatched_names_pair_up_in_order_only_when_asked_and_counts_agree():
+    assert match_frames(["b", "a"], ["p.png", "q.png"], "the selection", by_order=True) == [0, 1]
+    with pytest.raises(InputError, match=r"2 camera\(s\) in the selection \(b, c\) do not match 3 image\(s\)") as info:
+        match_frames(["b", "c"], ["p.png", "q.png", "r.png"], "the selection", by_order=True)
+    assert "in the images' order" in str(info.value)
+    with pytest.raises(InputError, match="no camera for p.png"):
+        match_frames(["b", "a"], ["p.png", "q.png"], "t.json")

@@ -25,23 +25,21 @@ def _modules():
 
 def register():
     global _cli_handle
-    from . import cli_command, ops_io
+    from . import cli_command
 
     backend_path.ensure_backend_importable()
     for module in _modules():
         module.register()
-    ops_io.register_menus()
     _cli_handle = cli_command.register()
 
 
 def unregister():
     global _cli_handle
-    from . import cli_command, jobs, ops_io, runner
+    from . import cli_command, jobs, runner
 
     jobs.cancel_active()
     runner.close_workers()
     cli_command.unregister(_cli_handle)
     _cli_handle = None
-    ops_io.unregister_menus()
     for module in reversed(_modules()):
         module.unregister()

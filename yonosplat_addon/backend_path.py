@@ -69,10 +69,6 @@ def missing_requirements() -> list[str]:
     return [RUNTIME_REQUIREMENTS[name] for name in missing_modules()]
 
 
-def backend_importable() -> bool:
-    return importlib.util.find_spec("yonosplat") is not None
-
-
 def missing_modules_for_images() -> list[str]:
     """What reading images/videos in Blender's Python needs (the worker mode works without them)."""
     return [name for name in missing_modules() if name in ("cv2", "PIL")]

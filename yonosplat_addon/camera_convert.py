@@ -14,7 +14,8 @@ centred principal point is (W/2, H/2). Blender has square pixels; fx is used and
 reported by ``intrinsics_from_blender`` as equal to fx.
 
 No bpy import here: the functions take plain numbers so tests and the batch command
-can use them anywhere.
+can use them anywhere. What bad camera data can cause is an InputError (a ValueError too);
+a wrong call (matrix shape, sensor fit) is a plain ValueError.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from yonosplat.errors import InputError
 
 # Flips a camera's y and z axes: OpenCV camera frame <-> Blender camera frame.
 AXIS_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -65,7 +67,7 @@ def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
     m = _as_4x4(matrix_world, "matrix_world").copy()
     lengths = np.linalg.norm(m[:3, :3], axis=0)
     if np.any(lengths < 1e-12):
-        raise ValueError("camera matrix_world has a zero scale axis; reset the camera's scale to 1")
+        raise InputError("camera matrix_world has a zero scale axis; reset the camera's scale to 1")
     m[:3, :3] /= lengths
     return m @ AXIS_FLIP
 
@@ -78,10 +80,10 @@ def intrinsics_to_blender(
     if K.shape != (3, 3):
         raise ValueError(f"intrinsics must be a 3x3 matrix, got shape {K.shape}")
     if width <= 0 or height <= 0:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
+        raise InputError(f"image size must be positive, got {width}x{height}")
     fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
     if not fx > 0:
-        raise ValueError(f"focal length fx must be positive, got {fx}")
+        raise InputError(f"focal length fx must be positive, got {fx}")
     # With a horizontal fit both shifts are in units of the image width (checked with
     # world_to_camera_view on portrait and landscape images).
     return BlenderCameraSettings(
@@ -107,7 +109,7 @@ def intrinsics_from_blender(
 ) -> np.ndarray:
     """Blender camera settings rendered at W x H -> pixel K (square pixels)."""
     if width <= 0 or height <= 0:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
+        raise InputError(f"image size must be positive, got {width}x{height}")
     # The fitted image side spans the sensor; shifts are in units of that same side.
     if sensor_fit == "AUTO":
         # AUTO fits sensor_width to the longer image side.

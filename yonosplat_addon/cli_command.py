@@ -12,9 +12,10 @@ import argparse
 import os
 import sys
 import tempfile
-import traceback
 
-from . import runner, scene_builder
+from yonosplat.errors import Cancelled, InputError
+
+from . import reporting, runner, scene_builder
 
 PROG = "blender -b -c yonosplat"
 
@@ -68,7 +69,7 @@ class _Progress:
 def _check_writable(path: str) -> str:
     path = os.path.abspath(path)
     if not path.lower().endswith(".blend"):
-        raise ValueError(f"--out {path} must end in .blend")
+        raise InputError(f"--out {path} must end in .blend")
     folder = os.path.dirname(path)
     try:
         os.makedirs(folder, exist_ok=True)
@@ -110,6 +111,7 @@ def reconstruct(args) -> int:
     use_intrinsics = bool(args.cameras) and args.camera_use in ("intrinsics", "both")
     request = runner.ReconstructionRequest(
         inputs=[os.path.abspath(p) for p in args.inputs], views=args.views, known_cameras=known,
+        known_cameras_source=args.cameras or "",
         use_known_poses=use_poses, use_known_intrinsics=use_intrinsics,
         checkpoint=args.checkpoint, preset=args.preset, device=args.device,
         prune_threshold=args.prune_threshold,
@@ -142,15 +144,12 @@ def main(argv: list[str]) -> int:
         return int(exc.code or 0)
     try:
         return reconstruct(args)
+    except Cancelled:
+        print(f"{PROG} {args.command}: cancelled", file=sys.stderr)
+        return 130
     except Exception as exc:
-        from yonosplat.errors import Cancelled, YoNoSplatError
-
-        if isinstance(exc, Cancelled):
-            print(f"{PROG} {args.command}: cancelled", file=sys.stderr)
-            return 130
-        if not isinstance(exc, (YoNoSplatError, ValueError, OSError, RuntimeError)):
-            traceback.print_exc()  # a bug, not bad input: keep the details
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        _level, message = reporting.failure(exc)  # prints a bug's traceback
+        print(f"{PROG} {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

@@ -1,12 +1,17 @@
-"""Background jobs: backend work on a worker thread, talking to Blender through a queue.
+"""Background jobs: slow work on a worker thread, talking to Blender through a queue.
 
 Blender's data may only be touched from the main thread, so the worker thread only
 computes; it posts ("progress", stage, fraction), then ("done", outcome) or
-("error", exception) to a queue that the modal operator's timer drains with ``poll``.
-In background mode ``run_sync`` runs the same code on the calling thread.
+("error", exception) to a queue that the main thread drains with ``poll``.
+``run_here`` / ``run_sync`` run the same code on the calling thread (scripts, background mode).
+
+Every background operator (Reconstruct, Test Connection, Install Dependencies, Download
+Official Weights) runs its job through ``JobOperator``: modal with a UI, where a timer
+polls the job, the status bar shows its progress and Esc cancels it; to the end on the
+calling thread otherwise.
 
 At most one reconstruction runs at a time; ``active_job`` is what the Cancel operator
-and the panel look at. ``ConnectionJob`` is Test Connection on the same machinery.
+and the panel look at.
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import queue
 import threading
 import time
 from typing import Callable
+
+from yonosplat.errors import YoNoSplatError
 
 from . import runner
 
@@ -25,8 +32,8 @@ active_job: "ReconstructionJob | None" = None
 progress_listeners: list[Callable] = []
 
 
-class JobBusyError(RuntimeError):
-    pass
+class JobBusyError(YoNoSplatError, RuntimeError):
+    """A reconstruction was asked for while another one runs."""
 
 
 class BackgroundJob:
@@ -34,10 +41,11 @@ class BackgroundJob:
     thread through ``poll``. Subclasses say what to compute."""
 
     thread_name = "yonosplat-job"
+    cancellable = True  # whether compute stops when cancel_event is set (Esc is offered)
 
-    def __init__(self):
+    def __init__(self, stage: str = "starting"):
         self.cancel_event = threading.Event()
-        self.stage = "starting"
+        self.stage = stage
         self.fraction = 0.0
         self.outcome = None
         self.error: BaseException | None = None
@@ -67,10 +75,15 @@ class BackgroundJob:
         self._thread.start()
         return self
 
-    def run_sync(self):
-        """Run on this thread to the end (background mode); raises what the run raised."""
+    def run_here(self) -> "BackgroundJob":
+        """Run on this thread to the end; the result is on ``outcome`` or ``error``."""
         self._work()
         self.poll()
+        return self
+
+    def run_sync(self):
+        """Run on this thread to the end and return the outcome; raises what the run raised."""
+        self.run_here()
         if self.error is not None:
             raise self.error
         return self.outcome
@@ -105,6 +118,15 @@ class BackgroundJob:
     def elapsed(self) -> float:
         return time.monotonic() - self.started_at
 
+    @property
+    def stage_text(self) -> str:
+        """The stage, or "cancelling" once a cancel was asked for."""
+        return "cancelling" if self.cancel_event.is_set() else self.stage
+
+    def status_text(self) -> str:
+        """One line for the status bar."""
+        return f"{self.stage_text} ({self.elapsed:.0f} s)"
+
 
 class ReconstructionJob(BackgroundJob):
     """One reconstruction; at most one runs at a time (``active_job``)."""
@@ -134,9 +156,12 @@ class ReconstructionJob(BackgroundJob):
         self._claim()
         return super().start()
 
-    def run_sync(self) -> runner.ReconstructionOutcome:
+    def run_here(self) -> "ReconstructionJob":
         self._claim()
-        return super().run_sync()
+        return super().run_here()
+
+    def status_text(self) -> str:
+        return f"{self.stage_text} {self.fraction * 100:.0f}%"
 
 
 class ConnectionJob(BackgroundJob):
@@ -146,11 +171,27 @@ class ConnectionJob(BackgroundJob):
 
     def __init__(self, backend_mode: str, worker_command: str, checkpoint: str | None, preset: str | None,
                  device: str):
-        super().__init__()
+        super().__init__("testing the connection")
         self.arguments = (backend_mode, worker_command, checkpoint, preset, device)
 
     def compute(self, progress, cancel):
         return runner.test_connection(*self.arguments, cancel=cancel)
+
+
+class DownloadJob(BackgroundJob):
+    """Download Official Weights with the backend's downloader."""
+
+    thread_name = "yonosplat-download"
+    cancellable = False  # huggingface_hub's download cannot be interrupted
+
+    def __init__(self, model: str):
+        super().__init__()
+        self.model = model
+
+    def compute(self, progress, cancel):
+        from yonosplat.weights import download_official
+
+        return download_official(self.model, progress=progress)
 
 
 def cancel_active() -> bool:
@@ -159,3 +200,74 @@ def cancel_active() -> bool:
         return False
     active_job.cancel()
     return True
+
+
+class JobOperator:
+    """Mixin for an operator that runs a BackgroundJob (put it before bpy.types.Operator).
+
+    ``run_job(context, job, wait)`` runs the job to the end on this thread when ``wait`` is
+    set, in background mode or without a window; otherwise modally: a timer polls it, the
+    status bar and ``progress`` show how far it is, and Esc cancels it. Either way
+    ``job_finished(context, job)`` reports the outcome and returns the operator's result.
+    """
+
+    redraw_areas: tuple[str, ...] = ()  # area types that show the job's progress (redrawn on each poll)
+    _job: BackgroundJob | None = None
+    _timer = None
+
+    def job_finished(self, context, job: BackgroundJob) -> set:
+        raise NotImplementedError
+
+    def job_progress(self, context, job: BackgroundJob) -> None:
+        """Called on each poll of a modal run, e.g. to copy the progress into the panel."""
+
+    def run_job(self, context, job: BackgroundJob, wait: bool = False) -> set:
+        import bpy
+
+        if wait or bpy.app.background or context.window is None:
+            job.run_here()
+            return self.job_finished(context, job)
+        job.start()
+        self._job = job
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0.0, 1.0)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS" and job.cancellable:
+            job.cancel()
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        finished = job.poll()
+        context.window_manager.progress_update(job.fraction)
+        context.workspace.status_text_set(
+            f"YoNoSplat: {job.status_text()}" + ("  (Esc to cancel)" if job.cancellable else ""))
+        self.job_progress(context, job)
+        for window in context.window_manager.windows:
+            for area in window.screen.areas:
+                if area.type in self.redraw_areas:
+                    area.tag_redraw()
+        if not finished:
+            return {"PASS_THROUGH"}
+        self._end_modal(context)
+        return self.job_finished(context, job)
+
+    def cancel(self, context):
+        # Blender is closing the window or file: stop the worker and wait for it.
+        if self._job is not None:
+            self._job.cancel()
+            self._job.wait(timeout=10)
+        self._end_modal(context)
+
+    def _end_modal(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)

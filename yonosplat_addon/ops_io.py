@@ -17,24 +17,13 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
 
-from . import camera_convert, camera_files, scene_builder
+from . import camera_convert, camera_files, reporting, scene_builder
 from .splats import SPLAT_STYLES
 
 
-def _error_text(exc: BaseException) -> str:
-    """The message without Python's decoration ("[Errno 21] ..." and a repeated file name)."""
-    if isinstance(exc, OSError) and exc.strerror:
-        named = exc.filename is None or str(exc.filename) in exc.strerror
-        return exc.strerror if named else f"{exc.filename}: {exc.strerror}"
-    return str(exc) or type(exc).__name__
-
-
 def _report_error(op, what: str, path: str, exc: BaseException):
-    """One ERROR report naming the path once (the backend's messages often name it already)."""
-    message = _error_text(exc)
-    op.report({"ERROR"}, f"YoNoSplat: {what}: {message}" if str(path) in message
-              else f"YoNoSplat: {what} {path}: {message}")
-    return {"CANCELLED"}
+    """One report naming the path once (the backend's messages often name it already)."""
+    return reporting.report_failure(op, exc, what if str(path) in reporting.error_text(exc) else f"{what} {path}")
 
 
 class _ImportSplats:
@@ -90,7 +79,8 @@ class _ExportSplats:
         return True
 
     def execute(self, context):
-        from yonosplat.io.formats import as_cloud, write_splats
+        from yonosplat.core import GaussianScene
+        from yonosplat.io.formats import write_splats
 
         from .splats import splat_object_to_arrays
 
@@ -98,7 +88,7 @@ class _ExportSplats:
         obj = context.active_object
         try:
             arrays = splat_object_to_arrays(obj)
-            written = write_splats(path, as_cloud(**arrays))
+            written = write_splats(path, GaussianScene(**arrays))
         except Exception as exc:
             return _report_error(self, f"cannot export {obj.name!r} to", path, exc)
         note = f" ({written['quantised']})" if written["quantised"] else ""
@@ -204,22 +194,16 @@ def _menu_export(self, context):
 
 classes = (*SPLAT_OPERATORS, YONOSPLAT_OT_import_cameras, YONOSPLAT_OT_export_cameras)
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
 
 def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
-
-
-def register_menus():
+    _register_classes()
     bpy.types.TOPBAR_MT_file_import.append(_menu_import)
     bpy.types.TOPBAR_MT_file_export.append(_menu_export)
 
 
-def unregister_menus():
-    bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
+def unregister():
     bpy.types.TOPBAR_MT_file_export.remove(_menu_export)
+    bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
+    _unregister_classes()

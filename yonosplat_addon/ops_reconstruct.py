@@ -1,9 +1,9 @@
 """yonosplat.reconstruct and yonosplat.cancel.
 
-With a UI (invoke) the run is modal: the backend works on a thread (jobs.py), a
-window-manager timer polls it, progress shows in the status bar and the panel, and Esc
-or the Cancel button stops it. Called from a script or in background mode (execute)
-it runs to the end on the calling thread; errors are reported as ERROR, which makes
+With a UI (invoke) the run is modal (jobs.JobOperator): the backend works on a thread,
+a timer polls it, progress shows in the status bar and the panel, and Esc or the Cancel
+button stops it. Called from a script or in background mode (execute) it runs to the
+end on the calling thread; errors are reported as ERROR (reporting.py), which makes
 ``bpy.ops.yonosplat.reconstruct(...)`` raise RuntimeError. Blender data is only created
 after the backend succeeded, inside a transaction, so failures change nothing.
 """
@@ -14,16 +14,13 @@ import os
 
 import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from yonosplat.errors import Cancelled, InputError
 
-from . import jobs, preferences, properties, runner, scene_builder, scene_cameras
+from . import jobs, preferences, properties, reporting, runner, scene_builder, scene_cameras
 from .splats import SPLAT_STYLES
 
 
-def _error_text(exc: BaseException) -> str:
-    return str(exc) or type(exc).__name__
-
-
-class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
+class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
     """Reconstruct 3D Gaussians from the input images (or video) and add them with their cameras"""
 
     bl_idname = "yonosplat.reconstruct"
@@ -50,8 +47,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
     splat_style: EnumProperty(name="Splat Style", items=SPLAT_STYLES, default="AUTO")
     model_preset: StringProperty(name="Model Preset", options={"HIDDEN", "SKIP_SAVE"})
 
-    _timer = None
-    _job: jobs.ReconstructionJob | None = None
+    redraw_areas = ("VIEW_3D",)  # the sidebar panel shows the progress
     _name = ""
 
     # ------------------------------------------------------------------ options
@@ -77,7 +73,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
             return [bpy.path.abspath(line.strip()) for line in s.file_list.splitlines() if line.strip()]
         if s.input_mode == "VIDEO" and s.video_path:
             return [bpy.path.abspath(s.video_path)]
-        raise ValueError(f"no input: choose a {s.input_mode.lower()} in the YoNoSplat panel, "
+        raise InputError(f"no input: choose a {s.input_mode.lower()} in the YoNoSplat panel, "
                          "or pass directory, files, filepaths or video")
 
     def _checkpoint(self, context) -> str | None:
@@ -86,7 +82,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
         s = properties.settings(context)
         if s.model_source == "CHECKPOINT":
             if not s.checkpoint:
-                raise ValueError("model is set to 'Checkpoint' but no checkpoint path is given; choose one or use Default")
+                raise InputError("model is set to 'Checkpoint' but no checkpoint path is given; choose one or use Default")
             return bpy.path.abspath(s.checkpoint)
         return None
 
@@ -98,7 +94,7 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
         if use_poses or use_intrinsics:
             known = scene_cameras.snapshot_cameras(context.selected_objects)
             if not known:
-                raise ValueError("'Known Poses/Intrinsics' is on but no camera is selected; "
+                raise InputError("'Known Poses/Intrinsics' is on but no camera is selected; "
                                  "select one camera per image or turn the option off")
         views = self._option(context, "views")
         inputs = self._inputs(context)
@@ -117,20 +113,39 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
             worker_command=prefs.worker_command,
         )
 
-    # ------------------------------------------------------------------ results
-    def _finish(self, context, job: jobs.ReconstructionJob):
+    # ------------------------------------------------------------------ running
+    def execute(self, context):
+        return self._run(context, wait=True)
+
+    def invoke(self, context, event):
+        return self._run(context, wait=False)
+
+    def _run(self, context, wait: bool) -> set:
+        s = properties.settings(context)
+        try:
+            job = jobs.ReconstructionJob(self._request(context))
+            s.running, s.progress, s.stage = True, 0.0, "starting"
+            return self.run_job(context, job, wait)
+        except Exception as exc:  # the run did not start: bad settings, or another run is going on
+            s.running = False
+            return reporting.report_failure(self, exc)
+
+    def job_progress(self, context, job):
+        s = properties.settings(context)
+        s.stage, s.progress = job.stage_text, job.fraction
+
+    def job_finished(self, context, job: jobs.ReconstructionJob):
         s = properties.settings(context)
         s.running = False
         s.stage = ""
         if job.error is not None:
-            from yonosplat.errors import Cancelled
-
+            level, message = reporting.failure(job.error)
             if isinstance(job.error, Cancelled):
                 s.last_summary = "Cancelled; nothing was changed"
-                self.report({"WARNING"}, "YoNoSplat: reconstruction cancelled; nothing was changed")
+                message = "reconstruction cancelled; nothing was changed"
             else:
-                s.last_summary = f"Failed: {_error_text(job.error)}"[:500]
-                self.report({"ERROR"}, f"YoNoSplat: {_error_text(job.error)}")
+                s.last_summary = f"Failed: {message}"[:500]
+            self.report({level}, f"YoNoSplat: {message}")
             return {"CANCELLED"}
         outcome = job.outcome
         try:
@@ -142,8 +157,9 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
                 splat_style=self._option(context, "splat_style"),
             )
         except Exception as exc:
-            s.last_summary = f"Failed: {_error_text(exc)}"[:500]
-            self.report({"ERROR"}, f"YoNoSplat: could not build the result: {_error_text(exc)}")
+            level, message = reporting.failure(exc)
+            s.last_summary = f"Failed: {message}"[:500]
+            self.report({level}, f"YoNoSplat: could not build the result: {message}")
             return {"CANCELLED"}
         recon = outcome.reconstruction
         s.progress = 1.0
@@ -156,86 +172,6 @@ class YONOSPLAT_OT_reconstruct(bpy.types.Operator):
         )
         self.report({"WARNING" if untrained else "INFO"}, f"YoNoSplat: {s.last_summary}")
         return {"FINISHED"}
-
-    def _start(self, context) -> jobs.ReconstructionJob:
-        job = jobs.ReconstructionJob(self._request(context))
-        s = properties.settings(context)
-        s.running, s.progress, s.stage = True, 0.0, "starting"
-        return job
-
-    # ------------------------------------------------------------------ entry points
-    def execute(self, context):
-        try:
-            job = self._start(context)
-        except (ValueError, jobs.JobBusyError) as exc:
-            properties.settings(context).running = False
-            self.report({"ERROR"}, f"YoNoSplat: {_error_text(exc)}")
-            return {"CANCELLED"}
-        try:
-            job.run_sync()
-        except jobs.JobBusyError as exc:
-            properties.settings(context).running = False
-            self.report({"ERROR"}, f"YoNoSplat: {_error_text(exc)}")
-            return {"CANCELLED"}
-        except Exception:
-            pass  # kept on job.error and reported by _finish
-        return self._finish(context, job)
-
-    def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
-            return self.execute(context)
-        try:
-            self._job = self._start(context)
-            self._job.start()
-        except (ValueError, jobs.JobBusyError) as exc:
-            properties.settings(context).running = False
-            self.report({"ERROR"}, f"YoNoSplat: {_error_text(exc)}")
-            return {"CANCELLED"}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0.0, 1.0)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        if event.type == "ESC" and event.value == "PRESS":
-            self._job.cancel()
-            properties.settings(context).stage = "cancelling"
-            return {"RUNNING_MODAL"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        finished = self._job.poll()
-        s = properties.settings(context)
-        if not self._job.cancel_event.is_set():
-            s.stage = self._job.stage
-        s.progress = self._job.fraction
-        wm = context.window_manager
-        wm.progress_update(self._job.fraction)
-        context.workspace.status_text_set(
-            f"YoNoSplat: {s.stage} {self._job.fraction * 100:.0f}%  (Esc to cancel)"
-        )
-        _redraw_sidebars(context)
-        if not finished:
-            return {"PASS_THROUGH"}
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        context.workspace.status_text_set(None)
-        return self._finish(context, self._job)
-
-    def cancel(self, context):
-        # Blender is closing the window or file: stop the worker and wait for it.
-        if self._job is not None:
-            self._job.cancel()
-            self._job.wait(timeout=10)
-        if self._timer is not None:
-            context.window_manager.event_timer_remove(self._timer)
-
-
-def _redraw_sidebars(context) -> None:
-    for window in context.window_manager.windows:
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
 
 
 class YONOSPLAT_OT_cancel(bpy.types.Operator):
@@ -270,7 +206,7 @@ class YONOSPLAT_OT_select_images(bpy.types.Operator):
     def execute(self, context):
         paths = [os.path.join(self.directory, f.name) for f in self.files if f.name]
         if not paths:
-            self.report({"ERROR"}, "no image files were chosen")
+            self.report({"ERROR"}, "YoNoSplat: no image files were chosen")
             return {"CANCELLED"}
         s = properties.settings(context)
         s.file_list = "\n".join(paths)
@@ -280,12 +216,4 @@ class YONOSPLAT_OT_select_images(bpy.types.Operator):
 
 classes = (YONOSPLAT_OT_reconstruct, YONOSPLAT_OT_cancel, YONOSPLAT_OT_select_images)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -85,12 +85,4 @@ def _wrap(text: str, width: int) -> list[str]:
 
 classes = (YONOSPLAT_PT_main,)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -4,17 +4,20 @@
 - Install Dependencies: pip into the extension's user folder (only with online access).
 - Test Connection: reports device, torch version and model of the chosen backend.
 - Download Official Weights: the backend's downloader (only with online access).
+
+The three buttons run their work as jobs.BackgroundJob through jobs.JobOperator: in the
+background with progress in the status bar (Esc cancels pip and the connection test),
+or to the end with ``wait=True`` from scripts.
 """
 
 from __future__ import annotations
 
-import threading
 from types import SimpleNamespace
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from . import backend_path, deps_install, jobs
+from . import backend_path, deps_install, jobs, reporting
 
 BACKEND_MODES = [
     ("IN_PROCESS", "In Blender", "Run the backend inside Blender's Python (needs PyTorch there)"),
@@ -61,7 +64,7 @@ class YONOSPLAT_AP_preferences(bpy.types.AddonPreferences):
             if not bpy.app.online_access:
                 box.label(text=OFFLINE_REASON, icon="INFO")
             if _install_job is not None:
-                box.label(text=f"pip: {_install_job.status}")
+                box.label(text=f"pip: {_install_status(_install_job)}")
         row = layout.row()
         row.operator_context = "INVOKE_DEFAULT"
         row.operator(YONOSPLAT_OT_test_connection.bl_idname, icon="PLUGIN")
@@ -82,20 +85,30 @@ def get_preferences(context=None):
 _install_job: deps_install.PipInstall | None = None
 
 
-class YONOSPLAT_OT_install_dependencies(bpy.types.Operator):
+def _install_status(job: deps_install.PipInstall) -> str:
+    """What the preferences show under the button: pip's current step, or how it ended."""
+    if not job.poll():
+        return job.stage_text
+    return job.outcome if job.error is None else reporting.error_text(job.error)
+
+
+class YONOSPLAT_OT_install_dependencies(jobs.JobOperator, bpy.types.Operator):
     """Install PyTorch (CPU) and the backend's other dependencies into this add-on's folder"""
 
     bl_idname = "yonosplat.install_dependencies"
     bl_label = "Install Dependencies"
 
-    _timer = None
+    wait: BoolProperty(name="Wait", default=False, options={"SKIP_SAVE"},
+                       description="Wait until pip is done (scripts); otherwise it runs in the background")
+
+    redraw_areas = ("PREFERENCES",)  # the preferences show pip's progress
 
     @classmethod
     def poll(cls, context):
         if not bpy.app.online_access:
             cls.poll_message_set(OFFLINE_REASON)
             return False
-        return _install_job is None or _install_job.done.is_set()
+        return _install_job is None or _install_job.poll()
 
     def execute(self, context):
         global _install_job
@@ -104,39 +117,17 @@ class YONOSPLAT_OT_install_dependencies(bpy.types.Operator):
             return {"CANCELLED"}
         target = backend_path.user_site_packages(create=True)
         if target is None:
-            self.report({"ERROR"}, "the add-on is not installed as an extension; install it first")
+            self.report({"ERROR"}, "YoNoSplat: the add-on is not installed as an extension; install it first")
             return {"CANCELLED"}
-        _install_job = deps_install.PipInstall(deps_install.pip_command(target)).start()
-        if bpy.app.background:
-            _install_job.done.wait()
-            return self._finish(context)
-        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
-        context.window_manager.progress_begin(0, 1)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
+        _install_job = deps_install.PipInstall(deps_install.pip_command(target))
+        return self.run_job(context, _install_job, self.wait)
 
-    def modal(self, context, event):
-        if event.type == "ESC":
-            _install_job.cancel()
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        context.workspace.status_text_set(f"YoNoSplat pip: {_install_job.status}")
-        for area in context.screen.areas if context.screen else ():
-            area.tag_redraw()
-        if not _install_job.done.is_set():
-            return {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
-        context.window_manager.progress_end()
-        context.workspace.status_text_set(None)
-        return self._finish(context)
-
-    def _finish(self, context):
+    def job_finished(self, context, job):
         backend_path.ensure_backend_importable()
-        if _install_job.returncode == 0:
-            self.report({"INFO"}, _install_job.outcome())
-            return {"FINISHED"}
-        self.report({"ERROR"}, _install_job.outcome())
-        return {"CANCELLED"}
+        if job.error is not None:
+            return reporting.report_failure(self, job.error)
+        self.report({"INFO"}, f"YoNoSplat: {job.outcome}")
+        return {"FINISHED"}
 
 
 connection_job: jobs.ConnectionJob | None = None
@@ -150,7 +141,8 @@ def _connection_text(job: jobs.ConnectionJob) -> tuple[str, str]:
     if isinstance(job.error, Cancelled):
         return "WARNING", "connection test cancelled"
     if job.error is not None:
-        return "ERROR", f"backend not reachable: {job.error}"
+        level, message = reporting.failure(job.error)
+        return level, f"backend not reachable: {message}"
     return "INFO", "backend OK - " + ", ".join(f"{key}: {value}" for key, value in job.outcome.items())
 
 
@@ -168,7 +160,7 @@ def poll_connection_job():
     return None
 
 
-class YONOSPLAT_OT_test_connection(bpy.types.Operator):
+class YONOSPLAT_OT_test_connection(jobs.JobOperator, bpy.types.Operator):
     """Start (or reach) the backend with the current settings and report its device, torch version and model; runs in the background (Esc cancels)"""
 
     bl_idname = "yonosplat.test_connection"
@@ -177,9 +169,9 @@ class YONOSPLAT_OT_test_connection(bpy.types.Operator):
     wait: BoolProperty(name="Wait", default=False, options={"SKIP_SAVE"},
                        description="Wait for the answer (scripts); otherwise the test runs in the background")
 
-    _timer = None
+    redraw_areas = ("PREFERENCES",)  # the preferences show the answer
 
-    def _start(self, context) -> jobs.ConnectionJob:
+    def _new_job(self, context) -> jobs.ConnectionJob:
         global connection_job, connection_status
         if connection_job is not None and not connection_job.poll():
             connection_job.cancel()  # a new test replaces one still waiting
@@ -195,20 +187,17 @@ class YONOSPLAT_OT_test_connection(bpy.types.Operator):
         connection_status = "testing..."
         return connection_job
 
-    def _finish(self, job) -> set:
+    def job_finished(self, context, job) -> set:
         global connection_status
         level, connection_status = _connection_text(job)
         self.report({level}, f"YoNoSplat: {connection_status}")
         return {"FINISHED"} if level == "INFO" else {"CANCELLED"}
 
     def execute(self, context):
-        job = self._start(context)
+        job = self._new_job(context)
         if self.wait:
-            try:
-                job.run_sync()
-            except Exception:  # kept in job.error and reported by _finish
-                pass
-            return self._finish(job)
+            return self.run_job(context, job, wait=True)
+        # From a script with a UI: return at once and let a timer pick up the answer.
         job.start()
         bpy.app.timers.register(poll_connection_job, first_interval=0.2)
         self.report({"INFO"}, "YoNoSplat: testing the connection in the background; the answer appears in the "
@@ -218,26 +207,10 @@ class YONOSPLAT_OT_test_connection(bpy.types.Operator):
     def invoke(self, context, event):
         if self.wait or context.window is None:
             return self.execute(context)
-        self._start(context).start()
-        self._timer = context.window_manager.event_timer_add(0.2, window=context.window)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        job = connection_job
-        if event.type == "ESC":
-            job.cancel()
-        if event.type != "TIMER" and event.type != "ESC":
-            return {"PASS_THROUGH"}
-        context.workspace.status_text_set(f"YoNoSplat: testing the connection ({job.elapsed:.0f} s, Esc cancels)")
-        if not job.poll():
-            return {"RUNNING_MODAL"} if event.type == "ESC" else {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
-        context.workspace.status_text_set(None)
-        return self._finish(job)
+        return self.run_job(context, self._new_job(context))
 
 
-class YONOSPLAT_OT_download_weights(bpy.types.Operator):
+class YONOSPLAT_OT_download_weights(jobs.JobOperator, bpy.types.Operator):
     """Download the official YoNoSplat weights (CC BY-NC 4.0: non-commercial use only) with the backend's downloader"""
 
     bl_idname = "yonosplat.download_weights"
@@ -247,10 +220,8 @@ class YONOSPLAT_OT_download_weights(bpy.types.Operator):
         ("re10k", "RealEstate10K", "Trained on RealEstate10K (indoor and outdoor walkthroughs)"),
         ("dl3dv", "DL3DV", "Trained on DL3DV (varied scenes)"),
     ], default="re10k")
-
-    _timer = None
-    _thread = None
-    _state: dict = {}
+    wait: BoolProperty(name="Wait", default=False, options={"SKIP_SAVE"},
+                       description="Wait until the download is done (scripts); otherwise it runs in the background")
 
     @classmethod
     def poll(cls, context):
@@ -264,44 +235,12 @@ class YONOSPLAT_OT_download_weights(bpy.types.Operator):
             self.report({"ERROR"}, OFFLINE_REASON)
             return {"CANCELLED"}
         backend_path.ensure_backend_importable()
-        try:
-            from yonosplat.weights import download_official
-        except ImportError as exc:
-            self.report({"ERROR"}, f"this backend has no weight downloader ({exc}); use 'yonosplat download-weights'")
-            return {"CANCELLED"}
-        self._state = {"stage": "starting", "path": None, "error": None}
+        return self.run_job(context, jobs.DownloadJob(self.model), self.wait)
 
-        def work():
-            try:
-                self._state["path"] = download_official(
-                    self.model, progress=lambda stage, fraction: self._state.update(stage=stage))
-            except Exception as exc:  # reported on the main thread
-                self._state["error"] = exc
-
-        self._thread = threading.Thread(target=work, name="yonosplat-download", daemon=True)
-        self._thread.start()
-        if bpy.app.background or context.window is None:
-            self._thread.join()
-            return self._finish()
-        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        context.workspace.status_text_set(f"YoNoSplat: {self._state['stage']}")
-        if self._thread.is_alive():
-            return {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
-        context.workspace.status_text_set(None)
-        return self._finish()
-
-    def _finish(self):
-        if self._state["error"] is not None:
-            self.report({"ERROR"}, f"download failed: {self._state['error']}")
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"official weights saved to {self._state['path']}; the Default model now uses them")
+    def job_finished(self, context, job) -> set:
+        if job.error is not None:
+            return reporting.report_failure(self, job.error, "download failed")
+        self.report({"INFO"}, f"YoNoSplat: official weights saved to {job.outcome}; the Default model now uses them")
         return {"FINISHED"}
 
 
@@ -312,16 +251,17 @@ classes = (
     YONOSPLAT_OT_download_weights,
 )
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
 
 def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
+    _register_classes()
 
 
 def unregister():
+    # A connection test may still run: stop it and the timer that waits for it.
     if connection_job is not None:
         connection_job.cancel()
     if bpy.app.timers.is_registered(poll_connection_job):
         bpy.app.timers.unregister(poll_connection_job)
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+    _unregister_classes()

@@ -77,14 +77,14 @@ def settings(context) -> YONOSPLAT_PG_settings:
 
 classes = (YONOSPLAT_PG_settings,)
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
 
 def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
+    _register_classes()
     bpy.types.Scene.yonosplat = bpy.props.PointerProperty(type=YONOSPLAT_PG_settings)
 
 
 def unregister():
     del bpy.types.Scene.yonosplat
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+    _unregister_classes()

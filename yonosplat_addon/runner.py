@@ -20,10 +20,17 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from yonosplat.errors import InputError, YoNoSplatError
+from yonosplat.io.extensions import IMAGE_EXTENSIONS
 
 from . import backend_path, scene_cameras
 
 ProgressCallback = Callable[[str, float], None]
+
+
+class SetupError(YoNoSplatError, RuntimeError):
+    """Blender's Python cannot run the backend as set up (missing packages, a failed install);
+    the message says how to fix it."""
 
 
 @dataclass
@@ -33,6 +40,7 @@ class ReconstructionRequest:
     inputs: list[str]  # image files, folders and/or one video
     views: int | None = None  # sample this many views (None: all images, 8 video frames)
     known_cameras: Sequence[Any] = ()  # objects with .name, .c2w(), .intrinsics(w, h)
+    known_cameras_source: str = "the selection"  # named in matching errors: the selection or a camera file
     use_known_poses: bool = False
     use_known_intrinsics: bool = False
     checkpoint: str | None = None  # None: the bundled default model
@@ -57,7 +65,7 @@ _model_cache_lock = threading.Lock()
 
 def run(request: ReconstructionRequest, progress: ProgressCallback | None = None,
         cancel: threading.Event | None = None) -> ReconstructionOutcome:
-    """Reconstruct; raises InputError/CheckpointError/Cancelled (from yonosplat.errors) or ValueError."""
+    """Reconstruct; raises the backend's errors (yonosplat.errors) or SetupError for what the user can fix."""
     backend_path.ensure_backend_importable()
     progress = progress or (lambda stage, fraction: None)
     cancel = cancel or threading.Event()
@@ -89,7 +97,7 @@ def _read_views(request: ReconstructionRequest, progress: ProgressCallback):
 def _known_poses(request: ReconstructionRequest, names: list[str], arrays: list[np.ndarray]):
     if not (request.use_known_poses or request.use_known_intrinsics):
         return None, None
-    matched = scene_cameras.match_cameras(list(request.known_cameras), names)
+    matched = scene_cameras.match_cameras(list(request.known_cameras), names, request.known_cameras_source)
     sizes = [(a.shape[1], a.shape[0]) for a in arrays]
     return scene_cameras.poses_and_intrinsics(
         matched, sizes, request.use_known_poses, request.use_known_intrinsics
@@ -111,7 +119,7 @@ def load_model_cached(checkpoint: str | None, preset: str | None, device: str):
 def _run_in_process(request, progress, cancel) -> ReconstructionOutcome:
     missing = backend_path.missing_modules()
     if missing:
-        raise RuntimeError(
+        raise SetupError(
             f"the backend needs {', '.join(missing)} in Blender's Python; install them with "
             "Preferences > Add-ons > YoNoSplat > Install dependencies, or use a worker process"
         )
@@ -160,7 +168,7 @@ def close_workers() -> None:
 def _run_in_worker(request, progress, cancel) -> ReconstructionOutcome:
     argv = shlex.split(request.worker_command)
     if not argv:
-        raise ValueError("backend mode is 'Worker Process' but the worker command is empty; set it in the preferences")
+        raise InputError("backend mode is 'Worker Process' but the worker command is empty; set it in the preferences")
     if backend_path.missing_modules_for_images():
         # Without Pillow/OpenCV here, image files go to the worker as they are.
         images, names, paths, arrays = _image_files_as_bytes(request)
@@ -177,25 +185,27 @@ def _run_in_worker(request, progress, cancel) -> ReconstructionOutcome:
     return ReconstructionOutcome(recon, names, paths, arrays)
 
 
-_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+def _is_image_file(name: str) -> bool:
+    return not os.path.basename(name).startswith(".") and os.path.splitext(name)[1].lower() in IMAGE_EXTENSIONS
 
 
 def _image_files_as_bytes(request):
     """Image files named by the inputs (folders listed), read as bytes; no decoding needed."""
     if request.use_known_intrinsics:
-        raise RuntimeError("known intrinsics need the image sizes: install Pillow and OpenCV in Blender's Python")
+        raise SetupError("known intrinsics need the image sizes: install Pillow and OpenCV in Blender's Python")
     files = []
     for item in request.inputs:
         if os.path.isdir(item):
-            files += sorted(os.path.join(item, n) for n in os.listdir(item) if n.lower().endswith(_IMAGE_SUFFIXES))
-        elif item.lower().endswith(_IMAGE_SUFFIXES):
+            files += sorted(os.path.join(item, n) for n in os.listdir(item)
+                            if _is_image_file(n) and os.path.isfile(os.path.join(item, n)))
+        elif _is_image_file(item):
             files.append(item)
         else:
-            raise ValueError(f"cannot read {item} without OpenCV in Blender's Python; use image files or install it")
+            raise InputError(f"cannot read {item} without OpenCV in Blender's Python; use image files or install it")
     if request.views and len(files) > request.views:
         files = [files[int(round(i))] for i in np.linspace(0, len(files) - 1, request.views)]
     if not files:
-        raise ValueError(f"no images found in {', '.join(request.inputs)}")
+        raise InputError(f"no images found in {', '.join(request.inputs)}")
     images = []
     for path in files:
         with open(path, "rb") as handle:
@@ -219,11 +229,11 @@ def test_connection(backend_mode: str, worker_command: str, checkpoint: str | No
     if backend_mode == "SUBPROCESS":
         argv = shlex.split(worker_command)
         if not argv:
-            raise ValueError("the worker command is empty; set it in the preferences")
+            raise InputError("the worker command is empty; set it in the preferences")
         return dict(worker_client(argv, cancel).handshake(cancel=cancel))
     missing = backend_path.missing_modules()
     if missing:
-        raise RuntimeError(f"missing in Blender's Python: {', '.join(missing)}; use 'Install dependencies'")
+        raise SetupError(f"missing in Blender's Python: {', '.join(missing)}; use 'Install dependencies'")
     import torch
 
     model = load_model_cached(checkpoint, preset, device)

@@ -15,6 +15,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 from mathutils import Matrix
+from yonosplat.errors import InputError
 
 from . import camera_convert
 
@@ -102,7 +103,7 @@ def _add_camera(collection, recon, view: int, outcome, world: np.ndarray) -> bpy
     try:
         settings = camera_convert.intrinsics_to_blender(recon.intrinsics[view], width, height)
     except ValueError as exc:
-        raise ValueError(f"the model returned unusable intrinsics for {view_name} ({exc}); "
+        raise InputError(f"the model returned unusable intrinsics for {view_name} ({exc}); "
                          "give known intrinsics (selected cameras or --cameras) or use a trained model") from exc
     cam = bpy.data.cameras.new(view_name)
     apply_camera_settings(cam, settings)

@@ -2,17 +2,20 @@
 
 The snapshot is taken on Blender's main thread (it reads bpy data); matching and the
 conversion to OpenCV c2w / pixel K are pure and run wherever the images are loaded.
-Matching is by name first (camera name == image file name or its stem), otherwise by
-order (cameras sorted by name, images in input order); any other mismatch is an error
-that names both sides.
+Matching is the backend's ``yonosplat.io.cameras.match_frames``: by name first (the camera
+is named after the image's relative path, file name or stem), otherwise by order (cameras
+sorted by name, images in input order) when there are as many cameras as images; any
+other mismatch, and a name that fits two cameras, is an error that names both sides.
+Cameras read from a file (``camera_files.FileCamera``) are matched the same way.
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
+from yonosplat.errors import InputError
+from yonosplat.io.cameras import match_frames
 
 from . import camera_convert
 
@@ -48,7 +51,7 @@ def snapshot_cameras(objects) -> list[CameraSnapshot]:
             continue
         cam = obj.data
         if cam.type != "PERSP":
-            raise ValueError(f"scene camera {obj.name!r} is {cam.type.lower()}; only perspective cameras can give poses")
+            raise InputError(f"scene camera {obj.name!r} is {cam.type.lower()}; only perspective cameras can give poses")
         snapshots.append(
             CameraSnapshot(
                 name=obj.name,
@@ -64,33 +67,15 @@ def snapshot_cameras(objects) -> list[CameraSnapshot]:
     return sorted(snapshots, key=lambda s: s.name)
 
 
-def match_cameras(cameras: list[CameraSnapshot], image_names: list[str]) -> list[CameraSnapshot]:
-    """One camera per image, in image order; ValueError naming both sides if they do not match."""
+def match_cameras(cameras: list, image_names: list[str], source: str = "the selection") -> list:
+    """One camera (snapshot or FileCamera) per image, in image order; InputError naming both sides.
+
+    ``source`` says where the cameras came from (the selection, or a camera file)."""
     if not cameras:
-        raise ValueError(
+        raise InputError(
             "'use scene cameras' is on but no camera is selected; select one camera per image or turn the option off"
         )
-    by_name = {}
-    for cam in cameras:
-        by_name.setdefault(cam.name, cam)
-    matched = []
-    for name in image_names:
-        base = os.path.basename(name)
-        stem = os.path.splitext(base)[0]
-        cam = by_name.get(base) or by_name.get(stem) or by_name.get(name)
-        if cam is None:
-            break
-        matched.append(cam)
-    if len(matched) == len(image_names) and len({c.name for c in matched}) == len(matched):
-        return matched
-    if len(cameras) == len(image_names):
-        return list(cameras)
-    raise ValueError(
-        f"{len(cameras)} selected camera(s) ({', '.join(c.name for c in cameras)}) do not match "
-        f"{len(image_names)} image(s) ({', '.join(os.path.basename(n) for n in image_names[:8])}"
-        f"{', ...' if len(image_names) > 8 else ''}): name each camera after its image (file name or stem) "
-        "or select exactly one camera per image, in the images' order"
-    )
+    return [cameras[i] for i in match_frames([c.name for c in cameras], image_names, source, by_order=True)]
 
 
 def poses_and_intrinsics(

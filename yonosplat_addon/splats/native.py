@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
+from yonosplat.errors import InputError
 
-from .build import InputError, checked_arrays, sh_by_coefficient
+from .build import checked_arrays, sh_by_coefficient
 
 SPLAT_TYPE = "GAUSSIAN_SPLAT"
 BASE = "radiance:base"

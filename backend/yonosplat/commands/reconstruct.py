@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
 from ..io.atomic import atomic_write
 from ..io.output_set import OutputSet
 
@@ -56,21 +55,11 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def match_cameras(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(c2w, K) of each input, looked up by file name in a transforms.json."""
-    from ..io.cameras import read_transforms
+    """(c2w, K) of each input, its frame in a transforms.json found by name (io.cameras.match_frames)."""
+    from ..io.cameras import match_frames, read_transforms
 
     frames = read_transforms(transforms_path)
-    by_name: dict[str, object] = {}
-    for frame in frames:
-        by_name.setdefault(Path(frame.file_path).name, frame)
-        by_name.setdefault(Path(frame.file_path).stem, frame)
-    chosen, unmatched = [], []
-    for name in names:
-        frame = by_name.get(Path(name).name) or by_name.get(Path(name).stem)
-        (chosen if frame is not None else unmatched).append(frame if frame is not None else name)
-    if unmatched:
-        raise InputError(f"{transforms_path}: no frame matches {len(unmatched)} input(s): {', '.join(unmatched[:5])}; "
-                         "frames are matched by file name (file_path in transforms.json)")
+    chosen = [frames[i] for i in match_frames([f.file_path for f in frames], names, str(transforms_path))]
     return np.stack([f.c2w for f in chosen]), np.stack([f.K for f in chosen])
 
 
@@ -131,7 +120,7 @@ def write_outputs(scene, out: Path, model_load_seconds: float | None = None, spl
     """gaussians.<format>, transforms.json + colmap/, preview.png and report.json in `out`;
     returns what the splat format quantised ({"format", "quantised"})."""
     from ..io.cameras import write_camera_files
-    from ..io.formats import FORMATS, as_cloud, write_splats
+    from ..io.formats import FORMATS, write_splats
     from ..io.ply import write_ply
     from ..render import render_preview
 
@@ -141,7 +130,7 @@ def write_outputs(scene, out: Path, model_load_seconds: float | None = None, spl
         write_ply(splat_file, scene)
         written = {"format": "PLY", "quantised": None}
     else:
-        written = write_splats(splat_file, as_cloud(scene))
+        written = write_splats(splat_file, scene)
     write_camera_files(out, scene, scene.sources)
     render_preview(scene, out / "preview.png")
     report = dict(scene.info)

@@ -13,6 +13,9 @@ back. COLMAP stores world-to-camera: a quaternion qvec (w, x, y, z) and tvec.
 (the ``sparse/0`` folder is where COLMAP-based trainers such as 3DGS and gsplat's
 ``simple_trainer`` look; point them at ``OUT/colmap`` with the images in ``OUT/colmap/images``
 or pass the image folder explicitly).
+
+`match_frames` pairs known cameras with input images by name, for the CLI's ``--cameras``
+and for the Blender add-on's file and scene cameras alike.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import io
 import json
 import math
 import os
+import posixpath
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -30,7 +34,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import require_finite
-from .rotations import matrix_to_quat, quat_to_matrix
+from ..core.geometry import matrix_to_quat, quat_to_matrix
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 RIGID_TOLERANCE = 1e-3
@@ -326,6 +330,73 @@ def write_camera_files(out_dir: str | os.PathLike, reconstruction, image_names: 
     colmap = write_colmap_text(out_dir / "colmap" / "sparse" / "0", rec.c2w, rec.intrinsics, rec.image_sizes,
                                [Path(str(n)).name for n in image_names], rec.means, rec.colors)
     return {"transforms": transforms, "colmap": colmap}
+
+
+# ----------------------------------------------------------------------------------------
+# Matching cameras to images
+# ----------------------------------------------------------------------------------------
+
+def match_frames(frame_names: Sequence[str], image_names: Sequence[str], source: str,
+                 by_order: bool = False) -> list[int]:
+    """The index into ``frame_names`` of each image's camera, in image order.
+
+    An image matches the camera named by its exact relative path, else the one with its
+    file name, else the one whose name (with or without extension) is its stem. Two
+    cameras at the first level that matches, or one camera for two images, is an
+    InputError; so is an image that no camera matches, unless ``by_order`` is set and
+    there are as many cameras as images: then they pair up in order. ``source`` (the
+    cameras' file, or e.g. "the selection") is named in every error.
+    """
+    frames = [_name_keys(name) for name in frame_names]
+    chosen, unmatched = [], []
+    for image in image_names:
+        level, hits = _matching_frames(_name_keys(image), frames)
+        if len(hits) > 1:
+            raise InputError(f"{source}: image {image!r} matches {len(hits)} cameras by {level} "
+                             f"({_listed([frame_names[i] for i in hits])}); give each camera its own image name")
+        if hits:
+            chosen.append(hits[0])
+        else:
+            unmatched.append(image)
+    if unmatched:
+        if by_order and len(frame_names) == len(image_names):
+            return list(range(len(image_names)))
+        raise InputError(
+            f"{len(frame_names)} camera(s) in {source} ({_listed(frame_names)}) do not match "
+            f"{len(image_names)} image(s) ({_listed([_name_keys(n)[1] for n in image_names])}): no camera for "
+            f"{_listed(unmatched)}; name each camera after its image (relative path, file name or stem)"
+            + (" or give exactly one camera per image, in the images' order" if by_order else ""))
+    owner: dict[int, str] = {}
+    for image, index in zip(image_names, chosen):
+        if index in owner:
+            raise InputError(f"{source}: images {owner[index]!r} and {image!r} both match camera "
+                             f"{frame_names[index]!r}; give each image its own camera")
+        owner[index] = image
+    return chosen
+
+
+def _matching_frames(image: tuple[str, str, str], frames: list[tuple[str, str, str]]) -> tuple[str, list[int]]:
+    """(level, indices of the frames that match ``image`` at the first level where any does)."""
+    path, name, stem = image
+    for level, matches in (("relative path", lambda f: f[0] == path),
+                           ("file name", lambda f: f[1] == name),
+                           ("stem", lambda f: stem in (f[1], f[2]))):
+        hits = [i for i, frame in enumerate(frames) if matches(frame)]
+        if hits:
+            return level, hits
+    return "", []
+
+
+def _name_keys(name: str) -> tuple[str, str, str]:
+    """(relative path, file name, stem) of an image or camera name, with / as the separator."""
+    path = posixpath.normpath(str(name).replace("\\", "/"))
+    base = posixpath.basename(path)
+    return path, base, posixpath.splitext(base)[0]
+
+
+def _listed(names: Sequence[str], limit: int = 8) -> str:
+    names = [str(n) for n in names]
+    return ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
 
 
 # ----------------------------------------------------------------------------------------

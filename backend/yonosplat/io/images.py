@@ -27,8 +27,8 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from yonosplat.errors import InputError
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pnm")
-VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".wmv", ".flv", ".ts")
+from .extensions import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+
 DEFAULT_VIDEO_FRAMES = 8
 
 _SUPPORTED_TEXT = (
