@@ -2,7 +2,7 @@
 
 Measures, on this machine:
 - build: build_splat_object (mesh, attributes, modifier, material);
-- export: splat_object_to_arrays (identity, and with a rotated/scaled object), and
+- export: splat_object_to_scene (identity, and with a rotated/scaled object), and
   writing the 3DGS PLY file (yonosplat.io.ply when present, else a numpy writer here);
 - preview: depsgraph evaluation of the splat modifier at the default preview density
   (the Python depsgraph is the viewport one, so Is Viewport is true), first and repeated,
@@ -41,7 +41,8 @@ import bpy  # noqa: E402
 import mathutils  # noqa: E402
 
 from yonosplat.io.atomic import atomic_write  # noqa: E402
-from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays  # noqa: E402
+from yonosplat.core import GaussianScene  # noqa: E402
+from yonosplat_addon.splats import build_splat_object, splat_object_to_scene  # noqa: E402
 from yonosplat_addon.splats.inputs import get_input, set_input  # noqa: E402
 
 
@@ -124,14 +125,14 @@ def bench_million(count: int, folder: Path) -> dict:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     add_camera(scene)
-    data = random_gaussians(count)
+    data = GaussianScene(**random_gaussians(count))
     results = {"count": count}
 
     # The first build in a file also creates the node groups and the material.
-    first, results["build_first_s"] = timed(build_splat_object, "bench", scene.collection, **data)
+    first, results["build_first_s"] = timed(build_splat_object, "bench", scene.collection, data)
     repeats = []
     for _ in range(REPEATS):
-        obj, seconds = timed(build_splat_object, "bench", scene.collection, **data)
+        obj, seconds = timed(build_splat_object, "bench", scene.collection, data)
         repeats.append(seconds)
         bpy.data.objects.remove(obj)
     results["build_s"] = median(repeats)
@@ -147,12 +148,12 @@ def bench_million(count: int, folder: Path) -> dict:
     set_input(modifier, "Preview Density", 0.2)
     reevaluate(obj)
 
-    arrays, results["export_arrays_s"] = timed(splat_object_to_arrays, obj)
-    results["export_arrays_s"] = median([timed(splat_object_to_arrays, obj)[1] for _ in range(REPEATS)])
+    arrays, results["export_arrays_s"] = timed(splat_object_to_scene, obj)
+    results["export_arrays_s"] = median([timed(splat_object_to_scene, obj)[1] for _ in range(REPEATS)])
     obj.matrix_world = mathutils.Matrix.Rotation(0.5, 4, "Z") @ mathutils.Matrix.Scale(1.3, 4)
-    _, results["export_arrays_similarity_s"] = timed(splat_object_to_arrays, obj)
+    _, results["export_arrays_similarity_s"] = timed(splat_object_to_scene, obj)
     obj.matrix_world = mathutils.Matrix.Diagonal((1.0, 2.0, 0.5, 1.0))
-    _, results["export_arrays_nonuniform_s"] = timed(splat_object_to_arrays, obj)
+    _, results["export_arrays_nonuniform_s"] = timed(splat_object_to_scene, obj)
     ply_path = folder / "bench.ply"
     results["ply_writer"], results["export_ply_write_s"] = timed(write_ply, ply_path, arrays)
     results["export_ply_write_s"] = median([timed(write_ply, ply_path, arrays)[1] for _ in range(REPEATS)])
@@ -176,8 +177,7 @@ def bench_million(count: int, folder: Path) -> dict:
     if read_ply is not None:  # the same file through the project's reader into a splat object
         def import_as_splats():
             cloud = read_ply(ply_path)
-            return build_splat_object("imported", bpy.context.scene.collection, cloud.means, cloud.scales,
-                                      cloud.rotations, cloud.opacities, cloud.sh)
+            return build_splat_object("imported", bpy.context.scene.collection, cloud)
         results["splat_import_s"] = median([timed(import_as_splats)[1] for _ in range(REPEATS)])
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return results
@@ -240,7 +240,7 @@ def bench_render(count: int, folder: Path, width: int = 128, height: int = 96, s
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     add_camera(scene)
-    build_splat_object("render", scene.collection, **random_gaussians(count))
+    build_splat_object("render", scene.collection, GaussianScene(**random_gaussians(count)))
     scene.render.engine = "CYCLES"
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = width, height, 100
     apply_splat_render_settings(scene, samples=samples)

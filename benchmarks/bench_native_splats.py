@@ -55,8 +55,7 @@ def blender_side(work: Path, count: int) -> None:
         clear()
         start = time.perf_counter()
         cloud = read_ply(big)
-        build_splats("ours", bpy.context.scene.collection, cloud.means, cloud.scales, cloud.rotations,
-                     cloud.opacities, cloud.sh, style="NATIVE")
+        build_splats("ours", bpy.context.scene.collection, cloud, style="NATIVE")
         results["ours_s"].append(time.perf_counter() - start)
         del cloud
         clear()
@@ -72,8 +71,7 @@ def blender_side(work: Path, count: int) -> None:
         clear()
         scene = bpy.context.scene
         cloud = read_ply(work / "demo.ply")
-        build_splats("splats", scene.collection, cloud.means, cloud.scales, cloud.rotations, cloud.opacities,
-                     cloud.sh, style=style, preview_density=1.0)
+        build_splats("splats", scene.collection, cloud, style=style, preview_density=1.0)
         data = bpy.data.cameras.new("camera")
         apply_camera_settings(data, camera_convert.intrinsics_to_blender(np.array(frame["K"]), *SIZE))
         camera = bpy.data.objects.new("camera", data)

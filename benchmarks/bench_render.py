@@ -108,7 +108,7 @@ def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
 
 def bench_render_command(n: int, size: int, frames: int, folder: Path) -> dict:
     from yonosplat.commands.render import render_frames
-    from yonosplat.io.cameras import read_transforms, write_transforms
+    from yonosplat.io.cameras import cameras_of, read_transforms, write_transforms
     from yonosplat.io.ply import read_ply, write_ply
 
     means, quats, scales, opacities, sh = frustum_scene(n, focal=size)
@@ -121,7 +121,7 @@ def bench_render_command(n: int, size: int, frames: int, folder: Path) -> dict:
                      [f"f{i}.png" for i in range(frames)])
     start = time.perf_counter()
     cloud = read_ply(folder / "million.ply")
-    cams = read_transforms(folder / "transforms.json")
+    cams = cameras_of(read_transforms(folder / "transforms.json"))
     load_s = time.perf_counter() - start
     start = time.perf_counter()
     render_frames(cloud, cams, folder / "out", (0.0, 0.0, 0.0), torch.device("cpu"))

@@ -96,7 +96,7 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
         result = bpy.ops.yonosplat.reconstruct(directory=str(images), splat_style=style, z_up=True)
         made = new_objects(before)
         splat = next((o for o in made if splats.is_splat_object(o)), None)
-        arrays = splats.splat_object_to_arrays(splat) if splat else None
+        arrays = splats.splat_object_to_scene(splat).arrays() if splat else None
         if arrays is not None:
             np.savez(out / f"reconstruct_{style}.npz", **arrays)
         return {"result": sorted(result), "kinds": sorted(o.type for o in made),

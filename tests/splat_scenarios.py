@@ -63,11 +63,12 @@ def scenario_round_trip(folder: Path):
     bpy = _blender_setup()
     import bmesh
 
-    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
+    from yonosplat.core import GaussianScene
+    from yonosplat_addon.splats import build_splat_object, splat_object_to_scene
 
     data = random_gaussians(200, seed=1, sh_bands=4)
-    obj = build_splat_object("round trip", bpy.context.scene.collection, **data)
-    _save(folder, "identity", **splat_object_to_arrays(obj))
+    obj = build_splat_object("round trip", bpy.context.scene.collection, GaussianScene(**data))
+    _save(folder, "identity", **splat_object_to_scene(obj).arrays())
 
     # Delete vertex 5 the way a user does: in edit mode, and export while still there.
     bpy.context.view_layer.objects.active = obj
@@ -78,27 +79,27 @@ def scenario_round_trip(folder: Path):
         vertex.select = vertex.index == 5
     bmesh.update_edit_mesh(obj.data)
     bpy.ops.mesh.delete(type="VERT")
-    _save(folder, "deleted", **splat_object_to_arrays(obj))
+    _save(folder, "deleted", **splat_object_to_scene(obj).arrays())
     bpy.ops.object.mode_set(mode="OBJECT")
 
     similarity = (np.diag([1.7, 1.7, 1.7, 1.0]) @ _rotation_4x4(0.4, (0.3, -0.5, 0.8)))
     similarity[:3, 3] = (0.5, -2.0, 1.25)
     obj.matrix_world = _matrix(similarity)
-    _save(folder, "similarity", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
+    _save(folder, "similarity", matrix=np.array(obj.matrix_world), **splat_object_to_scene(obj).arrays())
 
     sheared = np.array([[1.5, 0.4, 0.0, 1.0], [0.0, 0.7, 0.2, 0.0], [0.3, 0.0, -1.1, 2.0], [0, 0, 0, 1.0]])
     obj.matrix_world = _matrix(sheared)
-    _save(folder, "sheared", matrix=np.array(obj.matrix_world), **splat_object_to_arrays(obj))
+    _save(folder, "sheared", matrix=np.array(obj.matrix_world), **splat_object_to_scene(obj).arrays())
 
     # Repeated eigenvalues (spheres, discs) and a mirror: the hard cases of re-decomposition.
     degenerate = degenerate_gaussians()
-    other = build_splat_object("degenerate", bpy.context.scene.collection, **degenerate)
+    other = build_splat_object("degenerate", bpy.context.scene.collection, GaussianScene(**degenerate))
     mirrored = np.diag([-1.0, 1.0, 1.0, 1.0])
     other.matrix_world = _matrix(mirrored)
-    _save(folder, "mirrored", matrix=mirrored, **splat_object_to_arrays(other))
+    _save(folder, "mirrored", matrix=mirrored, **splat_object_to_scene(other).arrays())
     stretched = np.diag([2.0, 1.0, 1.0, 1.0])
     other.matrix_world = _matrix(stretched)
-    _save(folder, "stretched", matrix=stretched, **splat_object_to_arrays(other))
+    _save(folder, "stretched", matrix=stretched, **splat_object_to_scene(other).arrays())
 
 
 def degenerate_gaussians():
@@ -142,6 +143,7 @@ def _add_camera(bpy, scene, name="camera"):
 
 def scenario_instances(folder: Path):
     bpy = _blender_setup()
+    from yonosplat.core import GaussianScene
     from yonosplat_addon.splats import build_splat_object
     from yonosplat_addon.splats.inputs import get_input, set_input
 
@@ -149,7 +151,7 @@ def scenario_instances(folder: Path):
     _add_camera(bpy, scene)
     data = random_gaussians(2000, seed=2)
     data["means"][:7] = (0.0, 0.0, 9.0)  # behind the camera (z = 4.5 looking down -z): culled
-    obj = build_splat_object("instances", scene.collection, **data, preview_density=0.25)
+    obj = build_splat_object("instances", scene.collection, GaussianScene(**data), preview_density=0.25)
     modifier = obj.modifiers[0]
     counts = {"density_input": get_input(modifier, "Preview Density"), "resolution_x_input": None}
 
@@ -198,13 +200,14 @@ def scenario_instances(folder: Path):
 
 def scenario_fidelity(folder: Path, samples: int | None = None):
     bpy = _blender_setup()
+    from yonosplat.core import GaussianScene
     from yonosplat_addon.splats import apply_splat_render_settings, build_splat_object
 
     scene = bpy.context.scene
     camera = _add_camera(bpy, scene)
     data = random_gaussians(300, seed=3, sh_bands=16, sizes=FIDELITY_SIZES)  # SH degree 3
     # Built with the default preview density: the render must still draw every splat.
-    obj = build_splat_object("fidelity", scene.collection, **data)
+    obj = build_splat_object("fidelity", scene.collection, GaussianScene(**data))
     placement = _rotation_4x4(0.3, (0.0, 0.0, 1.0))
     placement[:3, 3] = (0.1, 0.05, -0.3)
     obj.matrix_world = _matrix(placement)
@@ -223,7 +226,8 @@ def scenario_fidelity(folder: Path, samples: int | None = None):
 
 def scenario_bad_input(folder: Path):
     bpy = _blender_setup()
-    from yonosplat_addon.splats import build_splat_object, splat_object_to_arrays
+    from yonosplat.core import GaussianScene
+    from yonosplat_addon.splats import build_splat_object, splat_object_to_scene
 
     good = random_gaussians(4, seed=4)
     cases = {
@@ -238,14 +242,14 @@ def scenario_bad_input(folder: Path):
     messages = {}
     for name, arrays in cases.items():
         try:
-            build_splat_object("bad", bpy.context.scene.collection, **arrays)
+            build_splat_object("bad", bpy.context.scene.collection, GaussianScene(**arrays))
             messages[name] = None
         except ValueError as error:
             messages[name] = str(error)
     messages["unchanged"] = before == (len(bpy.data.objects), len(bpy.data.meshes))
     plain = bpy.data.objects.new("plain mesh", bpy.data.meshes.new("plain mesh"))
     try:
-        splat_object_to_arrays(plain)
+        splat_object_to_scene(plain)
         messages["not_splats"] = None
     except ValueError as error:
         messages["not_splats"] = str(error)

@@ -23,10 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from yonosplat.core.geometry import OPENCV_TO_OPENGL  # flips y and z: OpenCV camera <-> Blender camera
 from yonosplat.errors import InputError
-
-# Flips a camera's y and z axes: OpenCV camera frame <-> Blender camera frame.
-AXIS_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 
 # The Z-up option: maps the OpenCV world (x right, y down, z forward of camera 0) to
 # Blender's Z-up world by x -> X, y -> -Z, z -> Y, i.e. a rotation of -90 degrees
@@ -59,7 +57,7 @@ class BlenderCameraSettings:
 
 def opencv_c2w_to_blender_matrix(c2w: np.ndarray) -> np.ndarray:
     """OpenCV camera-to-world (4x4) -> Blender camera ``matrix_world``."""
-    return _as_4x4(c2w, "c2w") @ AXIS_FLIP
+    return _as_4x4(c2w, "c2w") @ OPENCV_TO_OPENGL
 
 
 def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
@@ -69,7 +67,7 @@ def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
     if np.any(lengths < 1e-12):
         raise InputError("camera matrix_world has a zero scale axis; reset the camera's scale to 1")
     m[:3, :3] /= lengths
-    return m @ AXIS_FLIP
+    return m @ OPENCV_TO_OPENGL
 
 
 def intrinsics_to_blender(

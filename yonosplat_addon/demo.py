@@ -109,29 +109,19 @@ def _fidelity(render_path: Path, recon, size) -> dict:
     try:
         import torch
         from PIL import Image
-        from yonosplat.render import rasterize
+        from yonosplat.core.arrays import to_uint8
+        from yonosplat.evaluation.metrics import psnr
+        from yonosplat.render import render
     except ImportError as exc:
         return {"psnr_cycles_vs_rasterizer": None, "psnr_note": f"rasterizer unavailable: {exc}"}
-    width, height = size
-    K = recon.intrinsics[0].astype(np.float64).copy()
-    K[0] *= width / float(recon.image_sizes[0][0])
-    K[1] *= height / float(recon.image_sizes[0][1])
-    w2c = np.linalg.inv(recon.c2w[0].astype(np.float64))
     with torch.no_grad():
-        colors, _, _ = rasterize(
-            torch.from_numpy(recon.means).float(), torch.from_numpy(recon.rotations).float(),
-            torch.from_numpy(recon.scales).float(), torch.from_numpy(recon.opacities).float(),
-            torch.from_numpy(recon.sh).float(), torch.from_numpy(w2c[None]).float(),
-            torch.from_numpy(K[None]).float(), width, height,
-            sh_degree=recon.sh_degree, backgrounds=torch.zeros(1, 3),
-        )
-    reference = colors[0].clamp(0, 1).numpy()
-    cycles = np.asarray(Image.open(render_path).convert("RGB"), dtype=np.float64) / 255.0
-    reference_8bit = np.round(reference * 255.0) / 255.0
-    mse = float(np.mean((cycles - reference_8bit) ** 2))
-    psnr = float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+        colors = render(recon, recon.cameras[0].resized(*size)).colors
+    reference = to_uint8(colors[0])
+    cycles = np.asarray(Image.open(render_path).convert("RGB"))
+    as_batch = [torch.from_numpy(image).permute(2, 0, 1)[None].double() / 255.0 for image in (cycles, reference)]
+    value = float(psnr(*as_batch)[0])
     from yonosplat.io.atomic import atomic_write
 
     with atomic_write(render_path.with_name("rasterizer.png"), "wb") as handle:
-        Image.fromarray((reference_8bit * 255).astype(np.uint8)).save(handle, format="PNG")
-    return {"psnr_cycles_vs_rasterizer": round(psnr, 2)}
+        Image.fromarray(reference).save(handle, format="PNG")
+    return {"psnr_cycles_vs_rasterizer": round(value, 2)}

@@ -2,7 +2,7 @@
 files (transforms.json, COLMAP text).
 
 Splat files go through the backend's numpy-only ``yonosplat.io.formats`` and the splat
-object's ``splats.build_splats`` / ``splats.splat_object_to_arrays``; cameras through
+object's ``splats.build_splats`` / ``splats.splat_object_to_scene``; cameras through
 ``camera_files`` (which wraps ``yonosplat.io.cameras``). Every import creates its data
 inside ``scene_builder.scene_transaction``, so a bad file leaves the scene unchanged.
 """
@@ -44,15 +44,14 @@ class _ImportSplats:
 
         path = bpy.path.abspath(self.filepath)
         try:
-            cloud = read_splats(path)
+            splats = read_splats(path)
         except Exception as exc:
             return _report_error(self, "cannot import", path, exc)
         name = os.path.basename(path)
         name = name[: -len(self.filename_ext)] if name.lower().endswith(self.filename_ext) else os.path.splitext(name)[0]
         try:
             with scene_builder.scene_transaction(context.scene):
-                obj = build_splats(name, context.collection, cloud.means, cloud.scales, cloud.rotations,
-                                   cloud.opacities, cloud.sh, style=self.splat_style,
+                obj = build_splats(name, context.collection, splats, style=self.splat_style,
                                    preview_density=self.preview_density)
                 if self.z_up:
                     obj.matrix_world = Matrix(camera_convert.ZUP_FROM_OPENCV.tolist())
@@ -62,7 +61,7 @@ class _ImportSplats:
             other.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        self.report({"INFO"}, f"YoNoSplat: imported {cloud.num_gaussians:,} Gaussians from {path}")
+        self.report({"INFO"}, f"YoNoSplat: imported {splats.num_gaussians:,} Gaussians from {path}")
         return {"FINISHED"}
 
 
@@ -79,20 +78,19 @@ class _ExportSplats:
         return True
 
     def execute(self, context):
-        from yonosplat.core import GaussianScene
         from yonosplat.io.formats import write_splats
 
-        from .splats import splat_object_to_arrays
+        from .splats import splat_object_to_scene
 
         path = bpy.path.abspath(self.filepath)
         obj = context.active_object
         try:
-            arrays = splat_object_to_arrays(obj)
-            written = write_splats(path, GaussianScene(**arrays))
+            splats = splat_object_to_scene(obj)
+            written = write_splats(path, splats)
         except Exception as exc:
             return _report_error(self, f"cannot export {obj.name!r} to", path, exc)
         note = f" ({written['quantised']})" if written["quantised"] else ""
-        self.report({"INFO"}, f"YoNoSplat: wrote {len(arrays['means']):,} Gaussians to {path}{note}")
+        self.report({"INFO"}, f"YoNoSplat: wrote {splats.num_gaussians:,} Gaussians to {path}{note}")
         return {"FINISHED"}
 
 

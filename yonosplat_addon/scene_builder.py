@@ -85,10 +85,8 @@ def build_result(
             scene.render.resolution_percentage = 100
             if cameras and scene.camera is None:
                 scene.camera = cameras[0]
-        splat = build_splats(
-            f"{name} splats", collection, recon.means, recon.scales, recon.rotations,
-            recon.opacities, recon.sh, style=splat_style, preview_density=preview_density,
-        )
+        splat = build_splats(f"{name} splats", collection, recon, style=splat_style,
+                             preview_density=preview_density)
         splat.matrix_world = Matrix(world.tolist())
         splat["yonosplat_views"] = recon.num_views
         for key in ("model", "device"):

@@ -1,14 +1,15 @@
 """Create the Gaussian splat object: a face-less mesh with one vertex per Gaussian and
 the Gaussian's parameters as point attributes, drawn by the splat node tree.
 
-All data goes in with `foreach_set` on flat float32 arrays: about 0.3 s for a million
-points, where `from_pydata` or Python loops take ten times longer.
+All data goes in with `foreach_set` on flat float32 arrays; `from_pydata` and Python
+loops are far slower on a million points (benchmarks/bench_addon.py).
 """
 
 from __future__ import annotations
 
 import bpy
 import numpy as np
+from yonosplat.core import GaussianScene
 from yonosplat.errors import InputError
 
 from . import names
@@ -17,15 +18,13 @@ from .material import get_or_build_material
 from .nodes import get_or_build_node_group
 
 
-def build_splat_object(name: str, collection: bpy.types.Collection, means, scales, rotations, opacities, sh,
+def build_splat_object(name: str, collection: bpy.types.Collection, scene: GaussianScene,
                        preview_density: float = 0.2) -> bpy.types.Object:
-    """A new object in ``collection`` holding the Gaussians, world positions, identity matrix.
+    """A new object in ``collection`` holding the scene's Gaussians at their positions, identity matrix.
 
-    means (N,3), scales (N,3) standard deviations, rotations (N,4) wxyz, opacities (N,)
-    in [0,1], sh (N,K,3) with K = (degree+1)^2. preview_density: fraction of splats
-    drawn in the viewport (renders draw all of them).
+    preview_density: fraction of splats drawn in the viewport (renders draw all of them).
     """
-    arrays = checked_arrays(means, scales, rotations, opacities, sh)
+    arrays = checked_arrays(scene)
     if not 0.0 <= float(preview_density) <= 1.0:
         raise InputError(f"preview_density must lie in [0, 1], got {preview_density}")
     count = arrays["means"].shape[0]
@@ -33,7 +32,7 @@ def build_splat_object(name: str, collection: bpy.types.Collection, means, scale
 
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(count)
-    # Through the position attribute: about 50x faster than vertices.foreach_set("co").
+    # Through the position attribute: much faster than vertices.foreach_set("co").
     mesh.attributes["position"].data.foreach_set("vector", arrays["means"].ravel())
     _add_attribute(mesh, names.SCALE, "FLOAT_VECTOR", "vector", arrays["scales"])
     _add_attribute(mesh, names.ROTATION, "QUATERNION", "value", arrays["rotations"])
@@ -107,15 +106,11 @@ def _add_attribute(mesh, name: str, data_type: str, field: str, values: np.ndarr
     attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
 
 
-def checked_arrays(means, scales, rotations, opacities, sh) -> dict:
-    """float32 arrays of consistent shapes, or an InputError that says which input is wrong."""
-    arrays = {
-        "means": np.asarray(means, dtype=np.float32),
-        "scales": np.asarray(scales, dtype=np.float32),
-        "rotations": np.asarray(rotations, dtype=np.float32),
-        "opacities": np.asarray(opacities, dtype=np.float32).reshape(-1),
-        "sh": np.asarray(sh, dtype=np.float32),
-    }
+def checked_arrays(scene: GaussianScene) -> dict:
+    """The scene's fields as float32 arrays of consistent shapes, or an InputError that says which is wrong."""
+    arrays = {name: np.asarray(value, dtype=np.float32) for name, value in scene.to_numpy().arrays().items()
+              if name in GaussianScene.PER_GAUSSIAN}
+    arrays["opacities"] = arrays["opacities"].reshape(-1)
     count = arrays["means"].shape[0] if arrays["means"].ndim == 2 else -1
     expected = {"means": (count, 3), "scales": (count, 3), "rotations": (count, 4), "opacities": (count,)}
     for key, shape in expected.items():

@@ -1,21 +1,21 @@
-"""Read a splat object back into arrays: what the user sees, in world space.
+"""Read a splat object back into a GaussianScene: what the user sees, in world space.
 
 Two kinds of object hold Gaussians: the add-on's geometry-nodes mesh (one vertex per
 Gaussian) and a native GAUSSIAN_SPLAT point cloud (Blender 5.3+, made by this add-on or
 by Blender's own PLY and SPZ importers). Deleted points are simply absent. The
-object's matrix is applied by the backend's ``transform_gaussians``: positions,
-rotations, scales and the SH bands all move with the object.
+object's matrix is applied by ``GaussianScene.transformed``: positions, rotations,
+scales and the SH bands all move with the object.
 """
 
 from __future__ import annotations
 
 import bpy
 import numpy as np
-from yonosplat.io.transform import transform_gaussians
+from yonosplat.core import GaussianScene
 
 from . import names
 from .build import InputError
-from .native import is_native_splat_object, native_object_to_local_arrays
+from .native import is_native_splat_object, native_object_to_local_scene
 
 
 def is_splat_object(obj) -> bool:
@@ -25,8 +25,8 @@ def is_splat_object(obj) -> bool:
     return (obj.type == "MESH" and bool(obj.get(names.MARKER_PROPERTY))) or is_native_splat_object(obj)
 
 
-def splat_object_to_arrays(obj: bpy.types.Object) -> dict:
-    """dict(means (N,3), scales (N,3), rotations (N,4) wxyz, opacities (N,), sh (N,K,3)), float32, world space."""
+def splat_object_to_scene(obj: bpy.types.Object) -> GaussianScene:
+    """The object's Gaussians in world space, float32."""
     if not is_splat_object(obj):
         label = getattr(obj, "name", obj)
         raise InputError(f"object {label!r} is not a Gaussian splat object; select one made by YoNoSplat "
@@ -36,30 +36,29 @@ def splat_object_to_arrays(obj: bpy.types.Object) -> dict:
         # Edits (deletions) live in the edit data until flushed back to the object's data.
         obj.update_from_editmode()
     if is_native_splat_object(obj):
-        return transform_gaussians(native_object_to_local_arrays(obj), matrix)
+        return native_object_to_local_scene(obj).transformed(matrix)
     if obj.mode != "EDIT":
-        return transform_gaussians(_mesh_to_arrays(obj.data), matrix)
+        return _mesh_to_scene(obj.data).transformed(matrix)
     # The mesh's attribute API shows the edit mesh while in edit mode: read a plain copy.
     snapshot = obj.data.copy()
     try:
-        return transform_gaussians(_mesh_to_arrays(snapshot), matrix)
+        return _mesh_to_scene(snapshot).transformed(matrix)
     finally:
         bpy.data.meshes.remove(snapshot)
 
 
-def _mesh_to_arrays(mesh) -> dict:
+def _mesh_to_scene(mesh) -> GaussianScene:
     count = len(mesh.vertices)
-    local = {
-        "means": _read(mesh, "position", "vector", count, 3),
-        "scales": _read(mesh, names.SCALE, "vector", count, 3),
-        "rotations": _read(mesh, names.ROTATION, "value", count, 4),
-        "opacities": _read(mesh, names.OPACITY, "value", count, 1).reshape(count),
-    }
     bands = [_read(mesh, names.SH_DC, "vector", count, 3)]
     while names.sh_rest_name(len(bands) - 1) in mesh.attributes:
         bands.append(_read(mesh, names.sh_rest_name(len(bands) - 1), "vector", count, 3))
-    local["sh"] = np.stack(bands, axis=1)
-    return local
+    return GaussianScene(
+        means=_read(mesh, "position", "vector", count, 3),
+        scales=_read(mesh, names.SCALE, "vector", count, 3),
+        rotations=_read(mesh, names.ROTATION, "value", count, 4),
+        opacities=_read(mesh, names.OPACITY, "value", count, 1).reshape(count),
+        sh=np.stack(bands, axis=1),
+    )
 
 
 def _read(mesh, name: str, field: str, count: int, width: int) -> np.ndarray:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
+from yonosplat.core import GaussianScene
 from yonosplat.errors import InputError
 
 from .build import checked_arrays, sh_by_coefficient
@@ -39,11 +40,10 @@ def is_native_splat_object(obj) -> bool:
             and getattr(obj.data, "type", None) == SPLAT_TYPE)
 
 
-def build_native_splat_object(name: str, collection: bpy.types.Collection, means, scales, rotations, opacities,
-                              sh) -> bpy.types.Object:
-    """A new GAUSSIAN_SPLAT point cloud object in ``collection`` (arrays as in build_splat_object)."""
+def build_native_splat_object(name: str, collection: bpy.types.Collection, scene: GaussianScene) -> bpy.types.Object:
+    """A new GAUSSIAN_SPLAT point cloud object in ``collection`` holding the scene's Gaussians."""
     require_native_splats()
-    arrays = checked_arrays(means, scales, rotations, opacities, sh)
+    arrays = checked_arrays(scene)
     count, num_coefficients = arrays["sh"].shape[:2]
     rotations = arrays["rotations"] / np.maximum(np.linalg.norm(arrays["rotations"], axis=1, keepdims=True), 1e-12)
     base = np.concatenate([arrays["sh"][:, 0], arrays["opacities"][:, None]], axis=1)
@@ -64,8 +64,8 @@ def build_native_splat_object(name: str, collection: bpy.types.Collection, means
     return obj
 
 
-def native_object_to_local_arrays(obj: bpy.types.Object) -> dict:
-    """dict(means, scales, rotations, opacities, sh) of a GAUSSIAN_SPLAT object, in object space."""
+def native_object_to_local_scene(obj: bpy.types.Object) -> GaussianScene:
+    """The Gaussians of a GAUSSIAN_SPLAT object, in object space."""
     cloud = obj.data
     count = len(cloud.points)
     base = _read(cloud, BASE, "vector", count, 4)
@@ -75,13 +75,13 @@ def native_object_to_local_arrays(obj: bpy.types.Object) -> dict:
     if len(bands) not in (1, 4, 9, 16):
         raise InputError(f"splat object {obj.name!r} has {len(bands) - 1} '{SH_PREFIX}*' attributes; "
                          f"3, 8 or 15 (SH degree 1-3) or none were expected")
-    return {
-        "means": _read(cloud, "position", "vector", count, 3),
-        "scales": _read(cloud, "scale", "vector", count, 3),
-        "rotations": _read(cloud, "rotation", "value", count, 4),
-        "opacities": base[:, 3].copy(),
-        "sh": np.stack(bands, axis=1),
-    }
+    return GaussianScene(
+        means=_read(cloud, "position", "vector", count, 3),
+        scales=_read(cloud, "scale", "vector", count, 3),
+        rotations=_read(cloud, "rotation", "value", count, 4),
+        opacities=base[:, 3].copy(),
+        sh=np.stack(bands, axis=1),
+    )
 
 
 def _write(cloud, name: str, data_type: str, field: str, values: np.ndarray) -> None:

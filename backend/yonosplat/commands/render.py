@@ -6,9 +6,6 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
-
-from ..core import Cameras
 from ..errors import InputError
 from ..io.output_set import OutputSet
 
@@ -69,7 +66,7 @@ def render_frames(scene, cameras, out_dir: Path, background, device, progress=No
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ..io.cameras import read_transforms
+    from ..io.cameras import cameras_of, read_transforms
     from ..io.ply import read_ply
     from ..precision import resolve_device
 
@@ -82,8 +79,7 @@ def run(args: argparse.Namespace) -> int:
     outputs.check(expected_bytes=sum(4 * f.width * f.height for f in frames))
     device = resolve_device(args.device)
     start = time.perf_counter()
-    cameras = Cameras(np.stack([f.c2w for f in frames]), np.stack([f.K for f in frames]),
-                      np.array([[f.width, f.height] for f in frames]), [f.file_path for f in frames])
+    cameras = cameras_of(frames)
     with tqdm(total=len(frames), desc="render", unit="frame") as bar, outputs.staging() as folder:
         render_frames(cloud, cameras, folder, background, device, progress=lambda done: bar.update(1))
     seconds = time.perf_counter() - start

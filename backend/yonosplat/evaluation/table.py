@@ -3,9 +3,6 @@ by the number of context views (novel-view metrics, then pose AUC)."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 _VIEW_METRICS = (("psnr", "PSNR↑", 2), ("ssim", "SSIM↑", 3), ("lpips", "LPIPS↓", 3))
 _POSE_METRICS = (("auc@5", "AUC@5↑", 1), ("auc@10", "AUC@10↑", 1), ("auc@20", "AUC@20↑", 1))
 
@@ -40,8 +37,3 @@ def metrics_table(documents: list[dict]) -> str:
     scenes = sum(d.get("mean", {}).get("scenes", 0) for d in documents)
     lines.append(f"{scenes} scene evaluation(s); means over scenes, each scene averaged over its target views.")
     return "\n".join(lines) + "\n"
-
-
-def table_from_files(paths: list[str | Path]) -> str:
-    """Combine several runs' metrics.json files (e.g. one per setting) into one table."""
-    return metrics_table([json.loads(Path(p).read_text()) for p in paths])

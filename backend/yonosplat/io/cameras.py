@@ -31,12 +31,12 @@ from typing import Sequence
 
 import numpy as np
 
+from ..core import Cameras
+from ..core.geometry import OPENCV_TO_OPENGL, matrix_to_quat, quat_to_matrix
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import require_finite
-from ..core.geometry import matrix_to_quat, quat_to_matrix
 
-OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 RIGID_TOLERANCE = 1e-3
 
 
@@ -52,6 +52,12 @@ class CameraFrame:
     image_path: Path | None = None  # file_path resolved against the camera file's folder
     depth_path: Path | None = None  # nerfstudio depth_file_path, resolved like image_path
     depth_scale: float = 1e-3  # depth_unit_scale_factor: file values -> scene units (nerfstudio: mm)
+
+
+def cameras_of(frames: Sequence[CameraFrame]) -> Cameras:
+    """The frames of a camera file as one `Cameras`, named by their file paths."""
+    return Cameras(np.stack([f.c2w for f in frames]), np.stack([f.K for f in frames]),
+                   np.array([[f.width, f.height] for f in frames]), [f.file_path for f in frames])
 
 
 # ----------------------------------------------------------------------------------------
