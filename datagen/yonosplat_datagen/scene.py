@@ -121,8 +121,8 @@ def _world(rng: np.random.Generator, photos: list[str], strength: float) -> None
     world = bpy.data.worlds.new("world")
     bpy.context.scene.world = world
     world.use_nodes = True
-    # Cycles' automatic importance map for the sky took ~7 s per scene on 2 cores; a
-    # 256-pixel map takes a fraction of a second and lights these 1024x512 photos as well.
+    # Cycles' automatic importance map for the sky is slow to build for every scene; a
+    # 256-pixel map is quick and lights these 1024x512 photos as well.
     world.cycles.sampling_method = "MANUAL"
     world.cycles.sample_map_resolution = 256
     nodes, links = world.node_tree.nodes, world.node_tree.links

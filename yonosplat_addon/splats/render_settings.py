@@ -51,8 +51,8 @@ def apply_splat_render_settings(scene: bpy.types.Scene, black_world: bool = True
     cycles.pixel_filter_type = "BOX"
     cycles.filter_width = 1.0
     cycles.transparent_max_bounces = int(transparent_bounces)
-    # Without this, Russian roulette randomly ends paths through stacks of faint splats:
-    # the dominant noise of splat renders (measured: 37 dB at 64 samples with it, 51 without).
+    # Without this, Russian roulette randomly ends paths through stacks of faint splats,
+    # the dominant noise of splat renders.
     cycles.min_transparent_bounces = int(transparent_bounces)
 
     if black_world:

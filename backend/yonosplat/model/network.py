@@ -144,7 +144,7 @@ class YoNoSplat(nn.Module):
 
     def store_matmul_weights(self, dtype: torch.dtype) -> "YoNoSplat":
         """Keep the transformers' Linear/Conv weights in ``dtype`` (torch.bfloat16 for fast
-        inference): half the memory, and autocast no longer converts about a gigabyte of
+        inference): half the memory, and autocast does not convert about a gigabyte of
         weights on every forward pass. LayerNorms, LayerScales and output layers stay float32,
         so the residual stream and the outputs keep full precision. Such a model runs only
         under autocast of that dtype; `forward` turns it on by itself."""
