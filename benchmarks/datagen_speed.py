@@ -46,16 +46,15 @@ def save_preview(out: Path, scenes: int, frames: int, path: Path) -> None:
 
 
 def run(scenes, frames, size, samples, denoise, out, preview=None):
-    command = [sys.executable, "-m", "datagen", "--out", str(out), "--seed", "0", "--first", "0",
+    command = [sys.executable, "-m", "yonosplat_datagen", "--out", str(out), "--seed", "0", "--first", "0",
                "--count", str(scenes), "--frames", str(frames), "--size", str(size), "--samples", str(samples),
                "--device", "auto"]
     if not denoise:
         command.append("--no-denoise")
-    env = {**os.environ, "PYTHONPATH": str(REPO / "yonosplat_addon")}
     load_before = os.getloadavg()[0]
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    done = subprocess.run(command, capture_output=True, text=True)
     wall = time.perf_counter() - started
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - usage.ru_utime) + (after.ru_stime - usage.ru_stime)
