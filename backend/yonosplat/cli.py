@@ -2,6 +2,10 @@
 
 Each command module defines ``register(subparsers)`` which adds its parser and sets
 ``func`` to a callable taking the parsed arguments and returning an exit code.
+
+Errors are sorted here, once: a YoNoSplatError (InputError, CheckpointError, ...) or an
+OSError is the user's to fix and prints as one "error:" line (exit 2); anything else,
+plain ValueError included, is a bug and prints as an internal error (exit 1).
 """
 
 from __future__ import annotations
@@ -30,10 +34,6 @@ COMMAND_MODULES = [
 ]
 
 
-class UserError(Exception):
-    """An error caused by the user's input: printed without a traceback."""
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="yonosplat", description="YoNoSplat: feedforward 3D Gaussian splatting from posed or unposed images.")
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     except Cancelled:
         print(f"yonosplat {args.command}: cancelled", file=sys.stderr)
         return 130
-    except (UserError, YoNoSplatError, ValueError) as exc:
+    except YoNoSplatError as exc:
         print(f"yonosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:

@@ -1,5 +1,10 @@
 """Exceptions that carry a message meant for the user: what went wrong, with which
-input, and what to do about it."""
+input, and what to do about it.
+
+These are the only user-facing errors. The edges (yonosplat.cli and the worker) show a
+YoNoSplatError as a plain message; any other exception, a bare ValueError included, is
+treated as a bug and reported with its traceback on request.
+"""
 
 
 class YoNoSplatError(Exception):
@@ -7,7 +12,10 @@ class YoNoSplatError(Exception):
 
 
 class InputError(YoNoSplatError, ValueError):
-    """Unusable input: unreadable images, unknown formats, impossible camera data."""
+    """Unusable input: bad arguments or options, unreadable images, unknown formats,
+    impossible camera data, a device this machine lacks.
+
+    Also a ValueError, so callers of the Python API may catch either."""
 
 
 class CheckpointError(YoNoSplatError):

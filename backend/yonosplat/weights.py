@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 from typing import Callable
 
+from .errors import CheckpointError, InputError
+
 HF_REPO = "botaoye/YoNoSplat"
 OFFICIAL_FILES = {
     "re10k": "re10k_224x224_ctx2to32.ckpt",
@@ -31,7 +33,7 @@ def find_official(name: str = "re10k", directory: str | Path | None = None) -> P
 
 def _check_name(name: str) -> str:
     if name not in OFFICIAL_FILES:
-        raise ValueError(f"unknown official model {name!r}; choose one of {sorted(OFFICIAL_FILES)}")
+        raise InputError(f"unknown official model {name!r}; choose one of {', '.join(sorted(OFFICIAL_FILES))}")
     return name
 
 
@@ -45,7 +47,7 @@ def download_official(name: str = "re10k", directory: str | Path | None = None,
                       progress: Callable[[str, float], None] | None = None) -> Path:
     """Fetch an official checkpoint with huggingface_hub; returns its path.
 
-    Raises RuntimeError with instructions for a manual download when offline.
+    Raises CheckpointError with instructions for a manual download when it cannot fetch.
     """
     name = _check_name(name)
     directory = Path(directory or weights_dir())
@@ -55,15 +57,16 @@ def download_official(name: str = "re10k", directory: str | Path | None = None,
     try:
         from huggingface_hub import hf_hub_download
     except ImportError:
-        raise RuntimeError("huggingface_hub is not installed; " + offline_instructions(name, directory)) from None
+        raise CheckpointError("huggingface_hub is not installed; install it (pip install huggingface_hub) or "
+                              + offline_instructions(name, directory)) from None
     if progress:
         progress(f"downloading {OFFICIAL_FILES[name]}", 0.0)
     directory.mkdir(parents=True, exist_ok=True)
     try:
         path = hf_hub_download(HF_REPO, OFFICIAL_FILES[name], local_dir=str(directory))
     except Exception as exc:  # network errors come in many types; all mean "could not fetch"
-        raise RuntimeError(f"could not download from {HF_REPO} ({type(exc).__name__}: {exc}); "
-                           + offline_instructions(name, directory)) from exc
+        raise CheckpointError(f"could not download from {HF_REPO} ({type(exc).__name__}: {exc}); "
+                              + offline_instructions(name, directory)) from exc
     if progress:
         progress("downloaded", 1.0)
     return Path(path)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from ..cli import UserError
-
 
 def register(subparsers) -> None:
     from ..weights import OFFICIAL_FILES, weights_dir
@@ -21,9 +19,5 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..weights import download_official
 
-    try:
-        path = download_official(args.name, args.dir)
-    except RuntimeError as exc:
-        raise UserError(str(exc)) from None
-    print(path)
+    print(download_official(args.name, args.dir))
     return 0

@@ -50,9 +50,10 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..api import load_model, resolve_device
+    from ..api import load_model
     from ..errors import InputError
     from ..evaluation.runner import EvalSettings, run_evaluation
+    from ..precision import resolve_device
     from ._progress import progress_bar
 
     for name in ("align_steps", "post_opt_steps", "align_lpips"):

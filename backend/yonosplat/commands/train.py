@@ -81,8 +81,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..cli import UserError
-    from ..errors import CheckpointError
+    from ..errors import InputError
     from ..train.loop import TrainSettings, train
 
     # Every option is named like its TrainSettings field.
@@ -93,11 +92,8 @@ def run(args: argparse.Namespace) -> int:
     settings = TrainSettings(**{k: v for k, v in vars(args).items() if k in fields})
     settings.data = list(settings.data)
     if not settings.data and not settings.resume:
-        raise ValueError("--data: give at least one dataset folder (RE10K chunks or transforms.json scenes)")
-    try:
-        result = train(settings, progress=not args.quiet)
-    except CheckpointError as exc:  # shown as a one-line error, like bad options
-        raise UserError(str(exc)) from exc
+        raise InputError("--data: give at least one dataset folder (RE10K chunks or transforms.json scenes)")
+    result = train(settings, progress=not args.quiet)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
         return 0
     row = result.last_row

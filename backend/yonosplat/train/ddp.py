@@ -15,6 +15,9 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
+from .. import precision
+from ..errors import InputError
+
 
 @dataclass(frozen=True)
 class DistributedContext:
@@ -38,20 +41,18 @@ def context_from_env() -> DistributedContext:
         rank = int(os.environ.get("RANK", "0"))
         local_rank = int(os.environ.get("LOCAL_RANK", str(rank)))
     except ValueError as exc:
-        raise ValueError(f"RANK/WORLD_SIZE/LOCAL_RANK must be integers (as torchrun sets them): {exc}") from exc
+        raise InputError(f"RANK/WORLD_SIZE/LOCAL_RANK must be integers (as torchrun sets them): {exc}; "
+                         "unset them, or start multi-process training with torchrun") from None
     if not 0 <= rank < world_size:
-        raise ValueError(f"RANK={rank} is outside WORLD_SIZE={world_size}; start multi-process training with torchrun")
+        raise InputError(f"RANK={rank} is outside WORLD_SIZE={world_size}; start multi-process training with torchrun")
     return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank)
 
 
-def resolve_device(requested: str, ctx: DistributedContext) -> torch.device:
-    """'auto' picks CUDA when present; under DDP each process takes the GPU of its LOCAL_RANK."""
-    if requested == "auto":
-        requested = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(requested)
+def device_for_process(requested: str, ctx: DistributedContext) -> torch.device:
+    """--device as yonosplat.precision.resolve_device reads it; a CUDA device without an index
+    ("auto" or "cuda") becomes the GPU of this process's LOCAL_RANK."""
+    device = precision.resolve_device(requested)
     if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda was asked for but no CUDA GPU is available; use --device cpu")
         if device.index is None:
             device = torch.device("cuda", ctx.local_rank % torch.cuda.device_count())
         torch.cuda.set_device(device)

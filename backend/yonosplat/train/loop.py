@@ -22,6 +22,8 @@ import torch
 
 from ..errors import Cancelled, CheckpointError, InputError
 from ..io.atomic import atomic_write
+from ..model.config import PRESETS
+from ..precision import parse_dtype
 from . import ddp
 from .losses import LossWeights
 from .mix_forcing import use_ground_truth_poses
@@ -96,16 +98,9 @@ BatchFactory = Callable[[TrainSettings, tuple[int, int], int, int, int], Iterato
 
 
 def autocast_dtype(name: str, device: torch.device | None = None) -> torch.dtype | None:
-    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" asks yonosplat.precision."""
-    if name == "auto":
-        from ..precision import auto_dtype
-
-        name = auto_dtype(device.type if device is not None else "cpu")[0]
-    if name == "bf16":
-        return torch.bfloat16
-    if name == "fp32":
-        return None
-    raise ValueError(f"--dtype must be auto, bf16 or fp32, got {name!r}")
+    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" picks for ``device``."""
+    dtype = parse_dtype(name, device if device is not None else "cpu")
+    return None if dtype == torch.float32 else dtype
 
 
 def validate_settings(s: TrainSettings) -> None:
@@ -137,6 +132,8 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append("--log-every, --save-every and --val-every must not be negative")
     if not s.resume and s.preset is None and s.init is None:
         problems.append("give --preset (a fresh network), --init CKPT (start from weights) or --resume")
+    if s.preset is not None and s.preset not in PRESETS:
+        problems.append(f"--preset {s.preset!r}: choose one of {', '.join(sorted(PRESETS))}")
     t_start, t_end = s.resolved_mix_forcing()
     if t_end < t_start:
         problems.append(f"--t-end ({t_end}) must not come before --t-start ({t_start})")
@@ -144,7 +141,7 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append(f"--gt-final must lie in [0, 1] (got {s.gt_final})")
     autocast_dtype(s.dtype)
     if problems:
-        raise ValueError("; ".join(problems))
+        raise InputError("; ".join(problems))
 
 
 # -- model set-up ------------------------------------------------------------------------
@@ -241,7 +238,7 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     if s.threads:
         torch.set_num_threads(s.threads)
     ctx = ddp.context_from_env()
-    device = ddp.resolve_device(s.device, ctx)
+    device = ddp.device_for_process(s.device, ctx)
     ddp.init_process_group(ctx, device)
     log = log or (lambda message: print(message, flush=True))
     main_log = log if ctx.is_main else (lambda message: None)
@@ -284,6 +281,10 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
     model, checkpoint_step = _build_model(s, run_dir, log)
     if s.image_size:  # the saved config records the resolution the network was trained at
+        patch = model.cfg.patch_size
+        if any(side % patch for side in s.image_size):
+            raise InputError(f"--image-size {s.image_size[0]}x{s.image_size[1]}: both sides must be multiples of the "
+                             f"network's {patch}-pixel patch, e.g. {patch * 16}x{patch * 20}")
         model.cfg = dataclasses.replace(model.cfg, image_size=tuple(s.image_size))
     model = model.to(device)
     model.train()

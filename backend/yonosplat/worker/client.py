@@ -71,7 +71,7 @@ class WorkerTimeout(WorkerError):
 
 
 class RemoteError(WorkerError):
-    """An unexpected exception inside the worker; ``remote_traceback`` holds its traceback."""
+    """An unexpected exception inside the worker (a bug); ``remote_traceback`` holds its traceback."""
 
 
 # Errors the worker reports that mean the same thing on this side.
@@ -452,6 +452,9 @@ class WorkerClient:
             )
         elif local_type is not None:
             exc = local_type(text)
+        elif message.get("user_error") is False:  # older workers do not say; their errors read as before
+            exc = RemoteError(f"internal error in the worker `{self.command}` (a bug, please report it): "
+                              f"{error_type}: {text}")
         else:
             exc = RemoteError(f"the worker `{self.command}` failed: {error_type}: {text}")
         exc.remote_traceback = message.get("traceback")  # type: ignore[attr-defined]

@@ -18,6 +18,10 @@ Message types (client -> worker): handshake, reconstruct, cancel, shutdown.
 (worker -> client): hello (sent unasked at start), info (handshake reply), progress,
 heartbeat (about every second while busy), result, error, bye.
 Requests carry an "id"; every reply to a request carries the same id.
+
+An error carries "error_type" (the class name: InputError, CheckpointError, Cancelled or
+ProtocolVersionError for the errors a user can act on), "message", "fatal", and
+"user_error": false when it is a bug in the worker, whose "traceback" then comes along.
 """
 
 from __future__ import annotations
@@ -238,7 +242,6 @@ def _decode(header: dict, payloads: list[bytearray]) -> Message:
 
 _ARRAY_FIELDS = (
     "means",
-    "covariances",
     "scales",
     "rotations",
     "opacities",

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any, BinaryIO, Callable
 
 from .. import __version__
-from ..errors import Cancelled, InputError
+from ..errors import Cancelled, CheckpointError, InputError, YoNoSplatError
 from ..io.images import load_image_bytes
 from . import protocol
 from .protocol import Message, ProtocolError, ProtocolVersionError
@@ -156,6 +156,8 @@ class WorkerServer:
             self._job = None
         if error is not None:
             self._log(f"{job.kind} {job.request_id}: {type(error).__name__}: {error}")
+            if not isinstance(error, YoNoSplatError):  # a bug: its traceback goes to the log too
+                self._log("".join(traceback.format_exception(error)).rstrip())
             self._send_error(job.request_id, error)
         else:
             self._log(f"{job.kind} {job.request_id}: done in {time.perf_counter() - started:.2f} s")
@@ -182,11 +184,15 @@ class WorkerServer:
                 self._client_gone = True  # broken pipe; the main loop sees end of input next
 
     def _send_error(self, request_id: Any, exc: BaseException, fatal: bool = False) -> None:
+        """An error reply. A YoNoSplatError is the user's to fix: its message is the whole story.
+        Anything else is a bug in the worker: "user_error" is false and the traceback comes along."""
+        user_error = isinstance(exc, YoNoSplatError)
         fields = {
             "id": request_id,
-            "error_type": type(exc).__name__,
+            "error_type": _error_type(exc),
             "message": str(exc),
-            "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+            "user_error": user_error,
+            "traceback": None if user_error else "".join(traceback.format_exception(exc)),
             "fatal": fatal,
         }
         if isinstance(exc, ProtocolVersionError):
@@ -262,6 +268,9 @@ class WorkerServer:
         unknown = sorted(set(options) - RECONSTRUCT_OPTIONS)
         if unknown:
             raise InputError(f"unknown reconstruct options {unknown}; known: {sorted(RECONSTRUCT_OPTIONS)}")
+        threshold = options.get("prune_threshold", 0.0)
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold <= 1:
+            raise InputError(f"reconstruct option prune_threshold {threshold!r}: give an opacity between 0 and 1")
         include_images = bool(options.get("include_images", True))
         passed = {key: options[key] for key in ("prune_threshold", "dtype") if key in options}
         progress = self._progress(job)
@@ -293,6 +302,15 @@ class WorkerServer:
             raise Cancelled("reconstruction cancelled")
         progress("sending result", 1.0)
         return protocol.reconstruction_to_message(scene, job.request_id, include_images=include_images)
+
+
+def _error_type(exc: BaseException) -> str:
+    """The class name an error travels under: a subclass of an error the client knows goes as
+    that error, so the client raises the same kind (clients map these names back)."""
+    for known in (ProtocolVersionError, InputError, CheckpointError, Cancelled):
+        if isinstance(exc, known):
+            return known.__name__
+    return type(exc).__name__
 
 
 def claim_stdio() -> tuple[BinaryIO, BinaryIO]:
