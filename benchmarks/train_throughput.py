@@ -67,7 +67,7 @@ def time_steps(preset: str, dtype: torch.dtype | None, batch: dict, steps: int, 
     times, forward_times = [], []
     for i in range(warmup + steps):
         start = time.perf_counter()
-        result = compute_step(model, batch, use_gt_poses=True, autocast_dtype=dtype, sh_degree=model.cfg.sh_degree)
+        result = compute_step(model, batch, use_gt_poses=True, autocast_dtype=dtype)
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)

@@ -150,7 +150,7 @@ def main(argv: list[str]) -> int:
     except Exception as exc:
         _level, message = reporting.failure(exc)  # prints a bug's traceback
         print(f"{PROG} {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        return 2 if isinstance(exc, reporting.USER_ERRORS) else 1
 
 
 def register():

@@ -218,7 +218,7 @@ def _encode_png(array: np.ndarray) -> bytes:
 
     ok, data = cv2.imencode(".png", np.ascontiguousarray(array[..., ::-1]))
     if not ok:
-        raise ValueError("could not encode an image for the worker")
+        raise InputError(f"could not encode an image of shape {array.shape} as PNG for the worker")
     return data.tobytes()
 
 

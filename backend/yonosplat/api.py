@@ -159,10 +159,8 @@ def reconstruct(
     device = next(model.parameters()).device
     if dtype is not None and dtype_name(dtype) == "auto":
         dtype = None  # load_model chose for this machine: its weights' dtype decides
-    try:  # a model loaded with bf16 weights runs in bf16 (and only in bf16)
-        autocast = model.inference_dtype(None if dtype is None else parse_dtype(dtype)) or torch.float32
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
+    # A model loaded with bf16 weights runs in bf16 (and only in bf16).
+    autocast = model.inference_dtype(None if dtype is None else parse_dtype(dtype)) or torch.float32
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
     K_norm = prepared.normalized_model_intrinsics()
     K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)
@@ -259,13 +257,10 @@ def _validate_poses(c2w, views: int) -> tuple[np.ndarray | None, torch.Tensor | 
     poses = np.asarray(c2w, dtype=np.float64)
     if poses.shape != (views, 4, 4):
         raise InputError(f"c2w has shape {poses.shape}; give one 4x4 camera-to-world matrix per image ({views}, 4, 4)")
-    try:
-        check_rigid(torch.from_numpy(poses), what="c2w pose")
-        if views == 1:  # a single camera has no baseline to normalise by
-            return poses, torch.eye(4, dtype=torch.float64)[None], 1.0
-        normalized, scale = normalize_poses(torch.from_numpy(poses))
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
+    check_rigid(poses, what="c2w pose")
+    if views == 1:  # a single camera has no baseline to normalise by
+        return poses, torch.eye(4, dtype=torch.float64)[None], 1.0
+    normalized, scale = normalize_poses(torch.from_numpy(poses))
     return poses, normalized, float(scale)
 
 

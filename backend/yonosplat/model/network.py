@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core.geometry import invert_rigid
+from ..errors import InputError
 from .config import ModelConfig
 from .encoder import DinoEncoder
 from .heads import CameraHead, PixelHead, TokenDecoder
@@ -162,7 +163,7 @@ class YoNoSplat(nn.Module):
         if self.matmul_dtype == torch.float32:
             return requested
         if requested not in (None, self.matmul_dtype):
-            raise ValueError(f"this model stores its weights in {self.matmul_dtype} and cannot run in {requested}; "
+            raise InputError(f"this model stores its weights in {self.matmul_dtype} and cannot run in {requested}; "
                              "load it again with dtype='fp32'")
         return self.matmul_dtype
 

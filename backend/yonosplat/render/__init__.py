@@ -16,6 +16,7 @@ from torch import Tensor
 from ..core import Cameras, GaussianScene
 from ..core.geometry import build_covariance
 from ..core.sh import num_sh_coeffs
+from ..errors import InputError
 
 __all__ = ["Rendering", "rasterize", "render", "render_preview"]
 
@@ -71,9 +72,9 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                   backgrounds)
     if backend not in ("auto", "torch", "gsplat"):
-        raise ValueError(f"rasterize: backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
+        raise InputError(f"rasterize: backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
     if backend == "gsplat" and not (means.is_cuda and _gsplat_available()):
-        raise ValueError("rasterize: backend 'gsplat' needs CUDA tensors and the gsplat package "
+        raise InputError("rasterize: backend 'gsplat' needs CUDA tensors and the gsplat package "
                          "(pip install gsplat); use backend='torch' or 'auto' otherwise")
     # Checking is_cuda first means a CPU call never looks for (let alone imports) gsplat.
     use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and _gsplat_available())

@@ -370,7 +370,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
             give_k = not use_ground_truth_poses(s.intrinsics_dropout, generator)
             set_learning_rate(optimizer, lr_factor(step, s.steps, s.warmup))
 
-            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, model_cfg.sh_degree, give_k,
+            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, give_k,
                                   render=not s.geometry_only)
             finite = torch.tensor([1.0 if math.isfinite(float(result.loss.detach())) else 0.0], device=device)
             if ctx.enabled:
@@ -410,7 +410,7 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
                 if ctx.is_main:
                     metrics.append(row)
             if ctx.is_main and ((s.val_every and step % s.val_every == 0) or is_last):
-                metrics.append(_validate(model, val_batch, step, run_dir, dtype, model_cfg.sh_degree))
+                metrics.append(_validate(model, val_batch, step, run_dir, dtype))
             if (s.save_every and step % s.save_every == 0) or is_last:
                 _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
     except (KeyboardInterrupt, Cancelled):
@@ -443,20 +443,17 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 @torch.no_grad()
-def _validate(model, batch, step, run_dir, dtype, sh_degree) -> dict:
+def _validate(model, batch, step, run_dir, dtype) -> dict:
     """Render the fixed batch with ground-truth poses and with predicted poses (rank 0
     only, on the bare module: no collective runs); save the grid
     (context | target GT | render with GT poses) of its first scene."""
-    from .losses import psnr
-
     model.eval()
     try:
-        posed = compute_step(model, batch, True, LossWeights(), None, dtype, sh_degree)
-        pose_free = compute_step(model, batch, False, LossWeights(), None, dtype, sh_degree)
+        posed = compute_step(model, batch, True, LossWeights(), None, dtype)
+        pose_free = compute_step(model, batch, False, LossWeights(), None, dtype)
     finally:
         model.train()
-    row = {"step": step, "val_psnr": float(psnr(posed.renders, batch["target"]["image"])),
-           "val_psnr_pred_poses": float(psnr(pose_free.renders, batch["target"]["image"])),
+    row = {"step": step, "val_psnr": posed.parts["psnr"], "val_psnr_pred_poses": pose_free.parts["psnr"],
            "val_pose_rot_rad": pose_free.parts["pose_rot_rad"]}
     save_image_grid(batch["context"]["image"][0], batch["target"]["image"][0], posed.renders[0],
                     run_dir / "val" / f"step_{step:06d}.png")

@@ -111,9 +111,3 @@ def pointmap_loss(local_means: Tensor, depth: Tensor, intrinsics: Tensor) -> Ten
     depth_error = (pred_z.log() - z.clamp_min(1e-6).log()).abs()
     ray_error = (means[..., :2] / pred_z[..., None] - pixel_plane_coords(intrinsics, height, width)).abs().sum(-1)
     return (depth_error + ray_error)[valid].mean()
-
-
-def psnr(rendered: Tensor, target: Tensor) -> Tensor:
-    """PSNR in dB of images in [0, 1] (clipped first), averaged over everything."""
-    mse = F.mse_loss(rendered.float().clamp(0, 1), target.float().clamp(0, 1))
-    return -10 * torch.log10(mse.clamp_min(1e-10))

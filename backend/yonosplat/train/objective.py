@@ -42,7 +42,7 @@ def render_views(scene: GaussianScene, c2w: Tensor, intrinsics: Tensor, height: 
 
 
 def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = LossWeights(),
-                 lpips=None, autocast_dtype: torch.dtype | None = None, sh_degree: int = 0,
+                 lpips=None, autocast_dtype: torch.dtype | None = None,
                  give_intrinsics: bool = True, render: bool = True) -> StepResult:
     """Forward, render and score one batch. ``lpips`` is a callable (pred, gt) -> per-image
     distance on (N, 3, H, W) images in [0, 1], or None to leave LPIPS out.
@@ -59,7 +59,7 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     parts: dict[str, Tensor] = {}
     rendered = None
     if render:
-        rendered = _render_targets(out, batch, use_gt_poses, sh_degree)
+        rendered = _render_targets(out, batch, use_gt_poses)
         gt_images = batch["target"]["image"].float()
         parts["loss_mse"] = weights.mse * mse_loss(rendered, gt_images)
         if lpips is not None and weights.lpips > 0:
@@ -86,7 +86,7 @@ def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = 
     return StepResult(loss=total, parts=logged, renders=rendered.detach() if render else None)
 
 
-def _render_targets(out, batch: dict, use_gt_poses: bool, sh_degree: int) -> Tensor:
+def _render_targets(out, batch: dict, use_gt_poses: bool) -> Tensor:
     """Aggregate the context views' Gaussians (with ground-truth or predicted poses, see
     mix_forcing.py) and render them at the target cameras -> (B, T, 3, H, W)."""
     from ..model.gaussians import to_world
