@@ -38,7 +38,7 @@ def imported_modules(path: Path, text: str) -> set[str]:
 @pytest.mark.parametrize("pattern", [
     r"def quat_to_matrix\b", r"def matrix_to_quat\b", r"def build_covariance\b", r"def invert_rigid\b",
     r"def sh_basis\b", r"def evaluate_sh\b", r"def rotate_sh\b", r"def resolve_device\b", r"def parse_dtype\b",
-    r"def psnr\b", r"def to_uint8\b", r"^SH_C0\s*=", r"diag\(\[1(\.0)?, -1(\.0)?, -1(\.0)?, 1(\.0)?\]\)",
+    r"def psnr\b", r"def to_uint8\b", r"def check_rigid\b", r"def rotation_angle\b", r"^SH_C0\s*=", r"diag\(\[1(\.0)?, -1(\.0)?, -1(\.0)?, 1(\.0)?\]\)",
 ])
 def test_each_helper_is_defined_once(pattern):
     where = [f"{path.relative_to(ROOT)}:{text[:match.start()].count(chr(10)) + 1}"

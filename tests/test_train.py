@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from yonosplat.core.geometry import invert_rigid, quat_to_matrix
-from yonosplat.train.losses import geodesic_angle, pose_loss, relative_poses
+from yonosplat.core.geometry import rotation_angle
+from yonosplat.train.losses import pose_loss, relative_poses
 from yonosplat.train.mix_forcing import targets_in_predicted_frame
 from yonosplat.train.schedule import gt_pose_probability, lr_factor
 
@@ -76,7 +77,7 @@ def test_pose_loss_uses_all_ordered_pairs_and_geodesic_angles():
     angle = torch.tensor(0.7)
     rot = torch.eye(3)
     rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = angle.cos(), -angle.sin(), angle.sin(), angle.cos()
-    assert float(geodesic_angle(torch.eye(3), rot)) == pytest.approx(0.7, abs=1e-4)
+    assert float(rotation_angle(torch.eye(3), rot, eps=1e-6)) == pytest.approx(0.7, abs=1e-4)
 
 
 def test_targets_follow_the_predicted_frame_under_a_similarity():

@@ -96,7 +96,3 @@ class Cameras:
 
     def to_numpy(self, dtype=np.float64) -> "Cameras":
         return dataclasses.replace(self, c2w=to_numpy(self.c2w, dtype), K=to_numpy(self.K, dtype))
-
-    def centres(self):
-        """(V, 3) camera positions in the world."""
-        return self.c2w[:, :3, 3]

@@ -144,21 +144,33 @@ def normalize_poses(c2w, eps: float = 1e-6):
     return relative, scale
 
 
-def rotation_angle_deg(rot_a, rot_b):
-    """Geodesic angle in degrees between (..., 3, 3) rotations."""
+def rotation_angle(rot_a, rot_b, eps: float = 0.0):
+    """Geodesic angle in radians between (..., 3, 3) rotations.
+
+    ``eps`` keeps the cosine inside (-1, 1) where a gradient is wanted: arccos has an
+    infinite slope at +-1, and identical rotations are common in training.
+    """
     xp = namespace(rot_a)
     rel = rot_a.swapaxes(-1, -2) @ rot_b
-    cos = xp.clip((rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2] - 1) / 2, -1.0, 1.0)
-    return xp.rad2deg(xp.arccos(cos))
+    cos = xp.clip((rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2] - 1) / 2, -1.0 + eps, 1.0 - eps)
+    return xp.arccos(cos)
+
+
+def rotation_angle_deg(rot_a, rot_b):
+    """Geodesic angle in degrees between (..., 3, 3) rotations."""
+    return namespace(rot_a).rad2deg(rotation_angle(rot_a, rot_b))
 
 
 def check_rigid(c2w, what: str = "camera pose", tol: float = 1e-3) -> None:
-    """Raise InputError unless (..., 4, 4) matrices are finite rigid transforms."""
+    """Raise InputError unless (4, 4) or (..., 4, 4) matrices are finite rigid transforms.
+
+    ``what`` names the input in the message; for a batch the bad matrix's index follows it.
+    """
     xp = namespace(c2w)
     if tuple(c2w.shape[-2:]) != (4, 4):
         raise InputError(f"{what}: expected 4x4 matrices, got shape {tuple(c2w.shape)}")
     if not bool(xp.isfinite(c2w).all()):
-        raise InputError(f"{what}: contains NaN or infinite values")
+        raise InputError(f"{what}: camera matrix contains NaN or infinite values")
     mat = as_float64(c2w)
     rot = mat[..., :3, :3]
     ortho_err = xp.amax(xp.abs(rot @ rot.swapaxes(-1, -2) - constant_like(np.eye(3), rot)), (-1, -2))
@@ -167,10 +179,11 @@ def check_rigid(c2w, what: str = "camera pose", tol: float = 1e-3) -> None:
     bad = (ortho_err > tol) | (xp.abs(det - 1) > tol) | (bottom > tol)
     if bool(bad.any()):
         idx = int(np.flatnonzero(np.asarray(bad.reshape(-1).tolist()))[0])
+        label = what if c2w.ndim == 2 else f"{what} {idx}"
         raise InputError(
-            f"{what} {idx} is not a rigid transform (rotation orthogonality error "
+            f"{label} is not a rigid transform (rotation orthogonality error "
             f"{float(ortho_err.reshape(-1)[idx]):.3g}, det {float(det.reshape(-1)[idx]):.4f}); "
-            "pass camera-to-world matrices with a pure rotation and no scale or shear"
+            "pass camera-to-world matrices with a pure rotation and no scale, shear or mirroring"
         )
 
 

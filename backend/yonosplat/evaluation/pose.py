@@ -22,14 +22,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..core.geometry import rotation_angle_deg
+
 THRESHOLDS = (5, 10, 20)
 PROTOCOLS = ("noposplat", "vggt")
-
-
-def _rotation_angle_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:
-    rel = np.swapaxes(rot_a, -1, -2) @ rot_b
-    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def _direction_angle_deg(vec_a: np.ndarray, vec_b: np.ndarray) -> np.ndarray:
@@ -66,7 +62,7 @@ def pose_errors(pred_c2w, gt_c2w, protocol: str = "noposplat") -> dict[str, np.n
     first, second = _pairs(pred.shape[0], protocol)
     rel_pred = _relative(pred, first, second)
     rel_gt = _relative(gt, first, second)
-    rotation = _rotation_angle_deg(rel_pred[:, :3, :3], rel_gt[:, :3, :3])
+    rotation = rotation_angle_deg(rel_pred[:, :3, :3], rel_gt[:, :3, :3])
     translation = _direction_angle_deg(rel_pred[:, :3, 3], rel_gt[:, :3, 3])
     return {"rotation": rotation, "translation": translation, "error": np.maximum(rotation, translation)}
 

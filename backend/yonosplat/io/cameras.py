@@ -32,12 +32,11 @@ from typing import Sequence
 import numpy as np
 
 from ..core import Cameras
-from ..core.geometry import OPENCV_TO_OPENGL, matrix_to_quat, quat_to_matrix
+from ..core.geometry import OPENCV_TO_OPENGL, check_rigid, matrix_to_quat, quat_to_matrix
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import require_finite
 
-RIGID_TOLERANCE = 1e-3
 
 
 @dataclass
@@ -408,20 +407,6 @@ def _listed(names: Sequence[str], limit: int = 8) -> str:
 # ----------------------------------------------------------------------------------------
 # Checks
 # ----------------------------------------------------------------------------------------
-
-def check_rigid(matrix: np.ndarray, where: str, tol: float = RIGID_TOLERANCE) -> None:
-    """Raise InputError unless ``matrix`` is a finite 4x4 rotation + translation."""
-    if not np.isfinite(matrix).all():
-        raise InputError(f"{where}: camera matrix contains NaN or infinite values")
-    rot = matrix[:3, :3]
-    ortho = np.abs(rot @ rot.T - np.eye(3)).max()
-    det = np.linalg.det(rot)
-    bottom = np.abs(matrix[3] - [0, 0, 0, 1]).max()
-    if ortho > tol or abs(det - 1) > tol or bottom > tol:
-        raise InputError(f"{where}: camera matrix is not a rigid transform (orthogonality error {ortho:.3g}, "
-                         f"determinant {det:.4f}, last row {matrix[3].tolist()}); give camera-to-world matrices "
-                         "with a pure rotation, no scale, shear or mirroring")
-
 
 def _check_cameras(where, c2w, Ks, sizes, names):
     c2w = np.asarray(c2w, dtype=np.float64)

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..core.geometry import invert_rigid
+from ..core.geometry import invert_rigid, rotation_angle
 from ..model.ice import pixel_rays
 
 
@@ -58,17 +58,6 @@ def relative_poses(c2w: Tensor) -> Tensor:
     return rel[:, off_diagonal]
 
 
-def geodesic_angle(rot_a: Tensor, rot_b: Tensor, eps: float = 1e-6) -> Tensor:
-    """Rotation angle in radians between (..., 3, 3) rotations.
-
-    The cosine is kept inside (-1, 1) by ``eps`` because the arccos gradient is infinite at +-1
-    (identical rotations are common: every pair is its own reverse pair).
-    """
-    rel = rot_a.transpose(-1, -2) @ rot_b
-    cos = (rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.arccos(cos.clamp(-1 + eps, 1 - eps))
-
-
 def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, weights: LossWeights = LossWeights()) -> tuple[Tensor, Tensor, Tensor]:
     """Relative-pose loss over all ordered pairs of context views.
 
@@ -80,7 +69,7 @@ def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, weights: LossWeights = LossWeigh
         return zero, zero, zero
     pred_rel = relative_poses(pred_c2w.float())
     gt_rel = relative_poses(gt_c2w.float())
-    rotation = geodesic_angle(pred_rel[..., :3, :3], gt_rel[..., :3, :3]).mean()
+    rotation = rotation_angle(pred_rel[..., :3, :3], gt_rel[..., :3, :3], eps=1e-6).mean()
     translation = F.huber_loss(pred_rel[..., :3, 3], gt_rel[..., :3, 3], delta=weights.huber_delta)
     return rotation + weights.pose_translation * translation, rotation, translation
 
