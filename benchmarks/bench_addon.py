@@ -65,34 +65,14 @@ def random_gaussians(count: int, seed: int = 0) -> dict:
     }
 
 
-def write_ply(path: Path, arrays: dict) -> str:
-    """The standard 3DGS layout; yonosplat.io.ply when it exists."""
-    try:
-        from yonosplat.io.ply import write_ply as project_writer
-    except ImportError:
-        project_writer = None
-    if project_writer is not None:
-        project_writer(path, **arrays)
-        return "yonosplat.io.ply.write_ply"
-    count, k = arrays["sh"].shape[:2]
-    opacity = np.clip(arrays["opacities"], 1e-6, 1 - 1e-6)
-    columns = [arrays["means"], np.zeros((count, 3), np.float32), arrays["sh"][:, 0],
-               arrays["sh"][:, 1:].transpose(0, 2, 1).reshape(count, -1),
-               np.log(opacity / (1 - opacity))[:, None], np.log(np.maximum(arrays["scales"], 1e-12)),
-               arrays["rotations"]]
-    table = np.concatenate(columns, axis=1).astype("<f4")
-    names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-             + [f"f_rest_{i}" for i in range(3 * (k - 1))] + ["opacity", "scale_0", "scale_1", "scale_2"]
-             + [f"rot_{i}" for i in range(4)])
-    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % count
-    header += "".join(f"property float {name}\n" for name in names) + "end_header\n"
-    with atomic_write(path, "wb") as handle:
-        handle.write(header.encode("ascii"))
-        handle.write(table.tobytes())
-    return "numpy writer in bench_addon.py (yonosplat.io.ply not available)"
-
-
 REPEATS = 3
+
+
+def write_ply(path: Path, scene) -> str:
+    from yonosplat.io.ply import write_ply as project_writer
+
+    project_writer(path, scene)
+    return "yonosplat.io.ply.write_ply"
 
 
 def median(values) -> float:
