@@ -82,8 +82,9 @@ def bench_rasterize(n: int, size: int, repeats: int) -> dict:
 
 
 def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
-    from yonosplat.io.ply import read_ply, write_ply
+    from yonosplat.core import GaussianScene
     from yonosplat.core.geometry import quat_to_matrix
+    from yonosplat.io.ply import read_ply, write_ply
 
     rng = np.random.default_rng(0)
     means = rng.normal(size=(n, 3)).astype(np.float32)
@@ -98,8 +99,9 @@ def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
     arrays = dict(means=means, opacities=opacities, sh=sh)
     write_scale_rot = timed(lambda: write_ply(path, scales=scales, rotations=quats, **arrays), repeats)
     write_cov = timed(lambda: write_ply(path, covariances=covs, **arrays), repeats)
-    # A Reconstruction carries both: covariances checked against its scales/rotations.
-    write_rec = timed(lambda: write_ply(path, covariances=covs, scales=scales, rotations=quats, **arrays), repeats)
+    # A Reconstruction is a GaussianScene: its covariances are derived, not written.
+    scene = GaussianScene(means=means, scales=scales, rotations=quats, opacities=opacities, sh=sh)
+    write_rec = timed(lambda: write_ply(path, scene), repeats)
     read = timed(lambda: read_ply(path), repeats)
     return {"gaussians": n, "sh_degree": degree, "file_mb": round(path.stat().st_size / 2**20, 1),
             "write_from_scales_rotations_s": write_scale_rot, "write_from_covariances_s": write_cov,
