@@ -120,7 +120,7 @@ def test_every_command_uses_the_one_device_parser():
 @pytest.mark.parametrize("spelling, expected", [
     ("fp32", torch.float32), ("float32", torch.float32), ("FP32", torch.float32), (torch.float32, torch.float32),
     (None, torch.float32), ("bf16", torch.bfloat16), ("bfloat16", torch.bfloat16), ("BF16", torch.bfloat16),
-    (torch.bfloat16, torch.bfloat16),
+    (torch.bfloat16, torch.bfloat16), ("int8", torch.int8), ("INT8", torch.int8), (torch.int8, torch.int8),
 ])
 def test_dtype_spellings(spelling, expected):
     assert parse_dtype(spelling) == expected
@@ -131,9 +131,10 @@ def test_dtype_auto_follows_the_device():
     assert parse_dtype("AUTO", torch.device("cpu")) == parse_dtype("auto", "cpu")
 
 
-@pytest.mark.parametrize("spelling", ["fp16", "float16", "half", "", "bf32", torch.float16, torch.float64])
+@pytest.mark.parametrize("spelling", ["fp16", "float16", "half", "", "bf32", "int4", "qint8",
+                                      torch.float16, torch.float64, torch.uint8])
 def test_other_dtypes_are_input_errors_listing_the_choices(spelling):
-    with pytest.raises(InputError, match=r"choose auto, fp32 or bf16") as caught:
+    with pytest.raises(InputError, match=r"choose auto, fp32, bf16 or int8") as caught:
         parse_dtype(spelling)
     assert repr(spelling) in str(caught.value)
     assert isinstance(caught.value, ValueError)  # API callers may catch ValueError
@@ -144,6 +145,8 @@ def test_training_and_loading_read_dtype_the_same_way():
     from yonosplat.train.loop import autocast_dtype
 
     assert autocast_dtype("bfloat16") == torch.bfloat16 and autocast_dtype("float32") is None
+    with pytest.raises(InputError, match="int8 is for inference only"):
+        autocast_dtype("int8")
     for call in (lambda: autocast_dtype("fp16"), lambda: api.load_model(preset="tiny", dtype="fp16")):
-        with pytest.raises(InputError, match=r"--dtype 'fp16' is not a supported precision; choose auto, fp32 or bf16"):
+        with pytest.raises(InputError, match=r"--dtype 'fp16' is not a supported precision; choose auto, fp32, bf16 or int8"):
             call()

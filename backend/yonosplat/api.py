@@ -22,6 +22,7 @@ from .errors import Cancelled, InputError
 from .core.geometry import check_rigid, normalize_poses
 from .io.images import load_images, prepare_views
 from .model import YoNoSplat, get_preset, to_world
+from .model.quantize import is_quantized, quantize_int8
 from .precision import auto_dtype, dtype_name, parse_dtype, resolve_device
 from .reconstruction import Reconstruction
 from .weights import find_official
@@ -50,17 +51,22 @@ def load_model(
     preset: with no checkpoint, a freshly initialised (seeded, untrained) network of that
         size -- for tests; with an official .ckpt, the layout to build (default official).
     trust_checkpoint: allow full unpickling of .ckpt files (runs code from the file).
-    dtype: "auto" (default), "fp32" or "bf16". bf16 stores the transformers' weights in
+    dtype: "auto" (default), "fp32", "bf16" or "int8". bf16 stores the transformers' weights in
         bfloat16 (half the memory; `reconstruct` then always runs in bf16 autocast, the fast
         path on CPUs with AMX or AVX512_BF16 and on GPUs). "auto" picks bf16 exactly there and
         fp32 elsewhere, where bf16 is emulated and several times slower; ``info`` records the
         choice ("dtype") and why ("dtype_reason"). An fp32 model can still run in bf16 through autocast.
+        int8 (CPU only) quantises the transformer blocks' Linear layers after loading
+        (model/quantize.py); activations stay float32. Such a model is for inference only.
 
     The returned module has an ``info`` dict: name, trained, source.
     """
     # A bad device or dtype fails before a long checkpoint load.
     target = resolve_device(device)
     asked = dtype_name(dtype)
+    if asked == "int8" and target.type != "cpu":
+        raise InputError(f"--dtype int8 runs on the CPU only (its kernels are CPU kernels); on {target.type} "
+                         "use --dtype bf16 or fp32 (auto picks between them)")
     if checkpoint is not None:
         model, info = load_checkpoint(checkpoint, trust=trust_checkpoint, preset=preset or "official")
     elif preset is not None:
@@ -88,8 +94,10 @@ def load_model(
         model.info["dtype_reason"] = "asked for; emulated on this hardware"
     else:
         model.info["dtype_reason"] = "asked for"
-    model.info["dtype"] = "bf16" if weights_dtype == torch.bfloat16 else "fp32"
-    if weights_dtype != torch.float32:
+    model.info["dtype"] = dtype_name(weights_dtype)
+    if weights_dtype == torch.int8:
+        quantize_int8(model)
+    elif weights_dtype != torch.float32:
         model.store_matmul_weights(weights_dtype)
     return model
 
@@ -159,8 +167,7 @@ def reconstruct(
     device = next(model.parameters()).device
     if dtype is not None and dtype_name(dtype) == "auto":
         dtype = None  # load_model chose for this machine: its weights' dtype decides
-    # A model loaded with bf16 weights runs in bf16 (and only in bf16).
-    autocast = model.inference_dtype(None if dtype is None else parse_dtype(dtype)) or torch.float32
+    autocast = _autocast_dtype(model, dtype)
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
     K_norm = prepared.normalized_model_intrinsics()
     K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)
@@ -203,7 +210,7 @@ def reconstruct(
         "model_trained": bool(info.get("trained", False)),
         "preset": model.cfg.name,
         "device": str(device),
-        "dtype": str(autocast).replace("torch.", ""),
+        "dtype": "int8" if is_quantized(model) else str(autocast).replace("torch.", ""),
         "dtype_reason": info.get("dtype_reason", "asked for"),
         "views": views,
         "gaussians": result.num_gaussians,
@@ -214,6 +221,22 @@ def reconstruct(
     }
     report("done", 1.0)
     return result
+
+
+def _autocast_dtype(model: YoNoSplat, dtype: str | torch.dtype | None) -> torch.dtype:
+    """The dtype the forward pass runs in for a `reconstruct(dtype=...)` request.
+
+    A model loaded with bf16 weights runs in bf16 only; one loaded as int8 runs its int8
+    layers with float32 activations only; an fp32 model runs in fp32 or bf16 autocast."""
+    if is_quantized(model):
+        if dtype is not None and dtype_name(dtype) != "int8":
+            raise InputError(f"this model was loaded as int8 and cannot run in {dtype_name(dtype)}; "
+                             f"load it again with dtype={dtype_name(dtype)!r}")
+        return torch.float32
+    if dtype is not None and dtype_name(dtype) == "int8":
+        raise InputError("int8 is chosen when the model is loaded: load_model(..., dtype='int8') "
+                         "(--dtype int8 on the command line)")
+    return model.inference_dtype(None if dtype is None else parse_dtype(dtype)) or torch.float32
 
 
 def check_image_sizes(arrays: Sequence[np.ndarray], names: Sequence[str], patch_size: int,

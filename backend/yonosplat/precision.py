@@ -1,9 +1,12 @@
-"""Which device and floating-point precision to run on: the one parser of --device and
---dtype, and the "auto" choice of precision: bf16 only where the hardware multiplies bf16
-matrices natively, fp32 elsewhere.
+"""Which device and precision to run on: the one parser of --device and --dtype, and the
+"auto" choice of precision: bf16 only where the hardware multiplies bf16 matrices
+natively, fp32 elsewhere.
 
 On a CPU without AMX or AVX512_BF16, bf16 matrix products are emulated: slower than
 fp32 and less accurate, with nothing gained in exchange.
+
+int8 (CPU inference only: the transformers' Linear layers in int8, model/quantize.py) is
+chosen explicitly; "auto" does not pick it (benchmarks/results/int8.md says why).
 """
 
 from __future__ import annotations
@@ -59,19 +62,21 @@ def auto_dtype(device: str, flags: frozenset[str] | None = None, cuda_bf16: bool
 
 # --dtype: every accepted spelling and the name it stands for. "auto" is decided per device
 # by auto_dtype. fp16 is left out on purpose: nothing records or tests it.
-DTYPE_SPELLINGS = {"auto": "auto", "fp32": "fp32", "float32": "fp32", "bf16": "bf16", "bfloat16": "bf16"}
-DTYPE_CHOICES = "auto, fp32 or bf16 (float32 and bfloat16 work too)"
+DTYPE_SPELLINGS = {"auto": "auto", "fp32": "fp32", "float32": "fp32", "bf16": "bf16", "bfloat16": "bf16",
+                   "int8": "int8"}
+DTYPE_CHOICES = "auto, fp32, bf16 or int8 (float32 and bfloat16 work too; int8: CPU inference only)"
 
 
 def dtype_name(dtype: str | torch.dtype | None) -> str:
-    """"auto", "fp32" or "bf16" for a --dtype value: a spelling of DTYPE_SPELLINGS (any case),
-    torch.float32 or torch.bfloat16; None means fp32. Raises InputError for anything else."""
+    """"auto", "fp32", "bf16" or "int8" for a --dtype value: a spelling of DTYPE_SPELLINGS (any
+    case), torch.float32, torch.bfloat16 or torch.int8; None means fp32. Raises InputError for
+    anything else."""
     import torch
 
     if dtype is None:
         return "fp32"
     if isinstance(dtype, torch.dtype):
-        name = {torch.float32: "fp32", torch.bfloat16: "bf16"}.get(dtype)
+        name = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.int8: "int8"}.get(dtype)
     else:
         name = DTYPE_SPELLINGS.get(str(dtype).strip().lower())
     if name is None:
@@ -80,13 +85,17 @@ def dtype_name(dtype: str | torch.dtype | None) -> str:
 
 
 def parse_dtype(dtype: str | torch.dtype | None, device: str | torch.device = "cpu") -> torch.dtype:
-    """The torch dtype of a --dtype value; "auto" picks bf16 or fp32 for ``device`` (auto_dtype)."""
+    """The torch dtype of a --dtype value; "auto" picks bf16 or fp32 for ``device`` (auto_dtype).
+
+    int8 gives torch.int8, the dtype of the quantised weights, never an autocast dtype: its
+    activations stay float32, and each caller decides what int8 means for it (load_model
+    quantises, training refuses it)."""
     import torch
 
     name = dtype_name(dtype)
     if name == "auto":
         name = auto_dtype(torch.device(device).type)[0]
-    return torch.bfloat16 if name == "bf16" else torch.float32
+    return {"bf16": torch.bfloat16, "int8": torch.int8}.get(name, torch.float32)
 
 
 DEVICE_CHOICES = "auto, cpu, cuda, cuda:N or mps"

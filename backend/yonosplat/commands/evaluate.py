@@ -72,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
     # metrics.json is rewritten after every scene so an interrupted run keeps what it finished:
     # the folder is checked first, not replaced as a set.
     check_writable(args.out)
-    model = load_model(args.checkpoint, device=args.device, preset=args.preset, trust_checkpoint=args.trust_checkpoint)
+    # --dtype reaches the loader too, as in `reconstruct`: int8 and bf16 weights are chosen there.
+    model = load_model(args.checkpoint, device=args.device, preset=args.preset, trust_checkpoint=args.trust_checkpoint,
+                       dtype=args.dtype)
     if not model.info.get("trained", False):
         print(f"warning: the model '{model.info['name']}' is untrained; its metrics mean nothing")
     with progress_bar("eval") as update:

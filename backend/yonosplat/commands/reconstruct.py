@@ -48,10 +48,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-checkpoint", action="store_true",
                    help="allow full unpickling of a .ckpt file (runs code from it: only for files you trust)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
-    p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"],
+    p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16", "int8"],
                    help="network precision (default auto: bf16 where the hardware multiplies bf16 natively, i.e. "
                         "CPUs with AMX or AVX512_BF16 and bf16-capable GPUs, else fp32; bf16 elsewhere is emulated "
-                        "and several times slower)")
+                        "and several times slower; int8: the transformer layers quantised, CPU only)")
 
 
 def match_cameras(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -58,7 +58,8 @@ def register(subparsers) -> None:
     g.add_argument("--warmup", type=int, default=1000, help="linear warm-up steps before the cosine decay")
     g.add_argument("--clip", type=float, default=0.5, help="gradient-norm clip (0 = off)")
     g.add_argument("--dtype", choices=["auto", "bf16", "fp32"], default="auto",
-                   help="autocast precision of the transformer (auto: bf16 where the hardware has native bf16)")
+                   help="autocast precision of the transformer (auto: bf16 where the hardware has native bf16; "
+                        "int8 is for reconstruct only)")
     g.add_argument("--checkpointing", action="store_true", help="gradient checkpointing (saves GPU memory)")
     g.add_argument("--no-lpips", dest="lpips", action="store_false", help="leave out the LPIPS loss even if its weights exist")
     g.add_argument("--pose-weight", type=float, default=0.1, help="weight of the relative-pose loss")

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="model checkpoint (default: the bundled model)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps (default: auto)")
     parser.add_argument("--preset", default=None, help="an untrained seeded network of this size, e.g. tiny (tests)")
+    parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16", "int8"],
+                        help="precision the model is loaded in (default auto: bf16 where the hardware multiplies "
+                             "bf16 natively, else fp32; int8: the transformer layers quantised, CPU only)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,4 +43,4 @@ def run(args: argparse.Namespace) -> int:
         )
     from yonosplat.worker.server import serve_stdio
 
-    return serve_stdio(checkpoint=args.checkpoint, device=args.device, preset=args.preset)
+    return serve_stdio(checkpoint=args.checkpoint, device=args.device, preset=args.preset, dtype=args.dtype)

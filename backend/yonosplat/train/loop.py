@@ -98,8 +98,12 @@ BatchFactory = Callable[[TrainSettings, tuple[int, int], int, int, int], Iterato
 
 
 def autocast_dtype(name: str, device: torch.device | None = None) -> torch.dtype | None:
-    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" picks for ``device``."""
+    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" picks for ``device``.
+    int8 is an InputError: quantised layers have no gradients."""
     dtype = parse_dtype(name, device if device is not None else "cpu")
+    if dtype == torch.int8:
+        raise InputError("--dtype int8 is for inference only (its quantised layers cannot be trained); "
+                         "train in auto, bf16 or fp32 and reconstruct with --dtype int8")
     return None if dtype == torch.float32 else dtype
 
 

@@ -53,12 +53,14 @@ class WorkerServer:
         preset: str | None = None,
         heartbeat_interval: float = 1.0,
         log: Callable[[str], None] | None = None,
+        dtype: str = "auto",
     ):
         self._reader = reader
         self._writer = writer
         self.checkpoint = checkpoint
         self.device = device
         self.preset = preset
+        self.dtype = dtype  # load_model's: every request runs in the precision the model was loaded in
         self.heartbeat_interval = heartbeat_interval
         self._log = log or (lambda text: print(f"yonosplat worker: {text}", file=sys.stderr, flush=True))
         self._write_lock = threading.Lock()
@@ -230,7 +232,8 @@ class WorkerServer:
                 progress("loading model", 0.0)
                 import yonosplat  # torch is imported here, after the hello went out
 
-                self._model = yonosplat.load_model(checkpoint=self.checkpoint, device=self.device, preset=self.preset)
+                self._model = yonosplat.load_model(checkpoint=self.checkpoint, device=self.device, preset=self.preset,
+                                                   dtype=self.dtype)
                 progress("loading model", 1.0)
             return self._model
 
@@ -327,10 +330,11 @@ def claim_stdio() -> tuple[BinaryIO, BinaryIO]:
     return protocol_in, protocol_out
 
 
-def serve_stdio(checkpoint: str | None = None, device: str = "auto", preset: str | None = None) -> int:
+def serve_stdio(checkpoint: str | None = None, device: str = "auto", preset: str | None = None,
+                dtype: str = "auto") -> int:
     """Run the worker on this process's stdin/stdout (what `yonosplat worker` does)."""
     protocol_in, protocol_out = claim_stdio()
-    server = WorkerServer(protocol_in, protocol_out, checkpoint=checkpoint, device=device, preset=preset)
+    server = WorkerServer(protocol_in, protocol_out, checkpoint=checkpoint, device=device, preset=preset, dtype=dtype)
     code = server.serve()
     if not server.wait_until_idle(2.0):
         # A model call that ignores cancel: leave without waiting for it.
