@@ -36,6 +36,9 @@ def test_int8_quantises_the_transformer_block_linears_and_nothing_else():
     assert any(name.startswith("backbone.decoder.") for name in expected)
     assert is_quantized(int8) and not is_quantized(fp32)
     assert int8.info["dtype"] == "int8" and int8.info["dtype_reason"] == "asked for"
+    # int8 Linear layers keep their weights outside parameters(): the count is taken before.
+    assert int8.info["parameters"] == sum(p.numel() for p in fp32.parameters())
+    assert sum(p.numel() for p in int8.parameters()) < int8.info["parameters"]
 
     # What sets the outputs' precision stays float32: norms, patch embeddings, the heads'
     # projections, the intrinsic and camera heads.

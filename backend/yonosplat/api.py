@@ -95,6 +95,8 @@ def load_model(
     else:
         model.info["dtype_reason"] = "asked for"
     model.info["dtype"] = dtype_name(weights_dtype)
+    # Counted before quantising: int8 Linear layers keep their weights outside parameters().
+    model.info["parameters"] = int(sum(p.numel() for p in model.parameters()))
     if weights_dtype == torch.int8:
         quantize_int8(model)
     elif weights_dtype != torch.float32:

@@ -254,7 +254,7 @@ class WorkerServer:
             "model_trained": bool(model_info.get("trained", False)),
             "architecture": getattr(config, "name", None),
             "checkpoint": self.checkpoint,
-            "parameters": int(sum(p.numel() for p in model.parameters())),
+            "parameters": int(model_info.get("parameters") or sum(p.numel() for p in model.parameters())),
             "dtype": model_info.get("dtype"),
             "dtype_reason": model_info.get("dtype_reason"),
         }
