@@ -2,7 +2,8 @@
 
 * `render(scene, cameras)`: a `GaussianScene` seen by `Cameras` -- what every caller uses.
 * `rasterize(...)`: the tensor-level API beneath it, with gsplat's conventions (pure
-  PyTorch anywhere, gsplat on CUDA when installed). A new backend goes behind it.
+  PyTorch anywhere, compiled Numba compositing on CPU when numba is installed, gsplat on
+  CUDA when installed). A new backend goes behind it.
 * `render_preview`: preview.png of a reconstruction seen from its input cameras.
 """
 
@@ -64,18 +65,24 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     (N,3,3); opacities (N,) in [0,1]; colors (N,D) or (C,N,D) values when sh_degree is
     None, else SH coefficients (N,K,3) with K >= (sh_degree+1)^2; viewmats (C,4,4)
     world-to-camera in OpenCV axes; Ks (C,3,3) in pixels; backgrounds (C,D).
-    backend: "auto" (gsplat on CUDA when installed, else torch), "torch" or "gsplat".
+    backend: "auto" (gsplat on CUDA when installed; numba for float32 CPU tensors when
+    numba is installed; else torch), "torch", "numba" or "gsplat".
 
     Returns colours (C,H,W,D), alphas (C,H,W,1) and expected depths (C,H,W,1)
     (alpha-normalised camera z; 0 where nothing was drawn).
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                   backgrounds)
-    if backend not in ("auto", "torch", "gsplat"):
-        raise InputError(f"rasterize: backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
+    if backend not in ("auto", "torch", "numba", "gsplat"):
+        raise InputError(f"rasterize: backend must be 'auto', 'torch', 'numba' or 'gsplat', got {backend!r}")
     if backend == "gsplat" and not (means.is_cuda and _gsplat_available()):
         raise InputError("rasterize: backend 'gsplat' needs CUDA tensors and the gsplat package "
                          "(pip install gsplat); use backend='torch' or 'auto' otherwise")
+    numba_fits = means.device.type == "cpu" and _all_float32(means, quats, scales, covars, opacities, colors,
+                                                             viewmats, Ks, backgrounds)
+    if backend == "numba" and not (numba_fits and _numba_available()):
+        raise InputError("rasterize: backend 'numba' needs float32 CPU tensors and the numba package "
+                         "(pip install numba); use backend='torch' or 'auto' otherwise")
     # Checking is_cuda first means a CPU call never looks for (let alone imports) gsplat.
     use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and _gsplat_available())
     if use_gsplat:
@@ -83,12 +90,24 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
 
         return rasterize_gsplat(means, quats, scales, covars, opacities, colors, viewmats, Ks, width, height,
                                 sh_degree, backgrounds, near_plane, far_plane)
-    from .torch_rasterizer import rasterize_torch
-
     if covars is None:
         covars = build_covariance(scales, quats)
-    return rasterize_torch(means, covars, opacities, colors, viewmats, Ks, int(width), int(height), sh_degree,
-                           backgrounds, near_plane, far_plane)
+    if backend == "numba" or (backend == "auto" and numba_fits and _numba_available()):
+        from .numba_rasterizer import rasterize_numba as rasterize_cpu
+    else:
+        from .torch_rasterizer import rasterize_torch as rasterize_cpu
+    return rasterize_cpu(means, covars, opacities, colors, viewmats, Ks, int(width), int(height), sh_degree,
+                         backgrounds, near_plane, far_plane)
+
+
+def _all_float32(*tensors: Tensor | None) -> bool:
+    return all(t is None or t.dtype == torch.float32 for t in tensors)
+
+
+def _numba_available() -> bool:
+    from .numba_rasterizer import numba_available
+
+    return numba_available()
 
 
 def _gsplat_available() -> bool:

@@ -1,0 +1,425 @@
+"""Numba kernels of the compiled CPU compositor; numba_rasterizer.py is their torch front end.
+
+The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
+
+* `footprints`: the same Gaussians, pixel boxes and depth order as splatting's _Footprints;
+* `bin_tiles`: each Gaussian is listed on every tile its box touches, nearest first;
+* a Gaussian covers the pixels of its box inside its row spans (the ellipse
+  q <= 2 ln(255 o), solved for x in splatting's float32 operations: `_in_box_and_ellipse`);
+* per pixel, front to back: alpha = min(0.99, o exp(-q/2)), skipped below 1/255, and the
+  pixel stops at the first Gaussian that would leave T < 1e-4.
+
+Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
+row-major) in one branch-free loop, which LLVM turns into SIMD code. That is why `_exp`
+is written out (a call to the C library's expf keeps a loop scalar), why selections are
+products with 0/1 factors, and why lane indices are unsigned (no negative-index check).
+
+Forward keeps T in float32, negated once a pixel has stopped. Backward walks each pixel's
+list back to front, recovering T in front of each Gaussian as T_after / (1 - alpha) as
+the CUDA rasterizers do, and writes one gradient row per (tile, Gaussian) pair, so that
+threads never add into the same row; `sum_pairs` adds them up per Gaussian.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import prange
+
+TILE = 16
+LANES = TILE * TILE
+# How often (in list entries) a tile re-checks which of its rows still have live pixels.
+_LIVE_CHECK = 8
+
+
+def _jit(parallel: bool = False, fastmath=False):
+    """njit with an on-disk cache of the compiled code, or without one where no cache
+    folder is writable (numba raises at decoration then)."""
+    def decorate(function):
+        options = dict(parallel=parallel, fastmath=fastmath, error_model="numpy")
+        try:
+            return numba.njit(cache=True, **options)(function)
+        except RuntimeError:
+            return numba.njit(cache=False, **options)(function)
+    return decorate
+
+
+@_jit()
+def footprints(means2d, cov2d, opacities, depths, visible, width, height):
+    """splatting._Footprints.of, compiled: the Gaussians whose alpha reaches 1/255 in the
+    image, nearest first (a stable sort, ties in index order), with the pixel box of their
+    ellipse q <= q_max = 2 ln(255 o), computed in float32 as splatting computes it. Returns
+    flat ids c * N + n, cameras, q_max, box columns x0..x1 and rows y0..y1 (the camera's own)."""
+    num_cams, num_gauss = visible.shape
+    half = np.float32(0.5)
+    kept = np.empty((num_cams * num_gauss, 5), np.int64)  # id, x0, x1, y0, y1: one row per gather
+    q_maxes = np.empty(num_cams * num_gauss, np.float32)
+    count = 0
+    for cam in range(num_cams):
+        for n in range(num_gauss):
+            q_max = max(np.float32(2.0) * np.log(max(opacities[n] * np.float32(255.0), np.float32(1e-20))),
+                        np.float32(0.0))
+            mx, my = means2d[cam, n, 0], means2d[cam, n, 1]
+            if not (visible[cam, n] and q_max > np.float32(0.0) and np.isfinite(mx) and np.isfinite(my)):
+                continue
+            ext_x = np.sqrt(q_max * max(cov2d[cam, n, 0], np.float32(0.0)))
+            ext_y = np.sqrt(q_max * max(cov2d[cam, n, 2], np.float32(0.0)))
+            x0 = min(max(np.ceil(mx - ext_x - half), np.float32(0.0)), np.float32(width))
+            x1 = min(max(np.floor(mx + ext_x - half), np.float32(-1.0)), np.float32(width - 1))
+            y0 = min(max(np.ceil(my - ext_y - half), np.float32(0.0)), np.float32(height))
+            y1 = min(max(np.floor(my + ext_y - half), np.float32(-1.0)), np.float32(height - 1))
+            if x0 <= x1 and y0 <= y1:
+                kept[count, 0] = cam * num_gauss + n
+                kept[count, 1], kept[count, 2], kept[count, 3], kept[count, 4] = x0, x1, y0, y1
+                q_maxes[count] = q_max
+                count += 1
+    bits = depths.reshape(-1).view(np.uint32)
+    keys = np.empty(count, np.uint32)
+    for i in range(count):
+        key = bits[kept[i, 0]]  # mapped so that unsigned order is float order
+        keys[i] = key ^ np.uint32(0xFFFFFFFF) if key >> np.uint32(31) else key | np.uint32(0x80000000)
+    order = _radix_argsort(keys)
+    gauss, cam_of, q_max_sorted = np.empty(count, np.int64), np.empty(count, np.int64), np.empty(count, np.float32)
+    x0s, x1s, y0s, y1s = np.empty(count, np.int64), np.empty(count, np.int64), np.empty(count, np.int64), \
+        np.empty(count, np.int64)
+    for i in range(count):
+        j = order[i]
+        gauss[i] = kept[j, 0]
+        cam_of[i] = kept[j, 0] // num_gauss
+        x0s[i], x1s[i], y0s[i], y1s[i] = kept[j, 1], kept[j, 2], kept[j, 3], kept[j, 4]
+        q_max_sorted[i] = q_maxes[j]
+    return gauss, cam_of, q_max_sorted, x0s, x1s, y0s, y1s
+
+
+@_jit()
+def _radix_argsort(keys):
+    """Stable argsort of uint32 keys: four passes over their bytes, least significant first."""
+    count = keys.shape[0]
+    histograms = np.zeros((4, 257), np.int64)
+    for i in range(count):
+        for d in range(4):
+            histograms[d, ((keys[i] >> np.uint32(8 * d)) & np.uint32(255)) + 1] += 1
+    order = np.arange(count)
+    keys_out, order_out = np.empty_like(keys), np.empty_like(order)
+    for d in range(4):
+        histogram = histograms[d]
+        for b in range(256):
+            histogram[b + 1] += histogram[b]
+        shift = np.uint32(8 * d)
+        for i in range(count):
+            bucket = (keys[i] >> shift) & np.uint32(255)
+            keys_out[histogram[bucket]] = keys[i]
+            order_out[histogram[bucket]] = order[i]
+            histogram[bucket] += 1
+        keys, keys_out, order, order_out = keys_out, keys, order_out, order
+    return order
+
+
+@_jit()
+def bin_tiles(cam, x0, x1, y0, y1, num_cams, tiles_x, tiles_y):
+    """Tile lists in CSR form: entries[offsets[t]:offsets[t + 1]] are the Gaussians (indices
+    into the per-Gaussian arrays, which come nearest first) whose pixel box touches tile t.
+    Tiles are numbered camera by camera, row by row. Rows y0, y1 are the camera's own."""
+    num_tiles = num_cams * tiles_x * tiles_y
+    offsets = np.zeros(num_tiles + 1, np.int64)
+    for k in range(x0.shape[0]):
+        for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):  # >> 4: // TILE, for these non-negative rows
+            row = (cam[k] * tiles_y + ty) * tiles_x + 1
+            for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
+                offsets[row + tx] += 1
+    for t in range(num_tiles):
+        offsets[t + 1] += offsets[t]
+    entries = np.empty(offsets[num_tiles], np.int32)
+    fill = offsets[:num_tiles].copy()
+    for k in range(x0.shape[0]):  # in depth order, so every tile's list comes out nearest first
+        for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):
+            row = (cam[k] * tiles_y + ty) * tiles_x
+            for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
+                entries[fill[row + tx]] = k
+                fill[row + tx] += 1
+    return offsets, entries
+
+
+@_jit()
+def _exp(p):
+    """exp(p) in float32 for p <= 0, to about 1e-7 relative, branch-free: 2^k e^r with
+    k = round(p / ln 2) and a degree-7 polynomial for e^r, |r| <= ln(2) / 2. p is clamped
+    to [-10, 0]; below that alpha is under 1/255 for any opacity up to e^4.4."""
+    p = min(max(p, np.float32(-10.0)), np.float32(0.0))
+    k = np.int32(p * np.float32(1.4426950408889634) - np.float32(0.5))
+    kf = np.float32(k)
+    r = p - kf * np.float32(0.693145751953125) - kf * np.float32(1.4286067653302226e-06)  # ln 2 in two parts
+    e = np.float32(1.0 / 5040.0)
+    e = e * r + np.float32(1.0 / 720.0)
+    e = e * r + np.float32(1.0 / 120.0)
+    e = e * r + np.float32(1.0 / 24.0)
+    e = e * r + np.float32(1.0 / 6.0)
+    e = e * r + np.float32(0.5)
+    e = e * r + np.float32(1.0)
+    e = e * r + np.float32(1.0)
+    m = -k  # 0..15: 2^-m from its four bits
+    e = e * (np.float32(0.5) if (m & np.int32(1)) != np.int32(0) else np.float32(1.0))
+    e = e * (np.float32(0.25) if (m & np.int32(2)) != np.int32(0) else np.float32(1.0))
+    e = e * (np.float32(0.0625) if (m & np.int32(4)) != np.int32(0) else np.float32(1.0))
+    return e * (np.float32(0.00390625) if (m & np.int32(8)) != np.int32(0) else np.float32(1.0))
+
+
+@_jit()
+def _alpha(dx, dy, a, b2, c, opacity, alpha_max):
+    """alpha of a Gaussian at offset (dx, dy) from its mean, in float32 (b2 is twice the conic's b)."""
+    return min(opacity * _exp(np.float32(-0.5) * (a * dx * dx + b2 * dx * dy + c * dy * dy)), alpha_max)
+
+
+@_jit()
+def _tile_lanes(tile, tiles_x, tiles_y, width, height):
+    """A tile's camera and pixel box, and its lanes' pixel centres (x + 0.5, y + 0.5)."""
+    per_cam = tiles_x * tiles_y
+    cam = tile // per_cam
+    ty = (tile - cam * per_cam) // tiles_x
+    tx = tile - cam * per_cam - ty * tiles_x
+    px0, py0 = tx * TILE, ty * TILE
+    xs = np.empty(LANES, np.float32)
+    ys = np.empty(LANES, np.float32)
+    for p in range(LANES):
+        xs[p] = np.float32(px0 + p % TILE) + np.float32(0.5)
+        ys[p] = np.float32(py0 + p // TILE) + np.float32(0.5)
+    return cam, px0, min(px0 + TILE, width) - 1, py0, min(py0 + TILE, height) - 1, xs, ys
+
+
+@_jit()
+def _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last):
+    """Lanes to evaluate Gaussian k on: a run from the first to the last pixel of its box in
+    the tile, limited to rows row_first..row_last and widened to whole blocks of 8 lanes
+    (one SIMD register), as unsigned numbers so that indexing needs no negative-index
+    check; empty (first >= end) when box and rows do not meet. The run holds lanes outside
+    the box too: the loops over it test each lane (`_in_box_and_ellipse`, in both passes)."""
+    r0 = max(y0[k] - py0, row_first)
+    r1 = min(y1[k] - py0, row_last)
+    c0 = max(x0[k], px0) - px0
+    c1 = min(x1[k], px1) - px0
+    if r0 > r1 or c0 > c1:
+        return np.uint64(0), np.uint64(0)
+    return np.uint64((r0 * TILE + c0) // 8 * 8), np.uint64((r1 * TILE + c1) // 8 * 8 + 8)
+
+
+@_jit()
+def _box(k, x0, x1, y0, y1):
+    """Gaussian k's pixel box as bounds on pixel centres: left, right, top, bottom."""
+    half = np.float32(0.5)
+    return np.float32(x0[k]) + half, np.float32(x1[k]) + half, np.float32(y0[k]) + half, np.float32(y1[k]) + half
+
+
+@_jit()
+def _in_box_and_ellipse(x, y, left, right, top, bottom, dy, mx, a, b, c, q_max):
+    """Whether the pixel centred at (x, y), dy below the mean, is in the box and in its row's
+    run that splatting.py's row_spans gives: a dx^2 + 2 b dx dy + c dy^2 <= q_max solved for
+    x, in its float32 operations and order, so that both draw the same pixels (its clamping
+    to the image changes nothing for a pixel of the image). The box test only matters where
+    rounding puts a run's end a pixel beyond it; it keeps both passes on the same pixels."""
+    disc = max(a * q_max - dy * dy * (a * c - b * b), np.float32(0.0))
+    centre = mx - b * dy / a
+    half = np.sqrt(disc) / a
+    column = x - np.float32(0.5)
+    return (x >= left) & (x <= right) & (y >= top) & (y <= bottom) & \
+        (column >= np.ceil(centre - half - np.float32(0.5))) & (column <= np.floor(centre + half - np.float32(0.5)))
+
+
+@_jit(parallel=True)
+def forward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, tiles_x, tiles_y,
+            alpha_min, alpha_max, t_min, total, final_t, drawn, tile_drawn):
+    """packed (C*N, 6+F) rows (mx, my, a, b, c, opacity, features) -> per pixel of all cameras,
+    written into the outputs: summed features and alpha total (P, F+1), final transmittance
+    final_t (P,) and drawn (P,), the number of entries of the pixel's tile list up to the
+    last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn.
+
+    The outputs are allocated by the caller: numba would fill new arrays in parallel loops,
+    and those would take the chunk size of 1 meant for the tiles (one element per chunk)."""
+    num_features = packed.shape[1] - 6
+    t_min32 = np.float32(t_min)
+    for tile in prange(offsets.shape[0] - 1):
+        cam, px0, px1, py0, py1, xs, ys = _tile_lanes(tile, tiles_x, tiles_y, width, height)
+        trans = np.ones(LANES, np.float32)  # T, negated once the pixel has stopped
+        for p in range(LANES):
+            if p % TILE > px1 - px0 or p // TILE > py1 - py0:
+                trans[p] = np.float32(-1.0)  # outside the image: never drawn
+        acc = np.zeros((num_features + 1, LANES), np.float32)
+        weights = np.zeros(LANES, np.float32)
+        last = np.zeros(LANES, np.int32)
+        row_first, row_last = 0, py1 - py0  # rows that may still have live pixels
+        start = offsets[tile]
+        for e in range(start, offsets[tile + 1]):
+            if (e - start) % _LIVE_CHECK == 0:
+                row_first, row_last = _live_rows(trans)
+                if row_first > row_last:  # every pixel of the tile has stopped
+                    break
+            k = entries[e]
+            first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
+            if first >= end:
+                continue
+            g = gauss[k]
+            mx, my, a, b2, c, opacity = packed[g, 0], packed[g, 1], packed[g, 2], np.float32(2.0) * packed[g, 3], \
+                packed[g, 4], packed[g, 5]
+            b, q_max = packed[g, 3], q_maxes[k]
+            left, right, top, bottom = _box(k, x0, x1, y0, y1)
+            index = np.int32(e - start + 1)
+            for p in range(first, end):
+                dy = ys[p] - my
+                alpha = _alpha(xs[p] - mx, dy, a, b2, c, opacity, alpha_max)
+                t = trans[p]
+                after = t * (np.float32(1.0) - alpha)
+                drawn_here = (alpha >= alpha_min) & (t > np.float32(0.0)) & \
+                    _in_box_and_ellipse(xs[p], ys[p], left, right, top, bottom, dy, mx, a, b, c, q_max)
+                # Selections as arithmetic with 0/1 factors (exact): a Python "if" here would
+                # become masked stores, which are slow.
+                use = np.float32(drawn_here & (after >= t_min32))
+                stop = np.float32(drawn_here & (after < t_min32))
+                weights[p] = use * alpha * t
+                trans[p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop) * t
+                last[p] += np.int32(use) * (index - last[p])
+            for f in range(num_features + 1):
+                value = packed[g, 6 + f] if f < num_features else np.float32(1.0)
+                for p in range(first, end):
+                    acc[f, p] += weights[p] * value
+        for p in range(LANES):
+            x, y = px0 + p % TILE, py0 + p // TILE
+            if x <= px1 and y <= py1:
+                pixel = (cam * height + y) * width + x
+                for f in range(num_features + 1):
+                    total[pixel, f] = acc[f, p]
+                final_t[pixel] = abs(trans[p])
+                drawn[pixel] = last[p]
+        tile_drawn[tile] = last.max()
+
+
+@_jit()
+def _live_rows(trans):
+    """First and last tile row with a pixel that has not stopped (first > last: none)."""
+    first, last = TILE, -1
+    for r in range(TILE):
+        for j in range(TILE):
+            if trans[r * TILE + j] > np.float32(0.0):
+                first = min(first, r)
+                last = r
+                break
+    return first, last
+
+
+@_jit(fastmath={"reassoc"})
+def _sum_terms(terms, first, end, out, row):
+    """out[row, :6] = terms[:6, first:end].sum(1) in float64, added in any order (so that LLVM
+    can use SIMD)."""
+    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+    for p in range(first, end):
+        s0 += np.float64(terms[0, p])
+        s1 += np.float64(terms[1, p])
+        s2 += np.float64(terms[2, p])
+        s3 += np.float64(terms[3, p])
+        s4 += np.float64(terms[4, p])
+        s5 += np.float64(terms[5, p])
+    out[row, 0], out[row, 1], out[row, 2], out[row, 3], out[row, 4], out[row, 5] = s0, s1, s2, s3, s4, s5
+
+
+@_jit(fastmath={"reassoc"})
+def _dot(u, u_row, v, v_row, first, end):
+    """(u[u_row, first:end] * v[v_row, first:end]).sum(), added in any order."""
+    total = 0.0
+    for p in range(first, end):
+        total += np.float64(u[u_row, p]) * np.float64(v[v_row, p])
+    return total
+
+
+@_jit(parallel=True)
+def backward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, grad_total, width, height,
+             tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
+    """Gradients of the loss with respect to packed's rows, one row per tile list entry that was
+    drawn somewhere (tile t's entry i: row pair_offsets[t] + i), written into pair_grads
+    (allocated by the caller, as in forward), given the gradient grad_total (P, F+1) with
+    respect to forward's total. Per pixel, back to front:
+
+        dL/dc_i = w_i g,    dL/dalpha_i = T_i (c_i . g) - (sum over j > i of w_j (c_j . g)) / (1 - alpha_i)
+
+    with w = alpha T and the alpha column counted as a feature equal to 1."""
+    num_features = packed.shape[1] - 6
+    for tile in prange(offsets.shape[0] - 1):
+        cam, px0, px1, py0, py1, xs, ys = _tile_lanes(tile, tiles_x, tiles_y, width, height)
+        trans = np.ones(LANES, np.float32)
+        later = np.zeros(LANES, np.float32)  # sum of w_j (c_j . g) behind, so far
+        last = np.zeros(LANES, np.int32)
+        grad_pixel = np.zeros((num_features + 1, LANES), np.float32)
+        # Per lane, for the current Gaussian: c . g, then its gradient terms (mx, my, a, b, c,
+        # opacity, weight).
+        colour_dot = np.zeros(LANES, np.float32)
+        terms = np.zeros((7, LANES), np.float32)
+        row_drawn = np.zeros(TILE, np.int32)  # per tile row, the largest `last`
+        for p in range(LANES):
+            x, y = px0 + p % TILE, py0 + p // TILE
+            if x <= px1 and y <= py1:
+                pixel = (cam * height + y) * width + x
+                trans[p] = final_t[pixel]
+                last[p] = drawn[pixel]
+                row_drawn[p // TILE] = max(row_drawn[p // TILE], last[p])
+                for f in range(num_features + 1):
+                    grad_pixel[f, p] = grad_total[pixel, f]
+        start = offsets[tile]
+        for e in range(start + row_drawn.max() - 1, start - 1, -1):
+            index = np.int32(e - start)  # the entry is drawn on lanes whose last > index
+            row_first, row_last = TILE, -1
+            for r in range(TILE):
+                if row_drawn[r] > index:
+                    row_first = min(row_first, r)
+                    row_last = r
+            k = entries[e]
+            first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
+            if first >= end:
+                continue
+            g = gauss[k]
+            mx, my, a, b, c, opacity = packed[g, 0], packed[g, 1], packed[g, 2], packed[g, 3], packed[g, 4], \
+                packed[g, 5]
+            b2 = np.float32(2.0) * b
+            q_max = q_maxes[k]
+            left, right, top, bottom = _box(k, x0, x1, y0, y1)
+            for p in range(first, end):
+                colour_dot[p] = grad_pixel[num_features, p]
+            for f in range(num_features):
+                value = packed[g, 6 + f]
+                for p in range(first, end):
+                    colour_dot[p] += value * grad_pixel[f, p]
+            for p in range(first, end):
+                dx, dy = xs[p] - mx, ys[p] - my
+                alpha32 = _alpha(dx, dy, a, b2, c, opacity, alpha_max)
+                use = (alpha32 >= alpha_min) & (last[p] > index) & \
+                    _in_box_and_ellipse(xs[p], ys[p], left, right, top, bottom, dy, mx, a, b, c, q_max)
+                one = np.float32(1.0)
+                alpha = np.float32(use) * alpha32  # 0 where not drawn: no change, no gradient
+                inverse_keep = one / (one - alpha)
+                t = trans[p] * inverse_keep  # T in front of this Gaussian
+                trans[p] = t
+                weight = alpha * t
+                uncapped = np.float32(alpha32 < alpha_max)  # the cap has no gradient
+                grad_alpha = uncapped * (t * colour_dot[p] - later[p] * inverse_keep)
+                later[p] += weight * colour_dot[p]
+                # alpha = o exp(-q / 2), q = a dx^2 + 2 b dx dy + c dy^2, dx = x - mx.
+                grad_q = np.float32(-0.5) * grad_alpha * alpha
+                terms[0, p] = np.float32(-2.0) * grad_q * (a * dx + b * dy)
+                terms[1, p] = np.float32(-2.0) * grad_q * (b * dx + c * dy)
+                terms[2, p] = grad_q * dx * dx
+                terms[3, p] = np.float32(2.0) * grad_q * dx * dy
+                terms[4, p] = grad_q * dy * dy
+                terms[5, p] = grad_alpha * alpha / opacity
+                terms[6, p] = weight
+            pair = pair_offsets[tile] + index
+            _sum_terms(terms, first, end, pair_grads, pair)
+            for f in range(num_features):
+                pair_grads[pair, 6 + f] = _dot(terms, 6, grad_pixel, f, first, end)
+
+
+@_jit(parallel=True)
+def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, grad_packed):
+    """Add backward's gradient rows into their Gaussians' rows of grad_packed. Tiles are
+    numbered camera by camera and each camera has its own rows, so cameras are independent."""
+    for cam in prange((offsets.shape[0] - 1) // tiles_per_cam):
+        for tile in range(cam * tiles_per_cam, (cam + 1) * tiles_per_cam):
+            for i in range(pair_offsets[tile + 1] - pair_offsets[tile]):
+                g = gauss[entries[offsets[tile] + i]]
+                for column in range(grad_packed.shape[1]):
+                    grad_packed[g, column] += pair_grads[pair_offsets[tile] + i, column]

@@ -1,0 +1,223 @@
+"""The compiled CPU rasterizer (backend="numba") against the PyTorch reference (backend="torch"):
+the same images to 1/255 and the same gradients to 1e-4 on scenes that stress the compositing
+rule, and how rasterize() picks it. numba is in tools/requirements.txt, so a missing numba
+fails these tests rather than skipping them."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from test_rasterizer import look_at_viewmat, random_scene
+from yonosplat.core.geometry import build_covariance
+from yonosplat.errors import InputError
+from yonosplat.render import rasterize
+
+try:
+    import numba
+except ImportError:  # reported by test_numba_is_installed; every comparison fails too
+    numba = None
+
+
+def test_numba_is_installed():
+    assert numba is not None, "numba is missing: pip install -r tools/requirements.txt (or pip install numba)"
+
+
+def render_both(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None, covars=None,
+                backgrounds=None, seed=0):
+    """Images and the gradients of one fixed random loss, per backend."""
+    inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
+              "colors": colors, "viewmats": viewmats}
+    out = {}
+    for backend in ("torch", "numba"):
+        leaves = {k: v.clone().requires_grad_(True) for k, v in inputs.items() if v is not None}
+        images = rasterize(leaves["means"], leaves.get("quats"), leaves.get("scales"), leaves["opacities"],
+                           leaves["colors"], leaves["viewmats"], Ks, width, height, sh_degree=sh_degree,
+                           covars=leaves.get("covars"), backgrounds=backgrounds, backend=backend)
+        gen = torch.Generator().manual_seed(seed)
+        loss = sum((image * torch.rand(image.shape, generator=gen)).sum() for image in images)
+        loss.backward()
+        out[backend] = ([image.detach() for image in images], {k: v.grad for k, v in leaves.items()})
+    return out
+
+
+def assert_same(out, min_coverage=0.3):
+    (colours, alphas, depths), grads = out["numba"]
+    (ref_colours, ref_alphas, ref_depths), ref_grads = out["torch"]
+    assert float(ref_alphas.mean()) > min_coverage  # the scene really covers the images
+    assert float((colours - ref_colours).abs().max()) <= 1 / 255
+    assert float((alphas - ref_alphas).abs().max()) <= 1 / 255
+    drawn = ref_alphas > 0.05
+    assert float(((depths - ref_depths).abs() / ref_depths.abs().clamp_min(1e-6))[drawn].max()) <= 1e-3
+    for name, ref in ref_grads.items():
+        grad = grads[name]
+        scale = float(ref.abs().max())
+        assert scale > 0, f"{name}: no gradient at all"
+        relative = float((grad - ref).norm() / ref.norm())
+        assert relative <= 1e-4, f"{name}: ||numba - torch|| / ||torch|| = {relative:.2e}"
+        np.testing.assert_allclose(grad.numpy(), ref.numpy(), rtol=1e-3, atol=1e-4 * scale, err_msg=name)
+
+
+def cameras(eyes, target=(0.0, 0.0, 4.0), focal=60.0, width=70, height=50):
+    viewmats = torch.stack([look_at_viewmat(eye, list(target)) for eye in eyes])
+    K = torch.tensor([[focal, 0, width / 2 - 3.0], [0, focal, height / 2 + 2.0], [0, 0, 1]])
+    return viewmats, K.expand(len(eyes), 3, 3).clone(), width, height
+
+
+@pytest.mark.parametrize("sh_degree", [0, 3])
+def test_random_gaussians_several_cameras_and_a_background(sh_degree):
+    means, quats, scales, opacities, sh = random_scene(400, sh_degree, seed=1 + sh_degree)
+    viewmats, Ks, width, height = cameras([[0.3, -0.2, 0.0], [1.5, 0.5, 1.0], [-1.0, 0.2, 0.5]])
+    backgrounds = torch.tensor([[0.1, 0.2, 0.3], [1.0, 1.0, 1.0], [0.0, 0.5, 0.0]])
+    assert_same(render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=sh_degree,
+                            backgrounds=backgrounds))
+
+
+def test_dense_faint_overlapping_splats_like_a_reconstruction():
+    """Thousands of faint, pixel-sized to mid-sized splats: hundreds per pixel, as a feedforward
+    reconstruction makes them, so that long per-pixel lists and the 1/255 skip both matter."""
+    gen = torch.Generator().manual_seed(7)
+    n = 6000
+    z = 3 + 2 * torch.rand(n, generator=gen)
+    means = torch.cat([(torch.rand(n, 2, generator=gen) - 0.5) * z[:, None] * 1.3, z[:, None]], 1)
+    scales = z[:, None] / 60 * torch.exp(0.8 * torch.randn(n, 3, generator=gen)) * 2
+    quats = torch.randn(n, 4, generator=gen)
+    opacities = 0.01 + 0.2 * torch.rand(n, generator=gen)
+    sh = 0.5 * torch.randn(n, 1, 3, generator=gen)
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.3, 0.2, -0.2]], target=(0.0, 0.0, 4.0), width=64,
+                                          height=48)
+    out = render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=0)
+    assert_same(out)
+    assert float(out["torch"][0][1].min()) < 0.999  # faint: most pixels are not opaque
+
+
+def test_opaque_stacks_stop_by_the_transmittance_rule():
+    """Many opaque layers: most pixels stop at T < 1e-4, many Gaussians reach the 0.99 cap."""
+    means, quats, scales, opacities, sh = random_scene(1500, 1, seed=4, spread=0.6, size=(0.05, 0.3))
+    opacities = 0.7 + 0.3 * torch.rand(1500, generator=torch.Generator().manual_seed(5))
+    opacities[:200] = 1.0
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.5, -0.5, 0.5]])
+    out = render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=1)
+    assert_same(out)
+    assert float((out["torch"][0][1] > 1 - 1e-3).float().mean()) > 0.5
+
+
+def test_off_screen_behind_huge_tiny_and_transparent_gaussians_with_covariances():
+    means, quats, scales, opacities, sh = random_scene(300, 2, seed=9)
+    means[:30, 2] = -means[:30, 2]  # behind the camera
+    means[30:60, :2] *= 6.0  # mostly off screen, some partly on it
+    scales[60:65] = 3.0  # huge: each covers the whole image
+    opacities[60:65] = 0.3
+    scales[65:100] = 1e-4  # tiny: only the 0.3 px^2 dilation is left
+    opacities[100:130] = 0.0  # invisible
+    opacities[130:140] = 1.0 / 255  # just at the threshold
+    scales[140:160, 0] *= 30.0  # long needles
+    covars = build_covariance(scales, quats)
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.2, 0.1, 3.5], [2.0, 0.0, 2.0]])
+    out = render_both(means, None, None, opacities, sh, viewmats, Ks, width, height, sh_degree=2, covars=covars,
+                      backgrounds=torch.tensor([[0.3, 0.3, 0.3]]).expand(3, 3))
+    assert_same(out)
+
+
+def test_per_camera_colours_with_any_channel_count():
+    means, quats, scales, opacities, _ = random_scene(200, 0, seed=11)
+    colors = torch.rand(2, 200, 1, generator=torch.Generator().manual_seed(12))
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.4, 0.0, 0.2]], width=33, height=17)
+    assert_same(render_both(means, quats, scales, opacities, colors, viewmats, Ks, width, height))
+
+
+def test_empty_and_invisible_scenes():
+    K = torch.tensor([[[10.0, 0, 5.0], [0, 10.0, 5.0], [0, 0, 1]]])
+    colour, alpha, _ = rasterize(torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0),
+                                 torch.zeros(0, 3), torch.eye(4)[None], K, 10, 10, backend="numba")
+    assert colour.shape == (1, 10, 10, 3) and float(alpha.abs().max()) == 0
+    means = torch.tensor([[0.0, 0.0, -1.0]], requires_grad=True)
+    colour, _, _ = rasterize(means, torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1, 3), torch.ones(1), torch.ones(1, 3),
+                             torch.eye(4)[None], K, 10, 10, backend="numba")
+    colour.sum().backward()
+    assert torch.equal(means.grad, torch.zeros(1, 3))
+
+
+def test_auto_uses_numba_for_float32_cpu_tensors_and_torch_otherwise(monkeypatch):
+    from yonosplat.render import numba_rasterizer, torch_rasterizer
+
+    used = []
+    for module, name in ((numba_rasterizer, "rasterize_numba"), (torch_rasterizer, "rasterize_torch")):
+        real = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, real=real, name=name: used.append(name) or real(*a))
+    scene = random_scene(20, 1, seed=0)
+    K = torch.tensor([[[20.0, 0, 8.0], [0, 20.0, 8.0], [0, 0, 1]]])
+    rasterize(*scene, torch.eye(4)[None], K, 16, 16, sh_degree=1)
+    rasterize(*(t.double() for t in scene), torch.eye(4, dtype=torch.float64)[None], K.double(), 16, 16, sh_degree=1)
+    assert used == ["rasterize_numba", "rasterize_torch"]
+    with pytest.raises(InputError, match="float32 CPU tensors"):
+        rasterize(*(t.double() for t in scene), torch.eye(4, dtype=torch.float64)[None], K.double(), 16, 16,
+                  sh_degree=1, backend="numba")
+    with pytest.raises(InputError, match="'numba'"):
+        rasterize(*scene, torch.eye(4)[None], K, 16, 16, sh_degree=1, backend="cuda")
+    # numba runs on as many threads as torch.
+    assert numba.get_num_threads() == min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+
+
+def _run_python(code: str, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, **env))
+
+
+TINY_RENDER = """
+import torch
+from yonosplat.render import rasterize
+K = torch.tensor([[[20.0, 0, 8.0], [0, 20.0, 8.0], [0, 0, 1]]])
+args = (torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1), torch.full((1,), 0.5),
+        torch.ones(1, 3), torch.eye(4)[None], K, 16, 16)
+colour, _, _ = rasterize(*args, backend="auto")
+print(float(colour.max()) > 0.1)
+"""
+
+
+def test_a_broken_numba_leaves_the_torch_path_working():
+    code = """
+import sys
+class NoNumba:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "numba":
+            raise ImportError("numba is broken here")
+sys.meta_path.insert(0, NoNumba())
+""" + TINY_RENDER + """
+from yonosplat.errors import InputError
+try:
+    rasterize(*args, backend="numba")
+except InputError as error:
+    print("InputError", error)
+"""
+    result = _run_python(code)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[0] == "True" and "InputError" in result.stdout
+
+
+def test_an_unusable_cache_folder_is_not_fatal(tmp_path):
+    # NUMBA_CACHE_DIR below a regular file can be neither created nor written, even by root.
+    (tmp_path / "file").write_text("")
+    result = _run_python(TINY_RENDER, NUMBA_CACHE_DIR=str(tmp_path / "file" / "cache"))
+    assert result.returncode == 0 and result.stdout.strip() == "True", result.stderr
+
+
+def test_kernels_compile_without_any_cache_location(monkeypatch):
+    """Where no folder at all can hold numba's cache, decorating falls back to no cache."""
+    from numba.core import caching
+
+    from yonosplat.render import numba_kernels
+
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+    with pytest.raises(RuntimeError, match="no locator"):
+        numba.njit(cache=True)(_double)
+    assert numba_kernels._jit()(_double)(21) == 42
+
+
+def _double(x):
+    return 2 * x
