@@ -1,5 +1,8 @@
 """yonosplat.render.rasterize against a brute-force per-pixel reference, finite-difference
-gradient checks, and the `yonosplat render` command run as a real subprocess."""
+gradient checks, and the `yonosplat render` command run as a real subprocess.
+
+Every test runs twice: with the pure-PyTorch reference rasterizer forced, and with
+"auto" (the compiled numba rasterizer for float32 CPU tensors, torch for float64)."""
 
 from __future__ import annotations
 
@@ -12,9 +15,22 @@ import pytest
 import torch
 
 from yonosplat.core.geometry import build_covariance
-from yonosplat.render import rasterize
+from yonosplat.render import rasterize as library_rasterize
 
 SH_C0 = 0.28209479177387814
+_BACKEND = {"name": "auto"}
+
+
+@pytest.fixture(autouse=True, params=["torch", "auto"])
+def rasterizer_backend(request, monkeypatch):
+    monkeypatch.setitem(_BACKEND, "name", request.param)
+    return request.param
+
+
+def rasterize(*args, **kwargs):
+    """The library's rasterize with the backend this test run is for (unless the test names one)."""
+    kwargs.setdefault("backend", _BACKEND["name"])
+    return library_rasterize(*args, **kwargs)
 
 
 # ----------------------------------------------------------------------------------------
