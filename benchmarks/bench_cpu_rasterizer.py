@@ -32,6 +32,7 @@ import torch
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 sys.path.insert(0, str(HERE))
+from bench_model import cpu_name as cpu_model  # noqa: E402
 from bench_render import frustum_scene, timed  # noqa: E402
 
 from yonosplat.core import GaussianScene  # noqa: E402
@@ -41,16 +42,6 @@ from yonosplat.render import render  # noqa: E402
 
 BACKENDS = ("torch", "numba")
 PARAMS = ("means", "scales", "rotations", "opacities", "sh")
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def frames_case(name: str, scene: GaussianScene, cameras, repeats: int) -> dict:

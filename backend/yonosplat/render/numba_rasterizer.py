@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.sh import evaluate_sh
-from .projection import ALPHA_MAX, ALPHA_MIN, project
+from .projection import ALPHA_MAX, ALPHA_MIN
 from .splatting import TRANSMITTANCE_MIN
+from .torch_rasterizer import rasterize_torch
 
 TILE = 16  # numba_kernels.TILE, repeated so that this module loads without numba
 
@@ -36,20 +36,8 @@ def rasterize_numba(means: Tensor, covars: Tensor, opacities: Tensor, colors: Te
                     Ks: Tensor, width: int, height: int, sh_degree: int | None, backgrounds: Tensor | None,
                     near_plane: float, far_plane: float) -> tuple[Tensor, Tensor, Tensor]:
     """torch_rasterizer.rasterize_torch's steps and results, with `composite_numba`."""
-    proj = project(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
-    if sh_degree is None:
-        rgb = colors if colors.dim() == 3 else colors[None].expand(viewmats.shape[0], -1, -1)
-    else:
-        rgb = evaluate_sh(colors[None], means[None] - proj.cam_centres[:, None, :], sh_degree)
-    features = torch.cat([rgb, proj.depths[..., None]], dim=-1)
-    accumulated, alphas = composite_numba(proj.means2d, proj.conics, opacities, features, proj.depths,
-                                          proj.visible, proj.cov2d, width, height)
-    num_channels = rgb.shape[-1]
-    render = accumulated[..., :num_channels]
-    if backgrounds is not None:
-        render = render + (1 - alphas[..., None]) * backgrounds[:, None, None, :]
-    depths = accumulated[..., num_channels:] / alphas[..., None].clamp_min(1e-10)
-    return render, alphas[..., None], depths
+    return rasterize_torch(means, covars, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds,
+                           near_plane, far_plane, compositor=composite_numba)
 
 
 def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,

@@ -18,7 +18,9 @@ from .splatting import composite
 
 def rasterize_torch(means: Tensor, covars: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor,
                     Ks: Tensor, width: int, height: int, sh_degree: int | None, backgrounds: Tensor | None,
-                    near_plane: float, far_plane: float) -> tuple[Tensor, Tensor, Tensor]:
+                    near_plane: float, far_plane: float, compositor=composite) -> tuple[Tensor, Tensor, Tensor]:
+    """Project, colour, composite. ``compositor`` is `splatting.composite` or a drop-in of
+    the same contract (the numba backend's)."""
     proj = project(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
     if sh_degree is None:
         rgb = colors if colors.dim() == 3 else colors[None].expand(viewmats.shape[0], -1, -1)
@@ -26,8 +28,8 @@ def rasterize_torch(means: Tensor, covars: Tensor, opacities: Tensor, colors: Te
         view_dirs = means[None] - proj.cam_centres[:, None, :]
         rgb = evaluate_sh(colors[None], view_dirs, sh_degree)
     features = torch.cat([rgb, proj.depths[..., None]], dim=-1)
-    accumulated, alphas = composite(proj.means2d, proj.conics, opacities, features, proj.depths,
-                                    proj.visible, proj.cov2d, width, height)
+    accumulated, alphas = compositor(proj.means2d, proj.conics, opacities, features, proj.depths,
+                                     proj.visible, proj.cov2d, width, height)
     num_channels = rgb.shape[-1]
     render = accumulated[..., :num_channels]
     if backgrounds is not None:
