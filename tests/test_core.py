@@ -66,6 +66,12 @@ def test_rotation_conversions_invert_each_other_even_near_half_turns():
                                geometry.quat_to_matrix(a) @ geometry.quat_to_matrix(b), atol=1e-12)
 
 
+def test_pose_scale_has_a_finite_gradient():
+    c2w = torch.from_numpy(square_cameras(3).c2w).requires_grad_(True)
+    geometry.max_pairwise_distance(c2w).backward()
+    assert torch.isfinite(c2w.grad).all() and c2w.grad.abs().sum() > 0
+
+
 def test_gradients_flow_through_the_torch_rotation_maths():
     rot = torch.from_numpy(geometry.quat_to_matrix(random_quats(6, 8))).requires_grad_(True)
     local = torch.from_numpy(random_quats(6, 9)).requires_grad_(True)
@@ -79,6 +85,8 @@ def test_covariance_decomposition_and_pose_checks():
     np.testing.assert_allclose(geometry.build_covariance(s2, q2), cov, rtol=1e-9, atol=1e-12)
     s3, q3 = geometry.covariance_to_scale_rotation(torch.from_numpy(cov))
     np.testing.assert_allclose(geometry.build_covariance(s3, q3).numpy(), cov, rtol=1e-9, atol=1e-12)
+    s4, q4 = geometry.covariance_to_scale_rotation(torch.from_numpy(cov).float())
+    assert s4.dtype == q4.dtype == torch.float32
 
     poses = square_cameras(3).c2w
     geometry.check_rigid(poses)

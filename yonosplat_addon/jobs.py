@@ -244,8 +244,9 @@ class JobOperator:
             return {"PASS_THROUGH"}
         finished = job.poll()
         context.window_manager.progress_update(job.fraction)
-        context.workspace.status_text_set(
-            f"YoNoSplat: {job.status_text()}" + ("  (Esc to cancel)" if job.cancellable else ""))
+        if context.workspace is not None:
+            context.workspace.status_text_set(
+                f"YoNoSplat: {job.status_text()}" + ("  (Esc to cancel)" if job.cancellable else ""))
         self.job_progress(context, job)
         for window in context.window_manager.windows:
             for area in window.screen.areas:

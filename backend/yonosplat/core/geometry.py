@@ -85,14 +85,16 @@ def build_covariance(scales, quats):
 
 def covariance_to_scale_rotation(cov):
     """(..., 3, 3) covariances -> standard deviations (..., 3) and wxyz rotations (..., 4)
-    with cov = R diag(s^2) R^T. Eigen-decomposition in float64; the eigenvector frame
-    is made right-handed so that it is a rotation."""
+    with cov = R diag(s^2) R^T. Eigen-decomposition in float64 (numpy answers in float64,
+    tensors in their own dtype); the eigenvector frame is made right-handed so that it
+    is a rotation."""
     xp = namespace(cov)
     c = as_float64(cov)
     evals, evecs = xp.linalg.eigh(0.5 * (c + c.swapaxes(-1, -2)))
     sign = xp.where(xp.linalg.det(evecs) < 0, -1.0, 1.0)
     evecs = xp.concatenate([evecs[..., :2], evecs[..., 2:] * sign[..., None, None]], -1)
-    return xp.sqrt(xp.clip(evals, 0.0, None)), matrix_to_quat(evecs)
+    scales, quats = xp.sqrt(xp.clip(evals, 0.0, None)), matrix_to_quat(evecs)
+    return (scales, quats) if xp is np else (scales.to(cov.dtype), quats.to(cov.dtype))
 
 
 def invert_rigid(mat):
@@ -121,7 +123,8 @@ def max_pairwise_distance(c2w):
     xp = namespace(c2w)
     centres = c2w[..., :3, 3]
     offsets = centres[..., :, None, :] - centres[..., None, :, :]
-    return xp.amax(xp.sqrt((offsets * offsets).sum(-1)), (-2, -1))
+    # Clamped: each camera's zero distance to itself would give sqrt a NaN gradient.
+    return xp.amax(xp.sqrt(xp.clip((offsets * offsets).sum(-1), 1e-30, None)), (-2, -1))
 
 
 def normalize_poses(c2w, eps: float = 1e-6):
