@@ -4,10 +4,12 @@
     .venv/bin/python benchmarks/bench_render.py --quick    # smaller sizes, for a smoke test
 
 Writes benchmarks/results/render[.threadsN].json and .md. Measures:
-  * rasterize at 224x224, one camera, 50k and 300k Gaussians: forward, and forward+backward
+  * the PyTorch rasterizer (backend="torch"; the compiled one is in bench_cpu_rasterizer.py)
+    at 224x224, one camera, 50k and 300k Gaussians: forward, and forward+backward
     (gradients for means, scales, quats, opacities, SH);
   * PLY write and read of 1M Gaussians (SH degree 0 as YoNoSplat outputs, and degree 3);
-  * frames per second of `yonosplat render`'s frame loop on a 1M-Gaussian PLY at 512x512.
+  * frames per second of `yonosplat render`'s frame loop on a 1M-Gaussian PLY at 512x512
+    (with the backend the command picks: "auto").
 
 The scene imitates a feedforward prediction: Gaussians spread through the view frustum
 at depths 2..5, each about one pixel across (scale = depth / focal), random orientation,
@@ -65,15 +67,15 @@ def bench_rasterize(n: int, size: int, repeats: int) -> dict:
 
     def forward():
         with torch.no_grad():
-            rasterize(means, quats, scales, opacities, sh, viewmat, K, size, size, sh_degree=1)
+            rasterize(means, quats, scales, opacities, sh, viewmat, K, size, size, sh_degree=1, backend="torch")
 
     def forward_backward():
-        colours, alphas, depths = rasterize(*params, viewmat, K, size, size, sh_degree=1)
+        colours, alphas, depths = rasterize(*params, viewmat, K, size, size, sh_degree=1, backend="torch")
         (colours.mean() + alphas.mean() + 0.01 * depths.mean()).backward()
 
     forward()  # warm-up (first calls allocate)
     with torch.no_grad():
-        _, alphas, _ = rasterize(means, quats, scales, opacities, sh, viewmat, K, size, size, sh_degree=1)
+        _, alphas, _ = rasterize(means, quats, scales, opacities, sh, viewmat, K, size, size, sh_degree=1, backend="torch")
     return {
         "gaussians": n, "width": size, "height": size, "cameras": 1,
         "forward_s": timed(forward, repeats), "forward_backward_s": timed(forward_backward, repeats),
