@@ -161,8 +161,8 @@ def test_cameras_resize_subset_and_axes():
     np.testing.assert_array_equal(half.K[:, 2], [[0, 0, 1]] * 3)
     assert cameras[1].names == ["cam1"] and len(cameras[[0, 2]]) == 2
     assert (cameras.fit_within(20).sizes == [20, 15]).all()
-    back = Cameras.from_opengl(cameras.c2w_opengl(), cameras.K, cameras.sizes)
-    np.testing.assert_allclose(back.c2w, cameras.c2w)
+    same = Cameras.of_size(cameras.c2w, cameras.K, 40, 30)
+    np.testing.assert_array_equal(same.sizes, cameras.sizes)
     with pytest.raises(InputError, match="cameras need"):
         Cameras(cameras.c2w, cameras.K[:2], cameras.sizes)
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from yonosplat.core.geometry import OPENCV_TO_OPENGL  # flips y and z: OpenCV camera <-> Blender camera
+from yonosplat.core.geometry import opencv_to_opengl  # flips y and z: OpenCV camera <-> Blender camera
 from yonosplat.errors import InputError
 
 # The Z-up option: maps the OpenCV world (x right, y down, z forward of camera 0) to
@@ -57,7 +57,7 @@ class BlenderCameraSettings:
 
 def opencv_c2w_to_blender_matrix(c2w: np.ndarray) -> np.ndarray:
     """OpenCV camera-to-world (4x4) -> Blender camera ``matrix_world``."""
-    return _as_4x4(c2w, "c2w") @ OPENCV_TO_OPENGL
+    return opencv_to_opengl(_as_4x4(c2w, "c2w"))
 
 
 def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
@@ -67,7 +67,7 @@ def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
     if np.any(lengths < 1e-12):
         raise InputError("camera matrix_world has a zero scale axis; reset the camera's scale to 1")
     m[:3, :3] /= lengths
-    return m @ OPENCV_TO_OPENGL
+    return opencv_to_opengl(m)
 
 
 def intrinsics_to_blender(

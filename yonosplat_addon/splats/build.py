@@ -108,8 +108,8 @@ def _add_attribute(mesh, name: str, data_type: str, field: str, values: np.ndarr
 
 def checked_arrays(scene: GaussianScene) -> dict:
     """The scene's fields as float32 arrays of consistent shapes, or an InputError that says which is wrong."""
-    arrays = {name: np.asarray(value, dtype=np.float32) for name, value in scene.to_numpy().arrays().items()
-              if name in GaussianScene.PER_GAUSSIAN}
+    flat = scene.to_numpy()
+    arrays = {name: getattr(flat, name) for name in GaussianScene.PER_GAUSSIAN}
     arrays["opacities"] = arrays["opacities"].reshape(-1)
     count = arrays["means"].shape[0] if arrays["means"].ndim == 2 else -1
     expected = {"means": (count, 3), "scales": (count, 3), "rotations": (count, 4), "opacities": (count,)}

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from .arrays import is_tensor, namespace, to_numpy, to_tensor
-from .geometry import OPENCV_TO_OPENGL, invert_rigid, opencv_to_opengl
+from .arrays import is_tensor, namespace, to_tensor
+from .geometry import invert_rigid
 
 
 @dataclass
@@ -36,10 +36,9 @@ class Cameras:
             raise InputError(f"cameras: {len(self.names)} names for {v} cameras")
 
     @classmethod
-    def from_opengl(cls, c2w_opengl, K, sizes, names=()) -> "Cameras":
-        """From OpenGL / Blender / nerfstudio camera axes (y up, looking down -z)."""
-        return cls(np.asarray(c2w_opengl, dtype=np.float64) @ OPENCV_TO_OPENGL, np.asarray(K, dtype=np.float64),
-                   np.asarray(sizes, dtype=np.int64), list(names))
+    def of_size(cls, c2w, K, width: int, height: int) -> "Cameras":
+        """Cameras that all see ``width`` x ``height`` images (what one render call needs)."""
+        return cls(c2w, K, np.tile([int(width), int(height)], (c2w.shape[0], 1)))
 
     def __len__(self) -> int:
         return int(self.c2w.shape[0])
@@ -62,10 +61,6 @@ class Cameras:
     def w2c(self):
         """(V, 4, 4) world-to-camera (gsplat's viewmats)."""
         return invert_rigid(self.c2w)
-
-    def c2w_opengl(self):
-        """(V, 4, 4) camera-to-world in OpenGL / Blender / nerfstudio axes."""
-        return opencv_to_opengl(self.c2w)
 
     def resized(self, width: int, height: int) -> "Cameras":
         """The same cameras seeing images of ``width`` x ``height`` pixels (K's rows rescaled)."""
@@ -93,6 +88,3 @@ class Cameras:
 
     def to_torch(self, device=None, dtype=None) -> "Cameras":
         return dataclasses.replace(self, c2w=to_tensor(self.c2w, device, dtype), K=to_tensor(self.K, device, dtype))
-
-    def to_numpy(self, dtype=np.float64) -> "Cameras":
-        return dataclasses.replace(self, c2w=to_numpy(self.c2w, dtype), K=to_numpy(self.K, dtype))

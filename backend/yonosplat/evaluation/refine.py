@@ -50,9 +50,8 @@ def render_at(scene: GaussianScene, c2w: Tensor, K: Tensor, width: int, height: 
     Gaussians outside ``depth_range`` (near, far) in camera z are not drawn."""
     from ..render import render
 
-    sizes = np.tile([int(width), int(height)], (c2w.shape[0], 1))
-    return render(scene, Cameras(c2w, K, sizes), background=background, near_plane=float(depth_range[0]),
-                  far_plane=float(depth_range[1])).colors
+    return render(scene, Cameras.of_size(c2w, K, width, height), background=background,
+                  near_plane=float(depth_range[0]), far_plane=float(depth_range[1])).colors
 
 
 def _skew(w: Tensor) -> Tensor:

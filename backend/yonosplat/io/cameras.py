@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from ..core import Cameras
-from ..core.geometry import OPENCV_TO_OPENGL, check_rigid, matrix_to_quat, quat_to_matrix
+from ..core.geometry import check_rigid, matrix_to_quat, opencv_to_opengl, quat_to_matrix
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import require_finite
@@ -98,7 +98,7 @@ def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
         check_rigid(matrix, where)
         frames.append(CameraFrame(
             file_path=str(frame["file_path"]),
-            c2w=matrix @ OPENCV_TO_OPENGL,
+            c2w=opencv_to_opengl(matrix),
             K=K,
             width=width,
             height=height,
@@ -174,7 +174,7 @@ def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, s
         meta.update(intr[0])
     frames = []
     for i, name in enumerate(file_paths):
-        frame = {"file_path": str(name), "transform_matrix": (c2w[i] @ OPENCV_TO_OPENGL).tolist()}
+        frame = {"file_path": str(name), "transform_matrix": opencv_to_opengl(c2w[i]).tolist()}
         if not shared:
             frame.update(intr[i])
         if frame_extras is not None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -36,8 +35,7 @@ def render_views(scene: GaussianScene, c2w: Tensor, intrinsics: Tensor, height: 
     """Render one scene at cameras c2w (T, 4, 4) with normalised intrinsics (T, 3, 3) -> (T, 3, H, W)."""
     from ..render import render
 
-    cameras = Cameras(c2w.float(), denormalize_intrinsics(intrinsics.float(), width, height),
-                      np.tile([width, height], (c2w.shape[0], 1)))
+    cameras = Cameras.of_size(c2w.float(), denormalize_intrinsics(intrinsics.float(), width, height), width, height)
     return render(scene, cameras, near_plane=near).colors.permute(0, 3, 1, 2)
 
 
