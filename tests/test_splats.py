@@ -270,9 +270,9 @@ def test_cycles_render_matches_brute_force_splatting(fidelity):
 
 
 def test_cycles_render_matches_backend_rasterizer(fidelity):
-    torch = pytest.importorskip("torch")
-    render = pytest.importorskip("yonosplat.render")
-    sh = pytest.importorskip("yonosplat.render.sh")
+    import torch  # .venv has both; a missing one must fail the test, not skip it
+    from yonosplat import render
+    from yonosplat.core import sh
     means, _, scene, _, w2c, K, directions = _fidelity_reference(fidelity)
     from scipy.spatial.transform import Rotation
 
