@@ -22,6 +22,12 @@ sys.path.insert(0, str(REPO / "backend"))
 from yonosplat.io.formats import read_splats, write_splats  # noqa: E402
 from yonosplat.io.ply import GaussianScene  # noqa: E402
 
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_model import cpu_name  # noqa: E402
+
+# Issue 15's targets for 1M SH-3 splats: (write, read) seconds at most.
+TARGETS = {".compressed.ply": (1.0, 1.0), ".spz": (2.0, 1.0)}
+
 
 def scene(count: int) -> GaussianScene:
     rng = np.random.default_rng(0)
@@ -61,17 +67,20 @@ def main() -> None:
     for row in rows:
         row["size_vs_ply"] = row["bytes"] / ply_bytes
     result = {"count": args.count, "sh_degree": 3, "repeats": args.repeats, "load_average": os.getloadavg(),
-              "cpus": os.cpu_count(), "rows": rows}
+              "cpus": os.cpu_count(), "cpu": cpu_name(), "rows": rows}
     out = REPO / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / "formats.json").write_text(json.dumps(result, indent=1))
     lines = [f"# Splat formats: {args.count:,} Gaussians, SH degree 3", "",
-             f"Median of {args.repeats} runs on {os.cpu_count()} cores, load average {result['load_average'][0]:.2f} "
-             "at the end. Written by `benchmarks/bench_formats.py`. .splat keeps no SH (it writes the base colour).",
-             "", "| Format | Write (s) | Read (s) | Size (MiB) | Size vs PLY |", "|---|---|---|---|---|"]
+             f"Median of {args.repeats} runs on {os.cpu_count()} cores ({result['cpu']}), load average "
+             f"{result['load_average'][0]:.2f} at the end. Written by `benchmarks/bench_formats.py`. .splat keeps no "
+             "SH (it writes the base colour). Targets are issue 15's.",
+             "", "| Format | Write (s) | Read (s) | Target write / read (s) | Size (MiB) | Size vs PLY |",
+             "|---|---|---|---|---|---|"]
     for row in rows:
-        lines.append(f"| {row['format']} | {row['write_s']:.2f} | {row['read_s']:.2f} | {row['bytes'] / 2**20:.1f} | "
-                     f"{row['size_vs_ply']:.2f} |")
+        target = "{:.0f} / {:.0f}".format(*TARGETS[row["format"]]) if row["format"] in TARGETS else "-"
+        lines.append(f"| {row['format']} | {row['write_s']:.2f} | {row['read_s']:.2f} | {target} | "
+                     f"{row['bytes'] / 2**20:.1f} | {row['size_vs_ply']:.2f} |")
     (out / "formats.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

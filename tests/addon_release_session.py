@@ -188,8 +188,11 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
                                           ("blender_ply", bpy.ops.wm.ply_import, source)):
                 before = _snapshot()
                 operator(filepath=str(path))
-                attributes = _attributes(new_objects(before)[0])
+                theirs = new_objects(before)[0]
+                attributes = _attributes(theirs)
                 np.savez(out / f"{label}.npz", **{name: values for name, (_, values) in attributes.items()})
+                select_only(theirs)  # Blender's own splat objects go out through our export too
+                bpy.ops.yonosplat.export_ply(filepath=str(out / f"{label}_exported.ply"))
         return record
 
     @scenario("cameras_round_trip")

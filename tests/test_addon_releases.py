@@ -220,6 +220,11 @@ def test_blenders_spz_importer_reads_our_spz_as_its_ply_importer_reads_the_sourc
     for key in ("means", "scales", "opacities", "sh"):
         np.testing.assert_allclose(got[key], decoded[key], atol=2e-5, err_msg=key)
     np.testing.assert_allclose(_covariances(got), _covariances(decoded), atol=1e-7)  # quaternion signs may differ
+    # Our export of Blender's SPZ object writes what Blender holds, in world space.
+    exported = _read(release["_out"] / "blender_spz_exported.ply")
+    for key in ("means", "scales", "opacities", "sh"):
+        np.testing.assert_allclose(exported[key], decoded[key], atol=2e-5, err_msg=f"export of Blender's SPZ: {key}")
+    np.testing.assert_allclose(_covariances(exported), _covariances(decoded), atol=1e-7)
     # ... which, turned back into the PLY's frame, lie within SPZ's quantisation of what its
     # PLY importer makes of the source.
     back = transform_gaussians(got, np.linalg.inv(turn))

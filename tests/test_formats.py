@@ -104,6 +104,48 @@ def test_round_trip_stays_within_the_formats_quantisation(tmp_path, extension):
     check_within(errors(back, source), extension, extension)
 
 
+@pytest.mark.parametrize("extension", [".spz", ".compressed.ply"])
+def test_files_and_readings_do_not_depend_on_the_row_blocks(tmp_path, monkeypatch, extension):
+    """The formats encode and decode in row blocks on several threads: blocks of 512 splats
+    (compressed PLY's 256-splat chunks two to a block, the last one partial) give the same
+    bytes and the same arrays as one block for the whole scene."""
+    from yonosplat.io import parallel
+
+    original = scene(count=3000 - 37)
+    files = {}
+    for rows in (1 << 20, 512):
+        monkeypatch.setattr(parallel, "BLOCK_ROWS", rows)
+        files[rows] = tmp_path / f"blocks{rows}{extension}"
+        write_splats(files[rows], original)
+    assert files[512].read_bytes() == files[1 << 20].read_bytes()
+    many_blocks = arrays_of(read_splats(files[512]))  # BLOCK_ROWS is still 512 here
+    monkeypatch.setattr(parallel, "BLOCK_ROWS", 1 << 20)
+    one_block = arrays_of(read_splats(files[512]))
+    for name, values in one_block.items():
+        np.testing.assert_array_equal(many_blocks[name], values, err_msg=name)
+    assert len(parallel.row_blocks(len(original.means), 512, multiple=256)) == 6
+
+
+def test_row_blocks_cover_every_row_once_and_raise_the_first_error():
+    from yonosplat.io.parallel import for_row_blocks, row_blocks
+
+    assert row_blocks(1000, 300, multiple=256) == [(0, 256), (256, 512), (512, 768), (768, 1000)]
+    assert row_blocks(0) == []
+    seen = np.zeros(10_000, dtype=int)
+
+    def mark(lo, hi):
+        seen[lo:hi] += 1
+
+    for_row_blocks(len(seen), mark, rows=999, workers=4)
+    assert (seen == 1).all()
+
+    def fail(lo, hi):
+        raise InputError(f"block {lo}")
+
+    with pytest.raises(InputError, match="block"):
+        for_row_blocks(5000, fail, rows=1000, workers=2)
+
+
 def test_splat_drops_sh_and_says_so(tmp_path):
     report = write_splats(tmp_path / "s.splat", scene(degree=2))
     assert "SH degree 2 bands dropped" in report["quantised"]

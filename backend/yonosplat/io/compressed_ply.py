@@ -23,6 +23,7 @@ from ..errors import InputError
 from ..core.sh import SH_C0
 from .atomic import atomic_write
 from .checks import read_input_file
+from .parallel import for_row_blocks
 from .ply import GaussianScene, parse_ply_header
 
 CHUNK = 256
@@ -31,6 +32,8 @@ CHUNK_PROPERTIES = ("min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
                     "min_r", "min_g", "min_b", "max_r", "max_g", "max_b")
 VERTEX_PROPERTIES = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
 _ROTATION_SCALE = np.sqrt(2.0) * 0.5  # the three smaller components lie in [-1/sqrt2, 1/sqrt2]
+# An SH byte's value: the centre of its 1/256 bucket of [-4, 4], with 0 and 255 at the ends.
+_SH_OF_BYTE = ((np.r_[0.0, (np.arange(1, 255) + 0.5) / 256.0, 1.0] - 0.5) * 8.0).astype(np.float32)
 
 
 def is_compressed_ply(header_text: str) -> bool:
@@ -64,17 +67,9 @@ def _pack_11_10_11(unit: np.ndarray) -> np.ndarray:
     return (_unorm(unit[:, 0], 11) << 21) | (_unorm(unit[:, 1], 10) << 11) | _unorm(unit[:, 2], 11)
 
 
-def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
-    """Write ``scene`` as a compressed PLY (atomically); returns what was quantised."""
-    n = scene.num_gaussians
-    if n == 0:
-        raise InputError(f"{path}: there are no Gaussians to write; a compressed PLY needs at least one")
-    means = np.asarray(scene.means, dtype=np.float64)
-    log_scales = np.clip(np.log(np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-30)), -20.0, 20.0)
-    colours = np.asarray(scene.sh[:, 0], dtype=np.float64) * SH_C0 + 0.5
-    bounds = [_chunk_bounds(values, n) for values in (means, log_scales, colours)]
-
-    quats = np.asarray(scene.rotations, dtype=np.float64)
+def _pack_rotations(quats: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions -> uint32: the largest component's index in the top 2 bits, then
+    the other three (sign-normalised so the largest is positive) in 10 bits each."""
     quats = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
     largest = np.argmax(np.abs(quats), axis=1)
     quats *= np.where(np.take_along_axis(quats, largest[:, None], 1) < 0, -1.0, 1.0)
@@ -82,31 +77,50 @@ def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
     for i in range(4):
         field = _unorm(quats[:, i] * _ROTATION_SCALE + 0.5, 10)
         rotation = np.where(largest != i, (rotation << 10) | field, rotation)
+    return rotation
 
-    colour_unit = _unit_in_chunk(colours, *bounds[2])
-    colour = ((_unorm(colour_unit[:, 0], 8) << 24) | (_unorm(colour_unit[:, 1], 8) << 16)
-              | (_unorm(colour_unit[:, 2], 8) << 8) | _unorm(np.asarray(scene.opacities, dtype=np.float64), 8))
-    vertex = np.stack([_pack_11_10_11(_unit_in_chunk(means, *bounds[0])), rotation,
-                       _pack_11_10_11(_unit_in_chunk(log_scales, *bounds[1])), colour], axis=1).astype("<u4")
-    chunks = np.concatenate([bounds[0][0], bounds[0][1], bounds[1][0], bounds[1][1], bounds[2][0], bounds[2][1]],
-                            axis=1).astype("<f4")
 
+def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
+    """Write ``scene`` as a compressed PLY (atomically); returns what was quantised."""
+    n = scene.num_gaussians
+    if n == 0:
+        raise InputError(f"{path}: there are no Gaussians to write; a compressed PLY needs at least one")
     rest_count = 3 * (scene.sh.shape[1] - 1)
+    chunks = np.empty((-(-n // CHUNK), len(CHUNK_PROPERTIES)), dtype="<f4")
+    vertex = np.empty((n, len(VERTEX_PROPERTIES)), dtype="<u4")
+    sh_bytes = np.empty((n, rest_count), dtype=np.uint8)
+
+    def encode(lo: int, hi: int) -> None:  # lo is a chunk boundary, so blocks hold whole chunks
+        rows = hi - lo
+        means = np.asarray(scene.means[lo:hi], dtype=np.float64)
+        log_scales = np.clip(np.log(np.maximum(np.asarray(scene.scales[lo:hi], dtype=np.float64), 1e-30)), -20.0, 20.0)
+        colours = np.asarray(scene.sh[lo:hi, 0], dtype=np.float64) * SH_C0 + 0.5
+        bounds = [_chunk_bounds(values, rows) for values in (means, log_scales, colours)]
+        colour_unit = _unit_in_chunk(colours, *bounds[2])
+        vertex[lo:hi, 0] = _pack_11_10_11(_unit_in_chunk(means, *bounds[0]))
+        vertex[lo:hi, 1] = _pack_rotations(np.asarray(scene.rotations[lo:hi], dtype=np.float64))
+        vertex[lo:hi, 2] = _pack_11_10_11(_unit_in_chunk(log_scales, *bounds[1]))
+        vertex[lo:hi, 3] = ((_unorm(colour_unit[:, 0], 8) << 24) | (_unorm(colour_unit[:, 1], 8) << 16)
+                            | (_unorm(colour_unit[:, 2], 8) << 8)
+                            | _unorm(np.asarray(scene.opacities[lo:hi], dtype=np.float64), 8))
+        chunks[lo // CHUNK: -(-hi // CHUNK)] = np.concatenate([bound for pair in bounds for bound in pair], axis=1)
+        if rest_count:  # channel-major, as f_rest is ordered
+            rest = np.asarray(scene.sh[lo:hi, 1:], dtype=np.float32).transpose(0, 2, 1).reshape(rows, rest_count)
+            scaled = rest * np.float32(256.0 / 8.0) + np.float32(128.0)
+            sh_bytes[lo:hi] = np.clip(np.trunc(scaled, out=scaled), 0, 255, out=scaled)
+
+    for_row_blocks(n, encode, multiple=CHUNK)
+
     header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (compressed PLY)",
               f"element chunk {len(chunks)}", *(f"property float {p}" for p in CHUNK_PROPERTIES),
               f"element vertex {n}", *(f"property uint {p}" for p in VERTEX_PROPERTIES)]
-    sh_bytes = b""
     if rest_count:
-        rest = np.asarray(scene.sh[:, 1:], dtype=np.float32).transpose(0, 2, 1).reshape(n, rest_count)  # f_rest order
-        scaled = rest * np.float32(256.0 / 8.0) + np.float32(128.0)
-        sh_bytes = np.clip(np.trunc(scaled, out=scaled), 0, 255, out=scaled).astype(np.uint8).tobytes()
         header += [f"element sh {n}", *(f"property uchar f_rest_{i}" for i in range(rest_count))]
     header.append("end_header")
     with atomic_write(path, "wb") as handle:
         handle.write(("\n".join(header) + "\n").encode("ascii"))
-        handle.write(chunks.tobytes())
-        handle.write(vertex.tobytes())
-        handle.write(sh_bytes)
+        for table in (chunks, vertex, sh_bytes):
+            handle.write(memoryview(table).cast("B"))
     return {"format": "compressed PLY", "quantised": "positions and log scales to 11/10/11 bits within each chunk "
             "of 256, colours and opacities to 8 bits, rotations to 10 bits a component, SH to 8 bits"}
 
@@ -143,42 +157,7 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
     if len(chunk) != -(-n // CHUNK):
         raise InputError(f"{path}: {len(chunk)} chunks for {n:,} splats; a compressed PLY has one chunk per "
                          f"{CHUNK} splats ({-(-n // CHUNK)} here); the file is corrupt")
-    def per_splat(values: np.ndarray) -> np.ndarray:  # a chunk's value for each of its splats
-        return np.repeat(values.astype(np.float64), CHUNK)[:n]
-
-    def lerp(prefix: str, packed):  # 11/10/11 bits: x at bit 21, y at 11, z at 0
-        out = np.empty((n, 3))
-        for column, (axis, width, at) in enumerate(zip("xyz", (11, 10, 11), (21, 11, 0))):
-            low = per_splat(chunk[f"min_{prefix}{axis}"])
-            high = per_splat(chunk[f"max_{prefix}{axis}"])
-            unit = ((packed >> at) & ((1 << width) - 1)) / float((1 << width) - 1)
-            out[:, column] = low + (high - low) * unit
-        return out
-
-    means = lerp("", vertex["packed_position"].astype(np.uint32))
-    log_scales = lerp("scale_", vertex["packed_scale"].astype(np.uint32))
-
-    rotation = vertex["packed_rotation"].astype(np.uint32)
-    largest = rotation >> 30
-    quats = np.zeros((n, 4))
-    rest = rotation.copy()
-    for i in (3, 2, 1, 0):
-        take = largest != i
-        quats[:, i] = np.where(take, ((rest & 1023) / 1023.0 - 0.5) / _ROTATION_SCALE, 0.0)
-        rest = np.where(take, rest >> 10, rest)
-    quats[np.arange(n), largest] = np.sqrt(np.maximum(0.0, 1.0 - np.sum(quats * quats, axis=1)))
-
-    packed = vertex["packed_color"].astype(np.uint32)
-    unit = np.stack([(packed >> s) & 255 for s in (24, 16, 8)], axis=1) / 255.0
-    names = [p for p, _ in by_name["chunk"][1]]
-    if "min_r" in names:
-        low = np.stack([per_splat(chunk[f"min_{c}"]) for c in "rgb"], axis=1)
-        high = np.stack([per_splat(chunk[f"max_{c}"]) for c in "rgb"], axis=1)
-        unit = low + (high - low) * unit
-    opacities = (packed & 255) / 255.0
-
-    coefficients = 1
-    sh_rest = None
+    coefficients, sh_table = 1, None
     if "sh" in tables:
         sh_table = tables["sh"]
         count = len(sh_table.dtype.names)
@@ -188,12 +167,50 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
         if sh_table.dtype.names != tuple(f"f_rest_{i}" for i in range(count)) or sh_table.dtype.itemsize != count:
             raise InputError(f"{path}: the 'sh' element must hold uchar f_rest_0 .. f_rest_{count - 1} in order")
         coefficients = count // 3 + 1
-        byte_value = ((np.r_[0.0, (np.arange(1, 255) + 0.5) / 256.0, 1.0] - 0.5) * 8.0).astype(np.float32)
-        values = byte_value[sh_table.view(np.uint8).reshape(n, count)]
-        sh_rest = values.reshape(n, 3, coefficients - 1).transpose(0, 2, 1)
-    sh = np.empty((n, coefficients, 3), dtype=np.float32)
-    sh[:, 0] = (unit - 0.5) / SH_C0
-    if sh_rest is not None:
-        sh[:, 1:] = sh_rest
-    return GaussianScene(means=means.astype(np.float32), scales=np.exp(log_scales).astype(np.float32),
-                         rotations=quats.astype(np.float32), opacities=opacities.astype(np.float32), sh=sh)
+        sh_table = sh_table.view(np.uint8).reshape(n, count)
+    has_colour_bounds = "min_r" in [p for p, _ in by_name["chunk"][1]]
+    scene = GaussianScene(means=np.empty((n, 3), np.float32), scales=np.empty((n, 3), np.float32),
+                          rotations=np.empty((n, 4), np.float32), opacities=np.empty(n, np.float32),
+                          sh=np.empty((n, coefficients, 3), np.float32))
+
+    def decode(lo: int, hi: int) -> None:  # lo is a chunk boundary
+        rows = hi - lo
+        block, chunk_rows = vertex[lo:hi], chunk[lo // CHUNK: -(-hi // CHUNK)]
+
+        def per_splat(name: str) -> np.ndarray:  # a chunk's value for each of its splats
+            return np.repeat(chunk_rows[name].astype(np.float64), CHUNK)[:rows]
+
+        def lerp(prefix: str, packed, out):  # 11/10/11 bits: x at bit 21, y at 11, z at 0
+            for column, (axis, width, at) in enumerate(zip("xyz", (11, 10, 11), (21, 11, 0))):
+                low, high = per_splat(f"min_{prefix}{axis}"), per_splat(f"max_{prefix}{axis}")
+                unit = ((packed >> at) & ((1 << width) - 1)) / float((1 << width) - 1)
+                out[:, column] = low + (high - low) * unit
+            return out
+
+        lerp("", block["packed_position"].astype(np.uint32), scene.means[lo:hi])
+        scene.scales[lo:hi] = np.exp(lerp("scale_", block["packed_scale"].astype(np.uint32), np.empty((rows, 3))))
+
+        rest = block["packed_rotation"].astype(np.uint32)
+        largest = rest >> 30
+        quats = np.zeros((rows, 4))
+        for i in (3, 2, 1, 0):  # the last component written sits in the lowest bits
+            take = largest != i
+            quats[:, i] = np.where(take, ((rest & 1023) / 1023.0 - 0.5) / _ROTATION_SCALE, 0.0)
+            rest = np.where(take, rest >> 10, rest)
+        quats[np.arange(rows), largest] = np.sqrt(np.maximum(0.0, 1.0 - np.sum(quats * quats, axis=1)))
+        scene.rotations[lo:hi] = quats
+
+        packed = block["packed_color"].astype(np.uint32)
+        unit = np.stack([(packed >> shift) & 255 for shift in (24, 16, 8)], axis=1) / 255.0
+        if has_colour_bounds:
+            low = np.stack([per_splat(f"min_{c}") for c in "rgb"], axis=1)
+            high = np.stack([per_splat(f"max_{c}") for c in "rgb"], axis=1)
+            unit = low + (high - low) * unit
+        scene.opacities[lo:hi] = (packed & 255) / 255.0
+        scene.sh[lo:hi, 0] = (unit - 0.5) / SH_C0
+        if sh_table is not None:
+            values = _SH_OF_BYTE[sh_table[lo:hi]]
+            scene.sh[lo:hi, 1:] = values.reshape(rows, 3, coefficients - 1).transpose(0, 2, 1)
+
+    for_row_blocks(n, decode, multiple=CHUNK)
+    return scene

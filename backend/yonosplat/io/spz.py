@@ -17,7 +17,6 @@ This module writes version 3 (gzip: read by every SPZ reader) and reads 2 to 4.
 
 from __future__ import annotations
 
-import gzip
 import os
 import struct
 import zlib
@@ -29,6 +28,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_write
 from .checks import read_input_file, require_finite
+from .parallel import for_row_blocks
 from ..core import GaussianScene
 
 MAGIC = 0x5053474E  # "NGSP" little endian
@@ -52,6 +52,15 @@ def _u8(values: np.ndarray) -> np.ndarray:
     return np.clip(np.round(values), 0, 255).astype(np.uint8)
 
 
+def _bucket_table(bits: int) -> np.ndarray:
+    """Byte -> the centre of its bucket of 2^(8 - bits) values (clamped to 255)."""
+    bucket = 1 << (8 - bits)
+    return np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
+
+
+_SH1_BUCKET, _SH_REST_BUCKET = _bucket_table(SH1_BITS), _bucket_table(SH_REST_BITS)
+
+
 def _sh_bytes(rest: np.ndarray) -> np.ndarray:
     """(N, K-1, 3) SH coefficients (PLY axes) -> SPZ bytes: the RUB sign, 8 bits, then the centre
     of a bucket of 2^(8 - bits) (degree 1 keeps SH1_BITS, the rest SH_REST_BITS; 0 stays exact)."""
@@ -61,10 +70,8 @@ def _sh_bytes(rest: np.ndarray) -> np.ndarray:
     np.clip(scaled, -128.0, 127.0, out=scaled)
     scaled += 128.0
     byte = scaled.astype(np.uint8)
-    for bits, band in ((SH1_BITS, byte[:, :3]), (SH_REST_BITS, byte[:, 3:])):
-        bucket = 1 << (8 - bits)
-        to_bucket = np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
-        band[...] = to_bucket[band]
+    byte[:, :3] = _SH1_BUCKET[byte[:, :3]]
+    byte[:, 3:] = _SH_REST_BUCKET[byte[:, 3:]]
     return byte
 
 
@@ -124,31 +131,34 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
     n = scene.num_gaussians
     degree = scene.sh_degree
     means = np.asarray(scene.means, dtype=np.float64) * _FLIP_POSITION
-    extent = float(np.abs(means).max()) if n else 0.0
+    extent = float(np.abs(means).max()) if n else 0.0  # the RUB positions are read block by block below
     fractional_bits = MAX_FRACTIONAL_BITS
     while fractional_bits > 0 and extent * (1 << fractional_bits) >= (1 << 23) - 1:
         fractional_bits -= 1
     if extent * (1 << fractional_bits) >= (1 << 23) - 1:
         raise InputError(f"{path}: a position reaches {extent:g}, beyond what SPZ's 24-bit fixed point holds "
                          f"({(1 << 23) - 1:,} units); scale the scene down first")
-    fixed = np.round(means * (1 << fractional_bits)).astype(np.int64) & 0xFFFFFF
-    positions = fixed.astype("<u4").view(np.uint8).reshape(n, 3, 4)[:, :, :3]
-
-    opacities = np.asarray(scene.opacities, dtype=np.float64)
-    alphas = _u8(opacities * 255.0)
-    colors = _u8(np.asarray(scene.sh[:, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
-    log_scales = np.log(np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-30))
-    scales = _u8((log_scales + 10.0) * 16.0)
-    w, x, y, z = np.asarray(scene.rotations, dtype=np.float64).T
-    xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
-    xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
-    rotations = _encode_smallest_three(xyzw)
-    sh = _sh_bytes(scene.sh[:, 1:])
-
     header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
-    body = b"".join(np.ascontiguousarray(a).tobytes() for a in (positions, alphas, colors, scales, rotations, sh))
+    stream = np.empty(len(header) + sum(_stream_sizes(n, degree, 4)), dtype=np.uint8)
+    stream[: len(header)] = np.frombuffer(header, dtype=np.uint8)
+    positions, alphas, colors, scales, rotations, sh = _stream_views(stream[len(header):], n, degree, 4)
+
+    def encode(lo: int, hi: int) -> None:
+        fixed = np.round(means[lo:hi] * (1 << fractional_bits)).astype("<i4") & 0xFFFFFF
+        positions[lo:hi] = fixed.view(np.uint8).reshape(hi - lo, 3, 4)[:, :, :3].reshape(hi - lo, 9)
+        alphas[lo:hi] = _u8(np.asarray(scene.opacities[lo:hi], dtype=np.float64) * 255.0)
+        colors[lo:hi] = _u8(np.asarray(scene.sh[lo:hi, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
+        log_scales = np.log(np.maximum(np.asarray(scene.scales[lo:hi], dtype=np.float64), 1e-30))
+        scales[lo:hi] = _u8((log_scales + 10.0) * 16.0)
+        w, x, y, z = np.asarray(scene.rotations[lo:hi], dtype=np.float64).T
+        xyzw = np.stack([x, -y, -z, w], axis=1)  # RDF -> RUB
+        xyzw /= np.maximum(np.linalg.norm(xyzw, axis=1, keepdims=True), 1e-12)
+        rotations[lo:hi] = _encode_smallest_three(xyzw)
+        sh[lo:hi] = _sh_bytes(scene.sh[lo:hi, 1:]).reshape(hi - lo, -1)
+
+    for_row_blocks(n, encode)
     with atomic_write(path, "wb") as handle:
-        handle.write(_gzip(header + body, compression_level))
+        handle.write(_gzip(memoryview(stream), compression_level))
     return {"format": "spz", "quantised": f"positions to 1/{1 << fractional_bits}, colours and opacities to "
             f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH1_BITS}/{SH_REST_BITS} bits"}
 
@@ -160,7 +170,7 @@ def read_spz(path: str | os.PathLike) -> GaussianScene:
     if raw[:4] == b"NGSP":
         return _read_v4(path, raw)
     try:
-        data = gzip.decompress(raw)
+        data = zlib.decompress(raw, wbits=31)  # one gzip member, its CRC checked by zlib
     except (OSError, EOFError, zlib.error) as exc:
         raise InputError(f"{path}: not an SPZ file (neither gzip nor an 'NGSP' header: {exc}); pass a real .spz "
                          f"file or re-export it") from None
@@ -190,9 +200,23 @@ def _check_header(path, magic, version, degree, versions) -> None:
         raise InputError(f"{path}: SH degree {degree} in the header; SPZ holds degrees 0 to 3")
 
 
+def _bytes_per_splat(degree: int, rotation_bytes: int) -> list[int]:
+    """Positions, alpha, colour, scales, rotation, SH: each stream's bytes per splat."""
+    return [9, 1, 3, 3, rotation_bytes, ((degree + 1) ** 2 - 1) * 3]
+
+
 def _stream_sizes(n: int, degree: int, rotation_bytes: int) -> list[int]:
-    coefficients = (degree + 1) ** 2 - 1
-    return [n * 9, n, n * 3, n * 3, n * rotation_bytes, n * coefficients * 3]
+    return [n * width for width in _bytes_per_splat(degree, rotation_bytes)]
+
+
+def _stream_views(data: np.ndarray, n: int, degree: int, rotation_bytes: int) -> list[np.ndarray]:
+    """The attribute streams laid end to end in ``data``, each (n, bytes per splat); alpha (n,)."""
+    views, offset = [], 0
+    for width in _bytes_per_splat(degree, rotation_bytes):
+        views.append(data[offset: offset + n * width].reshape(n, width))
+        offset += n * width
+    views[1] = views[1].reshape(n)
+    return views
 
 
 def _read_v4(path: Path, raw: bytes) -> GaussianScene:
@@ -231,33 +255,41 @@ def _read_v4(path: Path, raw: bytes) -> GaussianScene:
 
 
 def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianScene:
-    positions, alphas, colors, scales, rotations, sh = streams
-    triples = np.zeros((n * 3, 4), dtype=np.uint8)
-    triples[:, :3] = positions.reshape(n * 3, 3)
-    fixed = triples.view("<i4")[:, 0]
-    fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)  # sign extension of 24 bits
-    means = fixed.reshape(n, 3) / float(1 << fractional_bits) * _FLIP_POSITION
-    if rotation_bytes == 4:
-        xyzw = _decode_smallest_three(rotations)
-    else:
-        xyz = rotations.reshape(n, 3) / 127.5 - 1.0
-        xyzw = np.concatenate([xyz, np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz * xyz, axis=1)))[:, None]], axis=1)
-    x, y, z, w = xyzw.T
-    quats = np.stack([w, x, -y, -z], axis=1)  # RUB -> RDF
-    quats /= np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
+    positions, alphas, colors, scales, rotations, sh = (
+        stream.reshape(n, width) for stream, width in zip(streams, _bytes_per_splat(degree, rotation_bytes)))
     coefficients = (degree + 1) ** 2
     # One gather through a table per coefficient (the colour's for band 0; the SH bytes'
     # with the coefficient's RUB -> RDF sign after it) fills the whole (N, K, 3) array.
     tables = np.concatenate([_COLOUR_OF_BYTE[None], _FLIP_SH[: coefficients - 1, None].astype(np.float32)
                              * _SH_OF_BYTE[None]]).ravel()
-    index = np.empty((n, coefficients, 3), dtype=np.uint16)
-    index[:, 0] = colors.reshape(n, 3)
-    index[:, 1:] = sh.reshape(n, coefficients - 1, 3)
-    index += (np.arange(coefficients, dtype=np.uint16) * 256)[None, :, None]
-    out_sh = tables[index]
-    scene = GaussianScene(means=means.astype(np.float32),
-                          scales=np.exp(scales.reshape(n, 3) / 16.0 - 10.0).astype(np.float32),
-                          rotations=quats.astype(np.float32), opacities=(alphas / 255.0).astype(np.float32),
-                          sh=out_sh)
+    table_offsets = (np.arange(coefficients, dtype=np.uint16) * 256)[None, :, None]
+    scene = GaussianScene(means=np.empty((n, 3), np.float32), scales=np.empty((n, 3), np.float32),
+                          rotations=np.empty((n, 4), np.float32), opacities=np.empty(n, np.float32),
+                          sh=np.empty((n, coefficients, 3), np.float32))
+
+    def decode(lo: int, hi: int) -> None:
+        rows = hi - lo
+        triples = np.zeros((rows * 3, 4), dtype=np.uint8)
+        triples[:, :3] = positions[lo:hi].reshape(rows * 3, 3)
+        fixed = triples.view("<i4")[:, 0]
+        fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)  # sign extension of 24 bits
+        scene.means[lo:hi] = fixed.reshape(rows, 3) / float(1 << fractional_bits) * _FLIP_POSITION
+        if rotation_bytes == 4:
+            xyzw = _decode_smallest_three(rotations[lo:hi])
+        else:
+            xyz = rotations[lo:hi] / 127.5 - 1.0
+            xyzw = np.concatenate([xyz, np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz * xyz, axis=1)))[:, None]], axis=1)
+        x, y, z, w = xyzw.T
+        quats = np.stack([w, x, -y, -z], axis=1)  # RUB -> RDF
+        scene.rotations[lo:hi] = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
+        scene.scales[lo:hi] = np.exp(scales[lo:hi] / 16.0 - 10.0)
+        scene.opacities[lo:hi] = alphas[lo:hi, 0] / 255.0
+        index = np.empty((rows, coefficients, 3), dtype=np.uint16)
+        index[:, 0] = colors[lo:hi]
+        index[:, 1:] = sh[lo:hi].reshape(rows, coefficients - 1, 3)
+        index += table_offsets
+        np.take(tables, index, out=scene.sh[lo:hi], mode="clip")  # indices are in range by construction
+
+    for_row_blocks(n, decode)
     require_finite(str(path), "positions", scene.means, item="splat")
     return scene
