@@ -143,6 +143,58 @@ def test_empty_and_invisible_scenes():
     assert torch.equal(means.grad, torch.zeros(1, 3))
 
 
+def test_the_compiled_projection_matches_autograd_through_project():
+    """numba_projection against projection.project on its own: every output, and the gradients
+    of a random loss on means2d, conics and depths at means, covariances and viewmats (Gaussians
+    on screen, beyond the Jacobian's clamp, behind the camera and past the far plane)."""
+    from yonosplat.render.numba_rasterizer import project_numba
+    from yonosplat.render.projection import project
+
+    means, quats, scales, _, _ = random_scene(500, 0, seed=21)
+    means[:40, :2] *= 8.0  # far off screen: the Jacobian is clamped
+    means[40:60, 2] = -means[40:60, 2]  # behind the camera
+    means[60:70, 2] = 50.0  # beyond the far plane
+    covars = build_covariance(scales, quats)
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.7, -0.3, 0.4], [-1.0, 0.5, 1.5]])
+    gen = torch.Generator().manual_seed(3)
+    weights = [torch.randn(3, 500, 2, generator=gen), torch.randn(3, 500, 3, generator=gen),
+               torch.randn(3, 500, generator=gen)]
+    results = {}
+    for name, projector in (("torch", project), ("numba", project_numba)):
+        leaves = [t.clone().requires_grad_(True) for t in (means, covars, viewmats)]
+        proj = projector(*leaves, Ks, width, height, 0.01, 20.0)
+        seen = proj.visible[..., None]
+        loss = sum((torch.where(seen, out, 0) * w).sum() for out, w in
+                   zip((proj.means2d, proj.conics, proj.depths[..., None]), (weights[0], weights[1], weights[2][..., None])))
+        loss.backward()
+        results[name] = (proj, [leaf.grad for leaf in leaves])
+    (ref, ref_grads), (got, grads) = results["torch"], results["numba"]
+    assert torch.equal(got.visible, ref.visible) and 0 < int(ref.visible.sum()) < ref.visible.numel()
+    for field in ("means2d", "conics", "depths", "cov2d", "cam_centres"):
+        a, b = getattr(got, field), getattr(ref, field)
+        mask = ref.visible if field not in ("cam_centres", "depths") else torch.ones_like(b, dtype=torch.bool)
+        if mask.dim() < b.dim():
+            mask = mask[..., None].expand_as(b)
+        torch.testing.assert_close(a[mask], b[mask], rtol=1e-5, atol=1e-5, msg=field)
+    for name, grad, ref_grad in zip(("means", "covars", "viewmats"), grads, ref_grads):
+        relative = float((grad - ref_grad).norm() / ref_grad.norm())
+        assert relative <= 1e-5, f"{name}: ||numba - torch|| / ||torch|| = {relative:.2e}"
+
+
+def test_intrinsics_that_need_a_gradient_get_it_from_the_pytorch_projection():
+    means, quats, scales, opacities, sh = random_scene(300, 0, seed=5)
+    viewmats, Ks, width, height = cameras([[0.0, 0.0, 0.0], [0.3, 0.1, 0.2]])
+    grads = {}
+    for backend in ("torch", "numba"):
+        K = Ks.clone().requires_grad_(True)
+        colour = rasterize(means, quats, scales, opacities, sh, viewmats, K, width, height, sh_degree=0,
+                           backend=backend)[0]
+        (colour * torch.linspace(0, 1, colour.numel()).reshape(colour.shape)).sum().backward()
+        grads[backend] = K.grad
+    assert float(grads["torch"].abs().max()) > 0
+    torch.testing.assert_close(grads["numba"], grads["torch"], rtol=1e-3, atol=1e-4 * float(grads["torch"].abs().max()))
+
+
 def test_auto_uses_numba_for_float32_cpu_tensors_and_torch_otherwise(monkeypatch):
     from yonosplat.render import numba_rasterizer, torch_rasterizer
 

@@ -43,7 +43,7 @@ def sh_basis(dirs, degree: int):
     if not 0 <= degree <= 3:
         raise ValueError(f"sh_degree must be 0, 1, 2 or 3, got {degree}")
     xp = namespace(dirs)
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    x, y, z = xp.moveaxis(dirs, -1, 0)  # for tensors an unbind, whose backward is one stack (not 3 fills)
     terms = [xp.full_like(x, SH_C0)]
     if degree >= 1:
         terms += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]

@@ -44,21 +44,26 @@ def _jit(parallel: bool = False, fastmath=False):
     return decorate
 
 
-@_jit()
+@_jit(parallel=True)
 def footprints(means2d, cov2d, opacities, depths, visible, width, height):
     """splatting._Footprints.of, compiled: the Gaussians whose alpha reaches 1/255 in the
-    image, nearest first (a stable sort, ties in index order), with the pixel box of their
-    ellipse q <= q_max = 2 ln(255 o), computed in float32 as splatting computes it. Returns
-    flat ids c * N + n, cameras, q_max, box columns x0..x1 and rows y0..y1 (the camera's own)."""
+    image, with the pixel box of their ellipse q <= q_max = 2 ln(255 o), computed in float32
+    as splatting computes it; camera by camera, each camera's nearest first (a stable sort,
+    ties in index order: within a camera, splatting's order). Returns flat ids c * N + n,
+    where each camera's run starts (C + 1), q_max, box columns x0..x1 and rows y0..y1 (the
+    camera's own). Cameras are independent, so each thread takes whole cameras."""
     num_cams, num_gauss = visible.shape
     half = np.float32(0.5)
-    kept = np.empty((num_cams * num_gauss, 5), np.int64)  # id, x0, x1, y0, y1: one row per gather
-    q_maxes = np.empty(num_cams * num_gauss, np.float32)
-    count = 0
-    for cam in range(num_cams):
+    q_of = np.empty(num_gauss, np.float32)  # q_max depends on the opacity alone
+    for n in prange(num_gauss):
+        q_of[n] = max(np.float32(2.0) * np.log(max(opacities[n] * np.float32(255.0), np.float32(1e-20))),
+                      np.float32(0.0))
+    kept = np.empty((num_cams * num_gauss, 5), np.int64)  # n, x0, x1, y0, y1; camera c from row c * N
+    counts = np.zeros(num_cams, np.int64)
+    for cam in prange(num_cams):
+        row = cam * num_gauss
         for n in range(num_gauss):
-            q_max = max(np.float32(2.0) * np.log(max(opacities[n] * np.float32(255.0), np.float32(1e-20))),
-                        np.float32(0.0))
+            q_max = q_of[n]
             mx, my = means2d[cam, n, 0], means2d[cam, n, 1]
             if not (visible[cam, n] and q_max > np.float32(0.0) and np.isfinite(mx) and np.isfinite(my)):
                 continue
@@ -69,26 +74,31 @@ def footprints(means2d, cov2d, opacities, depths, visible, width, height):
             y0 = min(max(np.ceil(my - ext_y - half), np.float32(0.0)), np.float32(height))
             y1 = min(max(np.floor(my + ext_y - half), np.float32(-1.0)), np.float32(height - 1))
             if x0 <= x1 and y0 <= y1:
-                kept[count, 0] = cam * num_gauss + n
-                kept[count, 1], kept[count, 2], kept[count, 3], kept[count, 4] = x0, x1, y0, y1
-                q_maxes[count] = q_max
-                count += 1
-    bits = depths.reshape(-1).view(np.uint32)
-    keys = np.empty(count, np.uint32)
-    for i in range(count):
-        key = bits[kept[i, 0]]  # mapped so that unsigned order is float order
-        keys[i] = key ^ np.uint32(0xFFFFFFFF) if key >> np.uint32(31) else key | np.uint32(0x80000000)
-    order = _radix_argsort(keys)
-    gauss, cam_of, q_max_sorted = np.empty(count, np.int64), np.empty(count, np.int64), np.empty(count, np.float32)
+                kept[row, 0] = n
+                kept[row, 1], kept[row, 2], kept[row, 3], kept[row, 4] = x0, x1, y0, y1
+                row += 1
+        counts[cam] = row - cam * num_gauss
+    starts = np.zeros(num_cams + 1, np.int64)
+    for cam in range(num_cams):
+        starts[cam + 1] = starts[cam] + counts[cam]
+    count = starts[num_cams]
+    gauss, q_max_sorted = np.empty(count, np.int64), np.empty(count, np.float32)
     x0s, x1s, y0s, y1s = np.empty(count, np.int64), np.empty(count, np.int64), np.empty(count, np.int64), \
         np.empty(count, np.int64)
-    for i in range(count):
-        j = order[i]
-        gauss[i] = kept[j, 0]
-        cam_of[i] = kept[j, 0] // num_gauss
-        x0s[i], x1s[i], y0s[i], y1s[i] = kept[j, 1], kept[j, 2], kept[j, 3], kept[j, 4]
-        q_max_sorted[i] = q_maxes[j]
-    return gauss, cam_of, q_max_sorted, x0s, x1s, y0s, y1s
+    bits = depths.view(np.uint32)
+    for cam in prange(num_cams):
+        first = cam * num_gauss
+        keys = np.empty(counts[cam], np.uint32)
+        for i in range(counts[cam]):
+            key = bits[cam, kept[first + i, 0]]  # mapped so that unsigned order is float order
+            keys[i] = key ^ np.uint32(0xFFFFFFFF) if key >> np.uint32(31) else key | np.uint32(0x80000000)
+        order = _radix_argsort(keys)
+        for i in range(counts[cam]):
+            j, out = first + order[i], starts[cam] + i
+            gauss[out] = cam * num_gauss + kept[j, 0]
+            x0s[out], x1s[out], y0s[out], y1s[out] = kept[j, 1], kept[j, 2], kept[j, 3], kept[j, 4]
+            q_max_sorted[out] = q_of[kept[j, 0]]
+    return gauss, starts, q_max_sorted, x0s, x1s, y0s, y1s
 
 
 @_jit()
@@ -115,32 +125,35 @@ def _radix_argsort(keys):
     return order
 
 
-@_jit()
-def bin_tiles(cam, x0, x1, y0, y1, num_cams, tiles_x, tiles_y):
+@_jit(parallel=True)
+def bin_tiles(starts, x0, x1, y0, y1, num_cams, tiles_x, tiles_y):
     """Tile lists in CSR form: entries[offsets[t]:offsets[t + 1]] are the Gaussians (indices
-    into the per-Gaussian arrays, which come nearest first) whose pixel box touches tile t.
-    Tiles are numbered camera by camera, row by row. Rows y0, y1 are the camera's own."""
+    into the per-Gaussian arrays, camera c's at starts[c]..starts[c + 1], nearest first)
+    whose pixel box touches tile t. Tiles are numbered camera by camera, row by row; rows
+    y0, y1 are the camera's own. Each thread takes whole cameras: their tiles are disjoint."""
     num_tiles = num_cams * tiles_x * tiles_y
     offsets = np.zeros(num_tiles + 1, np.int64)
-    for k in range(x0.shape[0]):
-        for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):  # >> 4: // TILE, for these non-negative rows
-            row = (cam[k] * tiles_y + ty) * tiles_x + 1
-            for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
-                offsets[row + tx] += 1
+    for c in prange(num_cams):
+        for k in range(starts[c], starts[c + 1]):
+            for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):  # >> 4: // TILE, for these non-negative rows
+                row = (c * tiles_y + ty) * tiles_x + 1
+                for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
+                    offsets[row + tx] += 1
     for t in range(num_tiles):
         offsets[t + 1] += offsets[t]
     entries = np.empty(offsets[num_tiles], np.int32)
     fill = offsets[:num_tiles].copy()
-    for k in range(x0.shape[0]):  # in depth order, so every tile's list comes out nearest first
-        for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):
-            row = (cam[k] * tiles_y + ty) * tiles_x
-            for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
-                entries[fill[row + tx]] = k
-                fill[row + tx] += 1
+    for c in prange(num_cams):
+        for k in range(starts[c], starts[c + 1]):  # nearest first, so every tile's list is too
+            for ty in range(y0[k] >> 4, (y1[k] >> 4) + 1):
+                row = (c * tiles_y + ty) * tiles_x
+                for tx in range(x0[k] >> 4, (x1[k] >> 4) + 1):
+                    entries[fill[row + tx]] = k
+                    fill[row + tx] += 1
     return offsets, entries
 
 
-@_jit()
+@_jit(fastmath={'contract'})
 def _exp(p):
     """exp(p) in float32 for p <= 0, to about 1e-7 relative, branch-free: 2^k e^r with
     k = round(p / ln 2) and a degree-7 polynomial for e^r, |r| <= ln(2) / 2. p is clamped
@@ -164,7 +177,7 @@ def _exp(p):
     return e * (np.float32(0.00390625) if (m & np.int32(8)) != np.int32(0) else np.float32(1.0))
 
 
-@_jit()
+@_jit(fastmath={'contract'})
 def _alpha(dx, dy, a, b2, c, opacity, alpha_max):
     """alpha of a Gaussian at offset (dx, dy) from its mean, in float32 (b2 is twice the conic's b)."""
     return min(opacity * _exp(np.float32(-0.5) * (a * dx * dx + b2 * dx * dy + c * dy * dy)), alpha_max)
@@ -224,10 +237,11 @@ def _in_box_and_ellipse(x, y, left, right, top, bottom, dy, mx, a, b, c, q_max):
         (column >= np.ceil(centre - half - np.float32(0.5))) & (column <= np.floor(centre + half - np.float32(0.5)))
 
 
-@_jit(parallel=True)
-def forward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, tiles_x, tiles_y,
+@_jit(parallel=True, fastmath={'contract'})
+def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, tiles_x, tiles_y,
             alpha_min, alpha_max, t_min, total, final_t, drawn, tile_drawn):
-    """packed (C*N, 6+F) rows (mx, my, a, b, c, opacity, features) -> per pixel of all cameras,
+    """packed (K, 6+F) rows (mx, my, a, b, c, opacity, features) of the footprints, in their
+    order (nearest first, as the tile lists read them) -> per pixel of all cameras,
     written into the outputs: summed features and alpha total (P, F+1), final transmittance
     final_t (P,) and drawn (P,), the number of entries of the pixel's tile list up to the
     last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn.
@@ -256,10 +270,9 @@ def forward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, width, hei
             first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
             if first >= end:
                 continue
-            g = gauss[k]
-            mx, my, a, b2, c, opacity = packed[g, 0], packed[g, 1], packed[g, 2], np.float32(2.0) * packed[g, 3], \
-                packed[g, 4], packed[g, 5]
-            b, q_max = packed[g, 3], q_maxes[k]
+            mx, my, a, b2, c, opacity = packed[k, 0], packed[k, 1], packed[k, 2], np.float32(2.0) * packed[k, 3], \
+                packed[k, 4], packed[k, 5]
+            b, q_max = packed[k, 3], q_maxes[k]
             left, right, top, bottom = _box(k, x0, x1, y0, y1)
             index = np.int32(e - start + 1)
             for p in range(first, end):
@@ -277,7 +290,7 @@ def forward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, width, hei
                 trans[p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop) * t
                 last[p] += np.int32(use) * (index - last[p])
             for f in range(num_features + 1):
-                value = packed[g, 6 + f] if f < num_features else np.float32(1.0)
+                value = packed[k, 6 + f] if f < num_features else np.float32(1.0)
                 for p in range(first, end):
                     acc[f, p] += weights[p] * value
         for p in range(LANES):
@@ -328,12 +341,12 @@ def _dot(u, u_row, v, v_row, first, end):
     return total
 
 
-@_jit(parallel=True)
-def backward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, grad_total, width, height,
+@_jit(parallel=True, fastmath={'contract'})
+def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, grad_total, width, height,
              tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
-    """Gradients of the loss with respect to packed's rows, one row per tile list entry that was
+    """Gradients of the loss with respect to packed's rows (forward's, in footprint order), one row per tile list entry that was
     drawn somewhere (tile t's entry i: row pair_offsets[t] + i), written into pair_grads
-    (allocated by the caller, as in forward), given the gradient grad_total (P, F+1) with
+    (allocated by the caller, as in forward; every row is written, so it need not be zeroed), given the gradient grad_total (P, F+1) with
     respect to forward's total. Per pixel, back to front:
 
         dL/dc_i = w_i g,    dL/dalpha_i = T_i (c_i . g) - (sum over j > i of w_j (c_j . g)) / (1 - alpha_i)
@@ -370,18 +383,19 @@ def backward(packed, gauss, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, 
                     row_last = r
             k = entries[e]
             first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
-            if first >= end:
+            if first >= end:  # drawn on none of the live rows: a zero row
+                for column in range(pair_grads.shape[1]):
+                    pair_grads[pair_offsets[tile] + index, column] = np.float32(0.0)
                 continue
-            g = gauss[k]
-            mx, my, a, b, c, opacity = packed[g, 0], packed[g, 1], packed[g, 2], packed[g, 3], packed[g, 4], \
-                packed[g, 5]
+            mx, my, a, b, c, opacity = packed[k, 0], packed[k, 1], packed[k, 2], packed[k, 3], packed[k, 4], \
+                packed[k, 5]
             b2 = np.float32(2.0) * b
             q_max = q_maxes[k]
             left, right, top, bottom = _box(k, x0, x1, y0, y1)
             for p in range(first, end):
                 colour_dot[p] = grad_pixel[num_features, p]
             for f in range(num_features):
-                value = packed[g, 6 + f]
+                value = packed[k, 6 + f]
                 for p in range(first, end):
                     colour_dot[p] += value * grad_pixel[f, p]
             for p in range(first, end):

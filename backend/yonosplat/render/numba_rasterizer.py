@@ -1,11 +1,12 @@
-"""The compiled CPU rasterizer: the PyTorch rasterizer with its compositing stage in Numba.
+"""The compiled CPU rasterizer: the PyTorch rasterizer's steps with projection and
+compositing in Numba.
 
-Projection (projection.py) and SH colours stay in torch, so their gradients flow through
-ordinary autograd as in torch_rasterizer.py. Compositing follows splatting.py's contract
-and rule (the same Gaussians, boxes, depth order, pixels and skip and stop rules) in
-compiled loops over 16x16 tiles, one thread per tile (numba_kernels.py). Float32 CPU
-tensors only. numba is an optional dependency (``pip install yonosplat[cpu]``); nothing
-here imports it until a render needs it.
+Projection follows projection.py operation for operation, with a hand-written backward
+(numba_projection.py); SH colours stay in torch. Compositing follows splatting.py's
+contract and rule (the same Gaussians, boxes, depth order, pixels and skip and stop
+rules) in compiled loops over 16x16 tiles, one thread per tile (numba_kernels.py).
+Float32 CPU tensors only. numba is an optional dependency (``pip install yonosplat[cpu]``);
+nothing here imports it until a render needs it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .projection import ALPHA_MAX, ALPHA_MIN
+from .projection import ALPHA_MAX, ALPHA_MIN, Projected, project
 from .splatting import TRANSMITTANCE_MIN
 from .torch_rasterizer import rasterize_torch
 
@@ -35,9 +36,75 @@ def numba_available() -> bool:
 def rasterize_numba(means: Tensor, covars: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor,
                     Ks: Tensor, width: int, height: int, sh_degree: int | None, backgrounds: Tensor | None,
                     near_plane: float, far_plane: float) -> tuple[Tensor, Tensor, Tensor]:
-    """torch_rasterizer.rasterize_torch's steps and results, with `composite_numba`."""
+    """torch_rasterizer.rasterize_torch's steps and results, with `project_numba` and
+    `composite_numba`."""
     return rasterize_torch(means, covars, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds,
-                           near_plane, far_plane, compositor=composite_numba)
+                           near_plane, far_plane, compositor=composite_numba, projector=project_numba)
+
+
+def project_numba(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+                  near_plane: float, far_plane: float) -> Projected:
+    """projection.project, compiled. Intrinsics that need a gradient go through the PyTorch
+    projection: the compiled backward has none for them."""
+    if Ks.requires_grad:
+        return project(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
+    means2d, conics, depths, cov2d, visible = _NumbaProject.apply(means, covars, viewmats, Ks, int(width),
+                                                                   int(height), float(near_plane), float(far_plane))
+    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
+    return Projected(means2d, conics, depths, cov2d, visible, cam_centres)
+
+
+class _NumbaProject(torch.autograd.Function):
+    """(means, covars, viewmats, Ks) -> means2d, conics, depths (differentiable), cov2d, visible."""
+
+    @staticmethod
+    def forward(ctx, means, covars, viewmats, Ks, width, height, near_plane, far_plane):
+        from . import numba_projection
+
+        inputs = [t.detach().contiguous().numpy() for t in (means, covars, viewmats, Ks)]
+        num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+        means2d = np.empty((num_cams, num_gauss, 2), np.float32)
+        conics = np.empty((num_cams, num_gauss, 3), np.float32)
+        depths = np.empty((num_cams, num_gauss), np.float32)
+        cov2d = np.empty((num_cams, num_gauss, 3), np.float32)
+        visible = np.empty((num_cams, num_gauss), np.bool_)
+        _set_threads()
+        numba_projection.project_forward(*inputs, width, height, near_plane, far_plane, means2d, conics, depths,
+                                         cov2d, visible)
+        ctx.inputs, ctx.size, ctx.visible = inputs, (width, height), visible
+        outputs = [torch.from_numpy(a) for a in (means2d, conics, depths, cov2d, visible)]
+        ctx.mark_non_differentiable(outputs[3], outputs[4])
+        return tuple(outputs)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_means2d, grad_conics, grad_depths, _grad_cov2d, _grad_visible):
+        from . import numba_projection
+
+        means, covars, viewmats, Ks = ctx.inputs
+        num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+
+        def as_array(grad, shape):  # autograd passes None for an output nothing used
+            if grad is None:
+                return np.zeros(shape, np.float32)
+            return grad.to(torch.float32).contiguous().numpy()
+
+        grad_means = np.empty((num_gauss, 3), np.float32)
+        grad_covars = np.empty((num_gauss, 3, 3), np.float32)
+        blocks = max(1, min(num_gauss, 64))  # each block sums its share of the camera gradients
+        grad_view_blocks = np.zeros((blocks, num_cams, 12), np.float64)
+        _set_threads()
+        numba_projection.project_backward(means, covars, viewmats, Ks, *ctx.size, ctx.visible,
+                                          as_array(grad_means2d, (num_cams, num_gauss, 2)),
+                                          as_array(grad_conics, (num_cams, num_gauss, 3)),
+                                          as_array(grad_depths, (num_cams, num_gauss)),
+                                          grad_means, grad_covars, grad_view_blocks)
+        grad_view = grad_view_blocks.sum(axis=0)
+        grad_viewmats = torch.zeros(num_cams, 4, 4, dtype=torch.float32)
+        grad_viewmats[:, :3, :3] = torch.from_numpy(grad_view[:, :9].reshape(num_cams, 3, 3))
+        grad_viewmats[:, :3, 3] = torch.from_numpy(grad_view[:, 9:])
+        return torch.from_numpy(grad_means), torch.from_numpy(grad_covars), grad_viewmats, None, None, None, None, None
 
 
 def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
@@ -56,22 +123,24 @@ def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features
 
 
 class _Tiles:
-    """The Gaussians that reach alpha 1/255 in the image, nearest first, with their pixel boxes
-    (as splatting's `_Footprints`), binned into 16x16 tiles; numpy arrays for the kernels."""
+    """The Gaussians that reach alpha 1/255 in the image, camera by camera and nearest first,
+    with their pixel boxes (as splatting's `_Footprints`), binned into 16x16 tiles; numpy
+    arrays for the kernels."""
 
     def __init__(self, means2d, cov2d, opacities, depths, visible, width: int, height: int):
         from . import numba_kernels
 
         arrays = (t.detach().contiguous().numpy() for t in (means2d, cov2d, opacities, depths, visible))
-        self.gauss, camera, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
+        _set_threads()
+        self.gauss, camera_starts, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
             *arrays, width, height)
         self.num_cams, self.width, self.height = visible.shape[0], width, height
         self.tiles_x, self.tiles_y = -(-width // TILE), -(-height // TILE)
-        self.offsets, self.entries = numba_kernels.bin_tiles(camera, self.x0, self.x1, self.y0, self.y1,
+        self.offsets, self.entries = numba_kernels.bin_tiles(camera_starts, self.x0, self.x1, self.y0, self.y1,
                                                              self.num_cams, self.tiles_x, self.tiles_y)
 
     def arrays(self):
-        return self.gauss, self.q_max, self.x0, self.x1, self.y0, self.y1, self.offsets, self.entries
+        return self.q_max, self.x0, self.x1, self.y0, self.y1, self.offsets, self.entries
 
 
 class _NumbaComposite(torch.autograd.Function):
@@ -81,7 +150,9 @@ class _NumbaComposite(torch.autograd.Function):
     def forward(ctx, packed: Tensor, tiles: _Tiles, keep_for_backward: bool) -> Tensor:
         from . import numba_kernels
 
-        rows = packed.detach().contiguous().numpy()
+        # The footprints' rows in their own order, which the tile lists read in: a gather
+        # here, then memory the kernels walk forwards instead of a random row per entry.
+        rows = np.take(packed.detach().contiguous().numpy(), tiles.gauss, axis=0)
         num_pixels, num_features = tiles.num_cams * tiles.height * tiles.width, rows.shape[1] - 6
         total = np.zeros((num_pixels, num_features + 1), np.float32)
         final_t = np.ones(num_pixels, np.float32)
@@ -94,6 +165,7 @@ class _NumbaComposite(torch.autograd.Function):
             # Backward writes a gradient row per tile list entry up to the last one drawn.
             pair_offsets = np.concatenate([[0], np.cumsum(tile_drawn)])
             ctx.tiles, ctx.rows, ctx.final_t, ctx.drawn, ctx.pair_offsets = tiles, rows, final_t, drawn, pair_offsets
+            ctx.num_gauss = packed.shape[0] // tiles.num_cams
         return torch.from_numpy(total)
 
     @staticmethod
@@ -102,8 +174,8 @@ class _NumbaComposite(torch.autograd.Function):
         from . import numba_kernels
 
         tiles, rows, pair_offsets = ctx.tiles, ctx.rows, ctx.pair_offsets
-        pair_grads = np.zeros((pair_offsets[-1], rows.shape[1]), np.float32)
-        grad_rows = np.zeros_like(rows)
+        pair_grads = np.empty((pair_offsets[-1], rows.shape[1]), np.float32)
+        grad_rows = np.zeros((tiles.num_cams * ctx.num_gauss, rows.shape[1]), np.float32)
         with _parallel_settings():
             numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn,
                                    grad_total.to(torch.float32).contiguous().numpy(), tiles.width, tiles.height,
@@ -118,10 +190,17 @@ def _thresholds():
     return np.float32(ALPHA_MIN), np.float32(ALPHA_MAX)
 
 
-def _parallel_settings():
-    """As many threads as torch uses; tiles differ wildly in cost, so they are handed out
-    one at a time rather than in one block per thread."""
+def _set_threads() -> None:
+    """As many numba threads as torch uses."""
     import numba
 
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+
+
+def _parallel_settings():
+    """For the tile loops: torch's thread count, and tiles handed out one at a time rather
+    than in one block per thread, since they differ wildly in cost."""
+    import numba
+
+    _set_threads()
     return numba.parallel_chunksize(1)

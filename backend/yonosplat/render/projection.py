@@ -57,8 +57,9 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     # written out: its zeros make this a few elementwise products instead of batched 3x3 matmuls.
     j00, j02 = fx / z_safe, -fx * tx / z_safe**2
     j11, j12 = fy / z_safe, -fy * ty / z_safe**2
-    s00, s01, s02 = cov_cam[..., 0, 0], cov_cam[..., 0, 1], cov_cam[..., 0, 2]
-    s11, s12, s22 = cov_cam[..., 1, 1], cov_cam[..., 1, 2], cov_cam[..., 2, 2]
+    # One unbind, not six indexing ops: each indexing op's backward fills a whole (C, N, 3, 3)
+    # gradient, the unbind's stacks its parts once.
+    s00, s01, s02, _, s11, s12, _, _, s22 = cov_cam.reshape(*cov_cam.shape[:-2], 9).unbind(-1)
     cxx = j00 * j00 * s00 + 2 * j00 * j02 * s02 + j02 * j02 * s22 + DILATION_PX2
     cxy = j00 * j11 * s01 + j00 * j12 * s02 + j02 * j11 * s12 + j02 * j12 * s22
     cyy = j11 * j11 * s11 + 2 * j11 * j12 * s12 + j12 * j12 * s22 + DILATION_PX2

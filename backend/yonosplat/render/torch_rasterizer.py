@@ -18,10 +18,11 @@ from .splatting import composite
 
 def rasterize_torch(means: Tensor, covars: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor,
                     Ks: Tensor, width: int, height: int, sh_degree: int | None, backgrounds: Tensor | None,
-                    near_plane: float, far_plane: float, compositor=composite) -> tuple[Tensor, Tensor, Tensor]:
-    """Project, colour, composite. ``compositor`` is `splatting.composite` or a drop-in of
-    the same contract (the numba backend's)."""
-    proj = project(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
+                    near_plane: float, far_plane: float, compositor=composite,
+                    projector=project) -> tuple[Tensor, Tensor, Tensor]:
+    """Project, colour, composite. ``projector`` and ``compositor`` are `projection.project`
+    and `splatting.composite`, or drop-ins of the same contracts (the numba backend's)."""
+    proj = projector(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
     if sh_degree is None:
         rgb = colors if colors.dim() == 3 else colors[None].expand(viewmats.shape[0], -1, -1)
     else:
