@@ -25,17 +25,20 @@ _DILATION = np.float32(DILATION_PX2)
 
 
 @_jit()
-def _camera(viewmats, Ks, c, width, height):
-    """Camera c's rotation (row-major 9), translation, fx, fy, cx, cy and the Jacobian's
-    clamping limits, as projection.py computes them."""
-    fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+def _camera_constants(Ks, width, height):
+    """Per camera (C, 8): fx, fy, cx, cy and the Jacobian's clamping limits (x+, x-, y+, y-),
+    as projection.py computes them."""
+    out = np.empty((Ks.shape[0], 8), np.float32)
     w, h = np.float32(width), np.float32(height)
-    margin = np.float32(0.3)
-    lim_x_pos = (w - cx) / fx + margin * (np.float32(0.5) * w / fx)
-    lim_x_neg = cx / fx + margin * (np.float32(0.5) * w / fx)
-    lim_y_pos = (h - cy) / fy + margin * (np.float32(0.5) * h / fy)
-    lim_y_neg = cy / fy + margin * (np.float32(0.5) * h / fy)
-    return fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg
+    margin, half = np.float32(0.3), np.float32(0.5)
+    for c in range(Ks.shape[0]):
+        fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+        out[c, 0], out[c, 1], out[c, 2], out[c, 3] = fx, fy, cx, cy
+        out[c, 4] = (w - cx) / fx + margin * (half * w / fx)
+        out[c, 5] = cx / fx + margin * (half * w / fx)
+        out[c, 6] = (h - cy) / fy + margin * (half * h / fy)
+        out[c, 7] = cy / fy + margin * (half * h / fy)
+    return out
 
 
 @_jit()
@@ -78,11 +81,12 @@ def project_forward(means, covars, viewmats, Ks, width, height, near_plane, far_
     allocated by the caller, as projection.project returns them."""
     num_cams, num_gauss = viewmats.shape[0], means.shape[0]
     near, far = np.float32(near_plane), np.float32(far_plane)
+    constants = _camera_constants(Ks, width, height)
     for n in prange(num_gauss):
         cov_cam = np.empty((3, 3), np.float32)
         for c in range(num_cams):
             R = viewmats[c, :3, :3]
-            fx, fy, cx, cy, lxp, lxn, lyp, lyn = _camera(viewmats, Ks, c, width, height)
+            fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
             x = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + viewmats[c, 0, 3]
             y = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + viewmats[c, 1, 3]
             z = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + viewmats[c, 2, 3]
@@ -110,11 +114,13 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
     Invisible pairs get none: nothing downstream reads them."""
     num_cams, num_gauss = viewmats.shape[0], means.shape[0]
     blocks = grad_view_blocks.shape[0]
+    constants = _camera_constants(Ks, width, height)
     for block in prange(blocks):
         cov_cam = np.empty((3, 3), np.float32)
         g_cam = np.empty((3, 3), np.float32)  # gradient at R Sigma R^T (its six read entries)
         gs = np.empty((3, 3), np.float64)  # gradient at Sigma, summed over the cameras
         gp = np.empty(3, np.float32)  # gradient at the camera-space point
+        g_r, r_s, r_st = np.empty((3, 3), np.float32), np.empty((3, 3), np.float32), np.empty((3, 3), np.float32)
         for n in range(block * num_gauss // blocks, (block + 1) * num_gauss // blocks):
             S = covars[n]
             gm0 = gm1 = gm2 = 0.0
@@ -123,7 +129,7 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
                 if not visible[c, n]:
                     continue
                 R = viewmats[c, :3, :3]
-                fx, fy, cx, cy, lxp, lxn, lyp, lyn = _camera(viewmats, Ks, c, width, height)
+                fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
                 x = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + viewmats[c, 0, 3]
                 y = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + viewmats[c, 1, 3]
                 z = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + viewmats[c, 2, 3]
@@ -176,21 +182,17 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
                     view[9 + i] += gp[i]
                     for j in range(3):
                         view[3 * i + j] += gp[i] * means[n, j]
-                # R Sigma R^T: dSigma = R^T G R, dR = G R Sigma^T + G^T R Sigma
+                # R Sigma R^T: dSigma = R^T (G R), dR = G (R Sigma^T) + G^T (R Sigma)
                 for i in range(3):
                     for j in range(3):
-                        total = 0.0
-                        for k in range(3):
-                            for l in range(3):
-                                total += R[k, i] * g_cam[k, l] * R[l, j]
-                        gs[i, j] += total
+                        g_r[i, j] = g_cam[i, 0] * R[0, j] + g_cam[i, 1] * R[1, j] + g_cam[i, 2] * R[2, j]
+                        r_s[i, j] = R[i, 0] * S[0, j] + R[i, 1] * S[1, j] + R[i, 2] * S[2, j]
+                        r_st[i, j] = R[i, 0] * S[j, 0] + R[i, 1] * S[j, 1] + R[i, 2] * S[j, 2]
                 for i in range(3):
                     for j in range(3):
-                        total = 0.0
-                        for k in range(3):
-                            for l in range(3):
-                                total += g_cam[i, k] * R[k, l] * S[j, l] + g_cam[k, i] * R[k, l] * S[l, j]
-                        view[3 * i + j] += total
+                        gs[i, j] += R[0, i] * g_r[0, j] + R[1, i] * g_r[1, j] + R[2, i] * g_r[2, j]
+                        view[3 * i + j] += (g_cam[i, 0] * r_st[0, j] + g_cam[i, 1] * r_st[1, j] + g_cam[i, 2] * r_st[2, j]
+                                            + g_cam[0, i] * r_s[0, j] + g_cam[1, i] * r_s[1, j] + g_cam[2, i] * r_s[2, j])
             grad_means[n, 0], grad_means[n, 1], grad_means[n, 2] = gm0, gm1, gm2
             for i in range(3):
                 for j in range(3):
