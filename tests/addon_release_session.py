@@ -12,6 +12,7 @@ Inputs prepared by pytest: OUT/images/ (two PNGs), OUT/source.ply (SH degree 3).
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -230,8 +231,18 @@ def session(out: Path, zip_path: str, worker_python: str) -> None:  # noqa: C901
 
     @scenario("disable")
     def _():
+        # A "pip" that would run for a minute, as Install Dependencies starts it: disabling
+        # the add-on must stop it rather than leave it running behind Blender's back.
+        deps_install = _addon("deps_install")
+        slow = [sys.executable, "-c", "import time; print('Collecting slow', flush=True); time.sleep(60)"]
+        job = deps_install.PipInstall(slow, bootstrap_pip=False).start()
+        deadline = time.monotonic() + 30
+        while job._process is None and time.monotonic() < deadline:
+            time.sleep(0.05)
         bpy.ops.preferences.addon_disable(module=ADDON_MODULE)
-        return {"operators_left": hasattr(bpy.types, "YONOSPLAT_OT_reconstruct")}
+        ended = job.wait(30)
+        return {"operators_left": hasattr(bpy.types, "YONOSPLAT_OT_reconstruct"), "pip_ended": ended,
+                "pip_error": type(job.error).__name__, "pip_exit": job._process.poll()}
 
 
 def _addon(module: str):

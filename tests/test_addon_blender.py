@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -457,6 +459,11 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
             new = [bpy.data.collections[n] for n in bpy.data.collections.keys() if n not in before]
             kinds = sorted(o.type for c in new for o in c.objects)
             images = sorted(str(o.get("yonosplat_image")) for c in new for o in c.objects if o.type == "CAMERA")
+            # A folder listed here, without OpenCV, comes in the backend's natural order.
+            folder = Path(tempfile.mkdtemp())
+            for name in ("shot10.png", "shot2.png", "Shot1.png", "shot2b.png"):
+                shutil.copy(scene_a / "view_0.png", folder / name)
+            _, folder_order, _, _ = runner._image_files_as_bytes(runner.ReconstructionRequest(inputs=[str(folder)]))
         finally:
             for name, module in hidden.items():
                 if module is None:
@@ -466,7 +473,7 @@ def session(out: Path, zip_path: str) -> None:  # noqa: C901 - a list of scenari
             prefs.backend_mode, prefs.worker_command = "IN_PROCESS", ""
             runner.close_workers()
         return {"connection": connection, "result": sorted(result), "kinds": kinds, "images": images,
-                "missing_image_modules": sorted(missing)}
+                "missing_image_modules": sorted(missing), "folder_order": folder_order}
 
     @scenario("test_connection")
     def _():
@@ -601,6 +608,7 @@ if __name__ != "__main__":
         assert r["connection"] == ["FINISHED"] and r["result"] == ["FINISHED"]
         assert r["kinds"] == ["CAMERA", "CAMERA", "MESH"] and r["images"] == ["view_0.png", "view_1.png"]
         assert r["missing_image_modules"] == ["PIL", "cv2"]  # so the files went to the worker as bytes
+        assert r["folder_order"] == ["Shot1.png", "shot2.png", "shot2b.png", "shot10.png"]
 
     def test_failing_reconstruct_changes_nothing(results):
         r = scenario(results, "reconstruct_fails_unchanged")

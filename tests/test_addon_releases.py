@@ -168,8 +168,10 @@ def test_cameras_round_trip_through_both_formats(release):
         assert r[fmt]["max_error"] < 1e-4, r
 
 
-def test_disable_unregisters(release):
-    assert scenario(release, "disable")["operators_left"] is False
+def test_disable_unregisters_and_stops_running_jobs(release):
+    r = scenario(release, "disable")
+    assert r["operators_left"] is False
+    assert r["pip_ended"] and r["pip_error"] == "Cancelled" and r["pip_exit"] is not None, r
 
 
 def test_every_format_imports_and_exports_through_the_addon(release):

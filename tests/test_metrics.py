@@ -7,6 +7,7 @@ import pytest
 import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+from yonosplat.errors import InputError
 from yonosplat.evaluation import lpips as lpips_module
 from yonosplat.evaluation.metrics import psnr, ssim, to_batch
 from yonosplat.evaluation.pose import auc_mean_accuracy, auc_trapezoid, pose_auc, pose_errors
@@ -59,7 +60,7 @@ def test_psnr_matches_skimage_on_clipped_images():
 def test_metrics_reject_mismatched_shapes():
     with pytest.raises(ValueError, match="differ in shape"):
         psnr(torch.zeros(1, 3, 16, 16), torch.zeros(1, 3, 16, 17))
-    with pytest.raises(ValueError, match="smaller than"):
+    with pytest.raises(InputError, match="smaller than"):  # a user's images: a user error, not a bug
         ssim(torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 8))
 
 

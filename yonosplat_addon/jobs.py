@@ -11,7 +11,8 @@ polls the job, the status bar shows its progress and Esc cancels it; to the end 
 calling thread otherwise.
 
 At most one reconstruction runs at a time; ``active_job`` is what the Cancel operator
-and the panel look at.
+and the panel look at. ``cancel_all`` stops every job still running (the add-on calls it
+when it is disabled).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from yonosplat.errors import YoNoSplatError
 from . import runner
 
 active_job: "ReconstructionJob | None" = None
+_running: set["BackgroundJob"] = set()  # jobs started on a worker thread and not yet ended
+_running_lock = threading.Lock()
 
 # Called as listener(job, stage, fraction) on every progress message, on the thread
 # that reports it. Lets scripts and tests follow (and cancel) a run.
@@ -68,10 +71,15 @@ class BackgroundJob:
             self._queue.put(("error", exc))
         else:
             self._queue.put(("done", outcome))
+        finally:
+            with _running_lock:
+                _running.discard(self)
 
     def start(self) -> "BackgroundJob":
         """Start on a worker thread (UI mode)."""
         self._thread = threading.Thread(target=self._work, name=self.thread_name, daemon=True)
+        with _running_lock:
+            _running.add(self)
         self._thread.start()
         return self
 
@@ -195,11 +203,22 @@ class DownloadJob(BackgroundJob):
 
 
 def cancel_active() -> bool:
-    """Ask the running job to stop; False when nothing runs."""
+    """Ask the running reconstruction to stop; False when none runs."""
     if active_job is None or active_job.finished:
         return False
     active_job.cancel()
     return True
+
+
+def cancel_all() -> list["BackgroundJob"]:
+    """Ask every job still running on a worker thread to stop (a reconstruction, pip, a
+    connection test); returns them. A download cannot be interrupted: it runs to its end
+    on its daemon thread, and nothing reads its result."""
+    with _running_lock:
+        jobs = list(_running)
+    for job in jobs:
+        job.cancel()
+    return jobs
 
 
 class JobOperator:

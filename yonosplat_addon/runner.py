@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 from yonosplat.errors import InputError, YoNoSplatError
-from yonosplat.io.extensions import IMAGE_EXTENSIONS
+from yonosplat.io.sequence import IMAGE_EXTENSIONS, evenly_spaced, natural_sort_key
 
 from . import backend_path, scene_cameras
 
@@ -196,14 +196,15 @@ def _image_files_as_bytes(request):
     files = []
     for item in request.inputs:
         if os.path.isdir(item):
-            files += sorted(os.path.join(item, n) for n in os.listdir(item)
-                            if _is_image_file(n) and os.path.isfile(os.path.join(item, n)))
+            names = sorted((n for n in os.listdir(item) if _is_image_file(n) and os.path.isfile(os.path.join(item, n))),
+                           key=natural_sort_key)  # img2 before img10, as the backend orders a folder
+            files += [os.path.join(item, n) for n in names]
         elif _is_image_file(item):
             files.append(item)
         else:
             raise InputError(f"cannot read {item} without OpenCV in Blender's Python; use image files or install it")
     if request.views and len(files) > request.views:
-        files = [files[int(round(i))] for i in np.linspace(0, len(files) - 1, request.views)]
+        files = [files[i] for i in evenly_spaced(len(files), request.views)]
     if not files:
         raise InputError(f"no images found in {', '.join(request.inputs)}")
     images = []

@@ -31,7 +31,7 @@ from ..errors import InputError
 from ..io.atomic import atomic_write
 from ..io.cameras import read_transforms, write_transforms
 from ..io.images import load_image as load_image_file
-from ..io.images import natural_sort_key
+from ..io.sequence import natural_sort_key
 from .scenes import SceneRecord, normalized_k
 
 TRANSFORMS_FILE = "transforms.json"

@@ -18,6 +18,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..errors import InputError
+
 SSIM_WINDOW = 11
 SSIM_SIGMA = 1.5
 SSIM_K1 = 0.01
@@ -76,7 +78,8 @@ def ssim(prediction: Tensor, target: Tensor) -> Tensor:
     _check_pair(prediction, target, "ssim")
     height, width = prediction.shape[-2:]
     if min(height, width) < SSIM_WINDOW:
-        raise ValueError(f"ssim: images of {width}x{height} pixels are smaller than the {SSIM_WINDOW}-pixel window")
+        raise InputError(f"ssim: images of {width}x{height} pixels are smaller than its {SSIM_WINDOW}-pixel window; "
+                         f"evaluate at {SSIM_WINDOW}x{SSIM_WINDOW} pixels or more")
     # float32 keeps within 1e-5 of skimage's float64 for images in [0, 1]; float64 stays float64.
     work = torch.float64 if prediction.dtype == torch.float64 else torch.float32
     x = prediction.to(work)
@@ -105,7 +108,7 @@ def to_batch(images) -> Tensor:
     if tensor.ndim == 3:
         tensor = tensor[None]
     if tensor.ndim != 4 or tensor.shape[-1] != 3:
-        raise ValueError(f"expected images shaped (B, H, W, 3) or (H, W, 3), got {tuple(tensor.shape)}")
+        raise InputError(f"expected RGB images shaped (B, H, W, 3) or (H, W, 3), got {tuple(tensor.shape)}")
     if tensor.dtype == torch.uint8:
         tensor = tensor.float() / 255.0
     return tensor.float().permute(0, 3, 1, 2).contiguous()

@@ -16,7 +16,6 @@ continuous coordinates.
 from __future__ import annotations
 
 import io
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -27,7 +26,7 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from yonosplat.errors import InputError
 
-from .extensions import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+from .sequence import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, evenly_spaced, natural_sort_key
 
 DEFAULT_VIDEO_FRAMES = 8
 
@@ -62,22 +61,6 @@ class ImageSource:
         if self.frame_index is None:
             return load_image(self.path)
         return read_video_frames(self.path, [self.frame_index])[0]
-
-
-def natural_sort_key(name: str) -> tuple:
-    """Sort key that orders embedded numbers by value: img2 before img10 (case-insensitive)."""
-    parts = re.split(r"(\d+)", name.lower())
-    return tuple((0, int(part), part) if part.isdigit() else (1, 0, part) for part in parts)
-
-
-def evenly_spaced(count: int, wanted: int) -> list[int]:
-    """``wanted`` indices spread evenly over range(count), first and last included, in order."""
-    if wanted >= count:
-        return list(range(count))
-    if wanted == 1:
-        return [0]
-    # With wanted <= count the spacing is >= 1, so rounding never repeats an index.
-    return [int(round(i)) for i in np.linspace(0, count - 1, wanted)]
 
 
 def collect_inputs(inputs: Sequence[str | Path], views: int | None = None) -> list[ImageSource]:
