@@ -152,10 +152,9 @@ def test_splat_drops_sh_and_says_so(tmp_path):
     assert read_splats(tmp_path / "s.splat").sh.shape[1] == 1
 
 
-# SPZ keeps 4 bits of the SH bands above degree 1 (the reference writer too: a degree-3
-# version of this scene measures 37.3 dB with ours and 36.7 dB with splat-transform's),
-# so its render check uses degree 1, which SPZ keeps at 5 bits.
-@pytest.mark.parametrize("extension, degree", [(".spz", 1), (".compressed.ply", 3), (".splat", 0)])
+# SPZ keeps 5 bits of every SH band (the reference writer 4 above degree 1: a degree-3
+# version of this scene then measures 37.4 dB, and 36.7 dB with splat-transform's writer).
+@pytest.mark.parametrize("extension, degree", [(".spz", 1), (".spz", 3), (".compressed.ply", 3), (".splat", 0)])
 def test_renders_after_a_round_trip_match_the_ply_original(tmp_path, extension, degree):
     source = scene(degree=degree)
     write_ply(tmp_path / "s.ply", source)

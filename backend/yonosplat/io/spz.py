@@ -5,7 +5,8 @@ Layout: a 16-byte header (magic "NGSP", version, point count, SH degree, fractio
 bits, flags, reserved), then, per attribute for all points: positions as 24-bit fixed
 point (3 bytes each), alpha (1 byte, activated opacity), colour (3 bytes, the SH DC band
 scaled by 0.15), log scales (3 bytes, (s + 10) * 16), rotation and the higher SH bands
-(1 byte per coefficient, 5 bits kept for degree 1 and 4 for the rest). Versions 1-3
+(1 byte per coefficient; readers take any byte, a writer chooses how many bits to keep).
+Versions 1-3
 gzip the whole stream; version 4 has a 32-byte header and a zstd stream per attribute.
 Rotations are the x, y, z of a w >= 0 quaternion in version 2, and "smallest three"
 (2 bits for the largest component, 10 bits for each other) from version 3.
@@ -34,7 +35,10 @@ from ..core import GaussianScene
 MAGIC = 0x5053474E  # "NGSP" little endian
 WRITE_VERSION = 3
 COLOR_SCALE = 0.15
-SH1_BITS, SH_REST_BITS = 5, 4
+# Bits kept of each SH byte. The reference writer keeps 4 for degrees 2-3, which costs a
+# degree-3 scene about 5 dB of render PSNR against the PLY (37 dB in tests/test_formats.py);
+# 5 bits keeps it above 40 dB for a few percent more file size.
+SH1_BITS, SH_REST_BITS = 5, 5
 MAX_FRACTIONAL_BITS = 12  # 1/4096 units; fewer where the scene is too large for 24 bits
 _SQRT1_2 = np.float64(np.sqrt(0.5))
 
