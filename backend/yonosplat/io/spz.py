@@ -56,6 +56,12 @@ def _u8(values: np.ndarray) -> np.ndarray:
     return np.clip(np.round(values), 0, 255).astype(np.uint8)
 
 
+def _sh_bits_text() -> str:
+    if SH1_BITS == SH_REST_BITS:
+        return f"{SH1_BITS} bits"
+    return f"{SH1_BITS} bits (degree 1) and {SH_REST_BITS} bits (degrees 2-3)"
+
+
 def _bucket_table(bits: int) -> np.ndarray:
     """Byte -> the centre of its bucket of 2^(8 - bits) values (clamped to 255)."""
     bucket = 1 << (8 - bits)
@@ -164,7 +170,7 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
     with atomic_write(path, "wb") as handle:
         handle.write(_gzip(memoryview(stream), compression_level))
     return {"format": "spz", "quantised": f"positions to 1/{1 << fractional_bits}, colours and opacities to "
-            f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH1_BITS}/{SH_REST_BITS} bits"}
+            f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {_sh_bits_text()}"}
 
 
 def read_spz(path: str | os.PathLike) -> GaussianScene:
