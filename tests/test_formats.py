@@ -154,7 +154,8 @@ def test_splat_drops_sh_and_says_so(tmp_path):
 
 # SPZ keeps 5 bits of every SH band (the reference writer 4 above degree 1: a degree-3
 # version of this scene then measures 37.4 dB, and 36.7 dB with splat-transform's writer).
-@pytest.mark.parametrize("extension, degree", [(".spz", 1), (".spz", 3), (".compressed.ply", 3), (".splat", 0)])
+@pytest.mark.parametrize("extension, degree", [(".spz", 1), (".spz", 3), (".compressed.ply", 3), (".compressed.ply", 0),
+                                               (".splat", 0)])
 def test_renders_after_a_round_trip_match_the_ply_original(tmp_path, extension, degree):
     source = scene(degree=degree)
     write_ply(tmp_path / "s.ply", source)
@@ -231,6 +232,22 @@ def test_spz_wrong_magic_unknown_version_and_garbage_are_named(tmp_path):
     (tmp_path / "garbage.spz").write_bytes(b"\x00\x01 not gzip at all")
     with pytest.raises(InputError, match="garbage.spz: not an SPZ file"):
         read_splats(tmp_path / "garbage.spz")
+
+
+def test_spz_streams_of_several_gzip_members_and_empty_version_4_files_read(tmp_path):
+    """A gzip stream may hold several members (concatenated output is valid gzip); a version-4
+    file without splats has no streams at all."""
+    source = scene(count=300, degree=1)
+    write_splats(tmp_path / "written.spz", source)
+    data = gzip.decompress((tmp_path / "written.spz").read_bytes())
+    (tmp_path / "members.spz").write_bytes(gzip.compress(data[:1000]) + gzip.compress(data[1000:]))
+    check_within(errors(read_splats(tmp_path / "members.spz"), source), ".spz", "two gzip members")
+    (tmp_path / "trailing.spz").write_bytes(gzip.compress(data) + b"junk after the stream")
+    with pytest.raises(InputError, match="trailing.spz: not an SPZ file"):
+        read_splats(tmp_path / "trailing.spz")
+    empty = struct.pack("<IIIBBBBI", 0x5053474E, 4, 0, 1, 12, 0, 0, 32).ljust(32, b"\0")
+    (tmp_path / "empty.spz").write_bytes(empty)
+    assert read_splats(tmp_path / "empty.spz").num_gaussians == 0
 
 
 def test_spz_count_larger_than_the_data_is_named(tmp_path):

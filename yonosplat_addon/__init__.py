@@ -37,7 +37,7 @@ def unregister():
     global _cli_handle
     from . import cli_command, jobs, runner
 
-    jobs.cancel_all()  # a reconstruction, pip, a connection test: none outlives the add-on
+    jobs.cancel_all()  # a reconstruction, pip, a connection test: each is asked to stop
     runner.close_workers()
     cli_command.unregister(_cli_handle)
     _cli_handle = None

@@ -120,7 +120,8 @@ def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
     with atomic_write(path, "wb") as handle:
         handle.write(("\n".join(header) + "\n").encode("ascii"))
         for table in (chunks, vertex, sh_bytes):
-            handle.write(memoryview(table).cast("B"))
+            if table.size:  # SH degree 0 has no sh element (and memoryview cannot cast an empty 2-D array)
+                handle.write(memoryview(table).cast("B"))
     return {"format": "compressed PLY", "quantised": "positions and log scales to 11/10/11 bits within each chunk "
             "of 256, colours and opacities to 8 bits, rotations to 10 bits a component, SH to 8 bits"}
 

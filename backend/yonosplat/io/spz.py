@@ -18,6 +18,7 @@ This module writes version 3 (gzip: read by every SPZ reader) and reads 2 to 4.
 
 from __future__ import annotations
 
+import gzip
 import os
 import struct
 import zlib
@@ -180,7 +181,7 @@ def read_spz(path: str | os.PathLike) -> GaussianScene:
     if raw[:4] == b"NGSP":
         return _read_v4(path, raw)
     try:
-        data = zlib.decompress(raw, wbits=31)  # one gzip member, its CRC checked by zlib
+        data = gzip.decompress(raw)  # every member (a concatenated stream is valid gzip); CRCs checked
     except (OSError, EOFError, zlib.error) as exc:
         raise InputError(f"{path}: not an SPZ file (neither gzip nor an 'NGSP' header: {exc}); pass a real .spz "
                          f"file or re-export it") from None
@@ -245,7 +246,7 @@ def _read_v4(path: Path, raw: bytes) -> GaussianScene:
                          f"package (pip install zstandard)") from None
     decompressor = zstandard.ZstdDecompressor()
     streams, offset = [], toc + 16 * num_streams
-    for index, expected in enumerate(sizes):
+    for index, expected in enumerate(sizes):  # the non-empty streams, in order
         compressed, uncompressed = struct.unpack_from("<QQ", raw, toc + 16 * index)
         if uncompressed != expected or offset + compressed > len(raw):
             raise InputError(f"{path}: SPZ stream {index} does not match the header's {n:,} splats; the file is "
@@ -259,8 +260,9 @@ def _read_v4(path: Path, raw: bytes) -> GaussianScene:
             raise InputError(f"{path}: SPZ stream {index} holds {len(data):,} bytes, {expected:,} expected")
         streams.append(np.frombuffer(data, dtype=np.uint8))
         offset += compressed
-    if degree == 0:
-        streams.append(np.zeros(0, dtype=np.uint8))
+    # An empty stream (SH at degree 0, everything when there are no splats) has no entry.
+    filled = iter(streams)
+    streams = [next(filled) if size else np.zeros(0, dtype=np.uint8) for size in _stream_sizes(n, degree, 4)]
     return _decode(path, n, degree, fractional_bits, 4, streams)
 
 
