@@ -98,6 +98,7 @@ def bench_refinement(results: dict, steps: int) -> None:
     target = torch.from_numpy(scene.images[:1])
     Km = torch.from_numpy(scene.model_intrinsics[:1]).float()
     pose = torch.from_numpy(scene.c2w[:1]).float()
+    align_target_poses(scene, pose, Km, target, steps=1)  # warm-up: loads the compiled rasterizer
     aligned = align_target_poses(scene, pose, Km, target, steps=steps)
     optimised = post_optimize(scene, torch.from_numpy(scene.c2w).float(), torch.from_numpy(scene.model_intrinsics).float(),
                               scene.images, steps=steps)
