@@ -6,8 +6,8 @@ bits, flags, reserved), then, per attribute for all points: positions as 24-bit 
 point (3 bytes each), alpha (1 byte, activated opacity), colour (3 bytes, the SH DC band
 scaled by 0.15), log scales (3 bytes, (s + 10) * 16), rotation and the higher SH bands
 (1 byte per coefficient; readers take any byte, a writer chooses how many bits to keep).
-Versions 1-3
-gzip the whole stream; version 4 has a 32-byte header and a zstd stream per attribute.
+Versions 1-3 gzip the whole stream; version 4 has a 32-byte header and a zstd stream per
+attribute.
 Rotations are the x, y, z of a w >= 0 quaternion in version 2, and "smallest three"
 (2 bits for the largest component, 10 bits for each other) from version 3.
 
@@ -36,10 +36,10 @@ from ..core import GaussianScene
 MAGIC = 0x5053474E  # "NGSP" little endian
 WRITE_VERSION = 3
 COLOR_SCALE = 0.15
-# Bits kept of each SH byte. The reference writer keeps 4 for degrees 2-3, which costs a
-# degree-3 scene about 5 dB of render PSNR against the PLY (37 dB in tests/test_formats.py);
-# 5 bits keeps it above 40 dB for a few percent more file size.
-SH1_BITS, SH_REST_BITS = 5, 5
+# Bits kept of each SH byte, every band. The reference writer keeps 4 for degrees 2-3,
+# which costs a degree-3 scene about 5 dB of render PSNR against the PLY (37 dB in
+# tests/test_formats.py); 5 bits keeps it above 40 dB for a few percent more file size.
+SH_BITS = 5
 MAX_FRACTIONAL_BITS = 12  # 1/4096 units; fewer where the scene is too large for 24 bits
 _SQRT1_2 = np.float64(np.sqrt(0.5))
 
@@ -57,33 +57,24 @@ def _u8(values: np.ndarray) -> np.ndarray:
     return np.clip(np.round(values), 0, 255).astype(np.uint8)
 
 
-def _sh_bits_text() -> str:
-    if SH1_BITS == SH_REST_BITS:
-        return f"{SH1_BITS} bits"
-    return f"{SH1_BITS} bits (degree 1) and {SH_REST_BITS} bits (degrees 2-3)"
-
-
 def _bucket_table(bits: int) -> np.ndarray:
     """Byte -> the centre of its bucket of 2^(8 - bits) values (clamped to 255)."""
     bucket = 1 << (8 - bits)
     return np.minimum((np.arange(256) + bucket // 2) // bucket * bucket, 255).astype(np.uint8)
 
 
-_SH1_BUCKET, _SH_REST_BUCKET = _bucket_table(SH1_BITS), _bucket_table(SH_REST_BITS)
+_SH_BUCKET = _bucket_table(SH_BITS)
 
 
 def _sh_bytes(rest: np.ndarray) -> np.ndarray:
     """(N, K-1, 3) SH coefficients (PLY axes) -> SPZ bytes: the RUB sign, 8 bits, then the centre
-    of a bucket of 2^(8 - bits) (degree 1 keeps SH1_BITS, the rest SH_REST_BITS; 0 stays exact)."""
+    of a bucket of 2^(8 - SH_BITS) (0 stays exact)."""
     scale = (_FLIP_SH[: rest.shape[1]] * 128.0).astype(np.float32)[:, None]
     scaled = np.multiply(rest, scale, dtype=np.float32)
     np.rint(scaled, out=scaled)
     np.clip(scaled, -128.0, 127.0, out=scaled)
     scaled += 128.0
-    byte = scaled.astype(np.uint8)
-    byte[:, :3] = _SH1_BUCKET[byte[:, :3]]
-    byte[:, 3:] = _SH_REST_BUCKET[byte[:, 3:]]
-    return byte
+    return _SH_BUCKET[scaled.astype(np.uint8)]
 
 
 def _gzip(data: bytes, level: int, block: int = 1 << 23) -> bytes:
@@ -157,7 +148,7 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
     def encode(lo: int, hi: int) -> None:
         fixed = np.round(means[lo:hi] * (1 << fractional_bits)).astype("<i4") & 0xFFFFFF
         positions[lo:hi] = fixed.view(np.uint8).reshape(hi - lo, 3, 4)[:, :, :3].reshape(hi - lo, 9)
-        alphas[lo:hi] = _u8(np.asarray(scene.opacities[lo:hi], dtype=np.float64) * 255.0)
+        alphas[lo:hi, 0] = _u8(np.asarray(scene.opacities[lo:hi], dtype=np.float64) * 255.0)
         colors[lo:hi] = _u8(np.asarray(scene.sh[lo:hi, 0], dtype=np.float64) * (COLOR_SCALE * 255.0) + 127.5)
         log_scales = np.log(np.maximum(np.asarray(scene.scales[lo:hi], dtype=np.float64), 1e-30))
         scales[lo:hi] = _u8((log_scales + 10.0) * 16.0)
@@ -171,7 +162,7 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
     with atomic_write(path, "wb") as handle:
         handle.write(_gzip(memoryview(stream), compression_level))
     return {"format": "spz", "quantised": f"positions to 1/{1 << fractional_bits}, colours and opacities to "
-            f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {_sh_bits_text()}"}
+            f"8 bits, log scales to 1/16, rotations to 10 bits a component, SH to {SH_BITS} bits"}
 
 
 def read_spz(path: str | os.PathLike) -> GaussianScene:
@@ -221,12 +212,11 @@ def _stream_sizes(n: int, degree: int, rotation_bytes: int) -> list[int]:
 
 
 def _stream_views(data: np.ndarray, n: int, degree: int, rotation_bytes: int) -> list[np.ndarray]:
-    """The attribute streams laid end to end in ``data``, each (n, bytes per splat); alpha (n,)."""
+    """The attribute streams laid end to end in ``data``, each (n, bytes per splat)."""
     views, offset = [], 0
     for width in _bytes_per_splat(degree, rotation_bytes):
         views.append(data[offset: offset + n * width].reshape(n, width))
         offset += n * width
-    views[1] = views[1].reshape(n)
     return views
 
 
