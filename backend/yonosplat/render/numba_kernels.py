@@ -344,10 +344,11 @@ def _dot(u, u_row, v, v_row, first, end):
 @_jit(parallel=True, fastmath={'contract'})
 def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, grad_total, width, height,
              tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
-    """Gradients of the loss with respect to packed's rows (forward's, in footprint order), one row per tile list entry that was
-    drawn somewhere (tile t's entry i: row pair_offsets[t] + i), written into pair_grads
-    (allocated by the caller, as in forward; every row is written, so it need not be zeroed), given the gradient grad_total (P, F+1) with
-    respect to forward's total. Per pixel, back to front:
+    """Gradients of the loss with respect to packed's rows (forward's, in footprint order),
+    one row per tile list entry that was drawn somewhere (tile t's entry i: row
+    pair_offsets[t] + i), written into pair_grads (allocated by the caller, as in forward;
+    every row is written, so it need not be zeroed), given the gradient grad_total (P, F+1)
+    with respect to forward's total. Per pixel, back to front:
 
         dL/dc_i = w_i g,    dL/dalpha_i = T_i (c_i . g) - (sum over j > i of w_j (c_j . g)) / (1 - alpha_i)
 

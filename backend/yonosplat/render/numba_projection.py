@@ -42,6 +42,16 @@ def _camera_constants(Ks, width, height):
 
 
 @_jit()
+def _camera_point(viewmats, c, means, n):
+    """Gaussian n's mean in camera c's frame: R m + t."""
+    view = viewmats[c]
+    x = view[0, 0] * means[n, 0] + view[0, 1] * means[n, 1] + view[0, 2] * means[n, 2] + view[0, 3]
+    y = view[1, 0] * means[n, 0] + view[1, 1] * means[n, 1] + view[1, 2] * means[n, 2] + view[1, 3]
+    z = view[2, 0] * means[n, 0] + view[2, 1] * means[n, 1] + view[2, 2] * means[n, 2] + view[2, 3]
+    return x, y, z
+
+
+@_jit()
 def _rotated_covariance(R, S, out):
     """out = R S R^T (3x3 arrays), as R (S R^T)."""
     half = np.empty((3, 3), np.float32)
@@ -87,9 +97,7 @@ def project_forward(means, covars, viewmats, Ks, width, height, near_plane, far_
         for c in range(num_cams):
             R = viewmats[c, :3, :3]
             fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
-            x = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + viewmats[c, 0, 3]
-            y = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + viewmats[c, 1, 3]
-            z = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + viewmats[c, 2, 3]
+            x, y, z = _camera_point(viewmats, c, means, n)
             seen = (z > near) & (z < far)
             zs = z if seen else np.float32(1.0)
             _rotated_covariance(R, covars[n], cov_cam)
@@ -111,7 +119,9 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
     """Gradients of the loss through project_forward, given those of its means2d, conics and
     depths: into grad_means (N,3) and grad_covars (N,3,3), and per block of Gaussians b into
     grad_view_blocks[b] (C, 12: the rotation's gradient row-major, then the translation's).
-    Invisible pairs get none: nothing downstream reads them."""
+    Invisible pairs get none: nothing downstream reads them. Each pair's forward quantities
+    are computed again here rather than kept from the forward pass: a few dozen flops
+    against a (C, N, 3, 3) camera covariance in memory."""
     num_cams, num_gauss = viewmats.shape[0], means.shape[0]
     blocks = grad_view_blocks.shape[0]
     constants = _camera_constants(Ks, width, height)
@@ -130,9 +140,7 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
                     continue
                 R = viewmats[c, :3, :3]
                 fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
-                x = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + viewmats[c, 0, 3]
-                y = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + viewmats[c, 1, 3]
-                z = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + viewmats[c, 2, 3]
+                x, y, z = _camera_point(viewmats, c, means, n)
                 _rotated_covariance(R, S, cov_cam)
                 j00, j02, j11, j12, tx, ty, clx, cly, out_x, out_y = _jacobian(x, y, z, fx, fy, lxp, lxn, lyp, lyn)
                 cxx, cxy, cyy = _covariance_2d(j00, j02, j11, j12, cov_cam)
