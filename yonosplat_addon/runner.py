@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 from yonosplat.errors import InputError, YoNoSplatError
-from yonosplat.io.sequence import IMAGE_EXTENSIONS, evenly_spaced, natural_sort_key
+from yonosplat.io.sequence import evenly_spaced, images_in_folder, is_image_name
 
 from . import backend_path, scene_cameras
 
@@ -185,10 +185,6 @@ def _run_in_worker(request, progress, cancel) -> ReconstructionOutcome:
     return ReconstructionOutcome(recon, names, paths, arrays)
 
 
-def _is_image_file(name: str) -> bool:
-    return not os.path.basename(name).startswith(".") and os.path.splitext(name)[1].lower() in IMAGE_EXTENSIONS
-
-
 def _image_files_as_bytes(request):
     """Image files named by the inputs (folders listed), read as bytes; no decoding needed."""
     if request.use_known_intrinsics:
@@ -196,10 +192,8 @@ def _image_files_as_bytes(request):
     files = []
     for item in request.inputs:
         if os.path.isdir(item):
-            names = sorted((n for n in os.listdir(item) if _is_image_file(n) and os.path.isfile(os.path.join(item, n))),
-                           key=natural_sort_key)  # img2 before img10, as the backend orders a folder
-            files += [os.path.join(item, n) for n in names]
-        elif _is_image_file(item):
+            files += [str(path) for path in images_in_folder(item)]  # as the backend lists a folder
+        elif is_image_name(item):
             files.append(item)
         else:
             raise InputError(f"cannot read {item} without OpenCV in Blender's Python; use image files or install it")

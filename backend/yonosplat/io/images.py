@@ -26,7 +26,7 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from yonosplat.errors import InputError
 
-from .sequence import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, evenly_spaced, natural_sort_key
+from .sequence import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, evenly_spaced, images_in_folder
 
 DEFAULT_VIDEO_FRAMES = 8
 
@@ -88,7 +88,7 @@ def collect_inputs(inputs: Sequence[str | Path], views: int | None = None) -> li
         if not path.exists():
             raise InputError(f"input not found: {path}; check the path")
         if path.is_dir():
-            sources.extend(ImageSource(p) for p in _images_in_folder(path))
+            sources.extend(ImageSource(p) for p in images_in_folder(path))
         elif path.suffix.lower() in IMAGE_EXTENSIONS:
             sources.append(ImageSource(path))
         elif path.suffix.lower() in VIDEO_EXTENSIONS:
@@ -111,15 +111,6 @@ def collect_inputs(inputs: Sequence[str | Path], views: int | None = None) -> li
     if views is not None and len(sources) > views:
         sources = [sources[i] for i in evenly_spaced(len(sources), views)]
     return sources
-
-
-def _images_in_folder(folder: Path) -> list[Path]:
-    found = [
-        p
-        for p in folder.iterdir()
-        if not p.name.startswith(".") and p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
-    ]
-    return sorted(found, key=lambda p: natural_sort_key(p.name))
 
 
 # --------------------------------------------------------------------------- videos
