@@ -38,7 +38,6 @@ from .atomic import atomic_write
 from .checks import require_finite
 
 
-
 @dataclass
 class CameraFrame:
     """One camera read from a file."""
