@@ -252,6 +252,26 @@ except InputError as error:
     assert result.stdout.splitlines()[0] == "True" and "InputError" in result.stdout
 
 
+def test_the_kernels_exponential_is_accurate_over_its_whole_range():
+    """The compositing kernels' own float32 exp, on every float32 step of its 2^-16 grid in
+    [-10, 0] and at the clamps: within 3e-7 of exp in float64, and never above 1."""
+    from yonosplat.render import numba_kernels
+
+    @numba.njit
+    def evaluate(values):
+        out = np.empty_like(values)
+        for i in range(values.shape[0]):
+            out[i] = numba_kernels._exp(values[i])
+        return out
+
+    p = -np.arange(0, 10 * 65536 + 1, dtype=np.float32) / np.float32(65536)
+    got = evaluate(p)
+    assert np.abs(got / np.exp(p.astype(np.float64)) - 1).max() < 3e-7
+    assert got.max() <= 1.0
+    clamped = evaluate(np.array([-30.0, 0.5], np.float32))  # clamped to [-10, 0]
+    np.testing.assert_allclose(clamped, [np.exp(-10.0), 1.0], rtol=3e-7)
+
+
 def test_an_unusable_cache_folder_is_not_fatal(tmp_path):
     # NUMBA_CACHE_DIR below a regular file can be neither created nor written, even by root.
     (tmp_path / "file").write_text("")

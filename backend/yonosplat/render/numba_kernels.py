@@ -13,6 +13,8 @@ Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 
 row-major) in one branch-free loop, which LLVM turns into SIMD code. That is why `_exp`
 is written out (a call to the C library's expf keeps a loop scalar), why selections are
 products with 0/1 factors, and why lane indices are unsigned (no negative-index check).
+These loops are bound by the latency of their longest chain of dependent operations, which
+runs through the exponential, so `_exp` keeps that chain short.
 
 Forward keeps T in float32, negated once a pixel has stopped. Backward walks each pixel's
 list back to front, recovering T in front of each Gaussian as T_after / (1 - alpha) as
@@ -155,26 +157,26 @@ def bin_tiles(starts, x0, x1, y0, y1, num_cams, tiles_x, tiles_y):
 
 @_jit(fastmath={'contract'})
 def _exp(p):
-    """exp(p) in float32 for p <= 0, to about 1e-7 relative, branch-free: 2^k e^r with
+    """exp(p) in float32 for p <= 0, to 2e-7 relative, branch-free: 2^k e^r with
     k = round(p / ln 2) and a degree-7 polynomial for e^r, |r| <= ln(2) / 2. p is clamped
     to [-10, 0]; below that alpha is under 1/255 for any opacity up to e^4.4."""
     p = min(max(p, np.float32(-10.0)), np.float32(0.0))
     k = np.int32(p * np.float32(1.4426950408889634) - np.float32(0.5))
     kf = np.float32(k)
     r = p - kf * np.float32(0.693145751953125) - kf * np.float32(1.4286067653302226e-06)  # ln 2 in two parts
-    e = np.float32(1.0 / 5040.0)
-    e = e * r + np.float32(1.0 / 720.0)
-    e = e * r + np.float32(1.0 / 120.0)
-    e = e * r + np.float32(1.0 / 24.0)
-    e = e * r + np.float32(1.0 / 6.0)
-    e = e * r + np.float32(0.5)
-    e = e * r + np.float32(1.0)
-    e = e * r + np.float32(1.0)
+    # Estrin's scheme and a pairwise product: dependency chains of 4 and 2 operations
+    # where Horner's rule and a running product had 7 and 4.
+    r2 = r * r
+    low = (np.float32(1.0) + r) + r2 * (np.float32(0.5) + r * np.float32(1.0 / 6.0))
+    high = (np.float32(1.0 / 24.0) + r * np.float32(1.0 / 120.0)) + \
+        r2 * (np.float32(1.0 / 720.0) + r * np.float32(1.0 / 5040.0))
+    e = low + (r2 * r2) * high
     m = -k  # 0..15: 2^-m from its four bits
-    e = e * (np.float32(0.5) if (m & np.int32(1)) != np.int32(0) else np.float32(1.0))
-    e = e * (np.float32(0.25) if (m & np.int32(2)) != np.int32(0) else np.float32(1.0))
-    e = e * (np.float32(0.0625) if (m & np.int32(4)) != np.int32(0) else np.float32(1.0))
-    return e * (np.float32(0.00390625) if (m & np.int32(8)) != np.int32(0) else np.float32(1.0))
+    scale = ((np.float32(0.5) if (m & np.int32(1)) != np.int32(0) else np.float32(1.0)) *
+             (np.float32(0.25) if (m & np.int32(2)) != np.int32(0) else np.float32(1.0))) * \
+        ((np.float32(0.0625) if (m & np.int32(4)) != np.int32(0) else np.float32(1.0)) *
+         (np.float32(0.00390625) if (m & np.int32(8)) != np.int32(0) else np.float32(1.0)))
+    return e * scale
 
 
 @_jit(fastmath={'contract'})
