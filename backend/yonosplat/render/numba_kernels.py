@@ -10,13 +10,16 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
   pixel stops at the first Gaussian that would leave T < 1e-4.
 
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
-row-major) in one branch-free loop, which LLVM turns into SIMD code. That is why `_exp`
+row-major): in forward, the rows of its box that still hold a live pixel; in backward,
+the lanes forward drew it on. The run is one branch-free loop, which LLVM turns into SIMD code. That is why `_exp`
 is written out (a call to the C library's expf keeps a loop scalar), why selections are
 products with 0/1 factors, and why lane indices are unsigned (no negative-index check).
 These loops are bound by the latency of their longest chain of dependent operations, which
 runs through the exponential, so `_exp` keeps that chain short.
 
-Forward keeps T in float32, negated once a pixel has stopped. Backward walks each pixel's
+Forward keeps T in float32, negated once a pixel has stopped. In a dense reconstruction
+most list entries reached are drawn nowhere (their pixels have stopped), so recording
+where each was drawn spares backward about a quarter of its lanes. Backward walks each pixel's
 list back to front, recovering T in front of each Gaussian as T_after / (1 - alpha) as
 the CUDA rasterizers do, and writes one gradient row per (tile, Gaussian) pair, so that
 threads never add into the same row; `sum_pairs` adds them up per Gaussian.
@@ -30,7 +33,7 @@ from numba import prange
 
 TILE = 16
 LANES = TILE * TILE
-# How often (in list entries) a tile re-checks which of its rows still have live pixels.
+# How often (in list entries) a tile re-checks which of its pixels are still live.
 _LIVE_CHECK = 8
 
 
@@ -241,17 +244,24 @@ def _in_box_and_ellipse(x, y, left, right, top, bottom, dy, mx, a, b, c, q_max):
 
 @_jit(parallel=True, fastmath={'contract'})
 def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, tiles_x, tiles_y,
-            alpha_min, alpha_max, t_min, total, final_t, drawn, tile_drawn):
+            alpha_min, alpha_max, t_min, total, final_t, drawn, tile_drawn, drawn_lanes):
     """packed (K, 6+F) rows (mx, my, a, b, c, opacity, features) of the footprints, in their
     order (nearest first, as the tile lists read them) -> per pixel of all cameras,
     written into the outputs: summed features and alpha total (P, F+1), final transmittance
     final_t (P,) and drawn (P,), the number of entries of the pixel's tile list up to the
-    last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn.
+    last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn; per
+    list entry up to the last one drawn, drawn_lanes (E, 2): the first lane it was drawn on
+    and one past the last (equal where none), so that backward evaluates only those (a
+    render that will not be differentiated passes an empty array and skips this).
+
+    Each entry is evaluated on the rows of its box that still hold a live pixel, and
+    skipped where none does: in a finished region of a dense reconstruction, most are.
 
     The outputs are allocated by the caller: numba would fill new arrays in parallel loops,
     and those would take the chunk size of 1 meant for the tiles (one element per chunk)."""
     num_features = packed.shape[1] - 6
     t_min32 = np.float32(t_min)
+    record = drawn_lanes.shape[0] > 0
     for tile in prange(offsets.shape[0] - 1):
         cam, px0, px1, py0, py1, xs, ys = _tile_lanes(tile, tiles_x, tiles_y, width, height)
         trans = np.ones(LANES, np.float32)  # T, negated once the pixel has stopped
@@ -269,7 +279,9 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 if row_first > row_last:  # every pixel of the tile has stopped
                     break
             k = entries[e]
-            first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
+            first, end = _live_lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans)
+            if record:
+                drawn_lanes[e, 0], drawn_lanes[e, 1] = 0, 0
             if first >= end:
                 continue
             mx, my, a, b2, c, opacity = packed[k, 0], packed[k, 1], packed[k, 2], np.float32(2.0) * packed[k, 3], \
@@ -291,6 +303,8 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 weights[p] = use * alpha * t
                 trans[p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop) * t
                 last[p] += np.int32(use) * (index - last[p])
+            if record:
+                drawn_lanes[e, 0], drawn_lanes[e, 1] = _nonzero_span(weights, first, end)
             for f in range(num_features + 1):
                 value = packed[k, 6 + f] if f < num_features else np.float32(1.0)
                 for p in range(first, end):
@@ -319,6 +333,45 @@ def _live_rows(trans):
     return first, last
 
 
+@_jit()
+def _live_lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans):
+    """`_lane_range` of Gaussian k, from the first to the last row where its box holds a
+    pixel that has not stopped (T > 0). The scan ends at the first such pixel, so it is
+    short wherever the box is live; where it is not, it saves a whole run."""
+    r0 = max(y0[k] - py0, row_first)
+    r1 = min(y1[k] - py0, row_last)
+    c0 = max(x0[k], px0) - px0
+    c1 = min(x1[k], px1) - px0
+    while r0 <= r1 and not _any_live(trans, r0, c0, c1):
+        r0 += 1
+    while r1 > r0 and not _any_live(trans, r1, c0, c1):
+        r1 -= 1
+    return _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, r0, r1)
+
+
+@_jit()
+def _any_live(trans, row, c0, c1):
+    for j in range(c0, c1 + 1):
+        if trans[row * TILE + j] > np.float32(0.0):
+            return True
+    return False
+
+
+@_jit()
+def _nonzero_span(values, first, end):
+    """The first index in first..end with a non-zero value and one past the last (0, 0: none),
+    as int32 minima and maxima, which vectorise."""
+    low, high = np.int32(LANES), np.int32(-1)
+    for p in range(first, end):
+        nonzero = values[p] != np.float32(0.0)
+        lane = np.int32(p)
+        low = min(low, lane if nonzero else np.int32(LANES))
+        high = max(high, lane if nonzero else np.int32(-1))
+    if high < 0:
+        return np.int32(0), np.int32(0)
+    return low, high + np.int32(1)
+
+
 @_jit(fastmath={"reassoc"})
 def _sum_terms(terms, first, end, out, row):
     """out[row, :6] = terms[:6, first:end].sum(1) in float64, added in any order (so that LLVM
@@ -344,13 +397,14 @@ def _dot(u, u_row, v, v_row, first, end):
 
 
 @_jit(parallel=True, fastmath={'contract'})
-def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, grad_total, width, height,
-             tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
+def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, drawn_lanes, grad_total, width,
+             height, tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
     """Gradients of the loss with respect to packed's rows (forward's, in footprint order),
     one row per tile list entry that was drawn somewhere (tile t's entry i: row
     pair_offsets[t] + i), written into pair_grads (allocated by the caller, as in forward;
     every row is written, so it need not be zeroed), given the gradient grad_total (P, F+1)
-    with respect to forward's total. Per pixel, back to front:
+    with respect to forward's total; each entry on the lanes forward drew it on (drawn_lanes,
+    widened to blocks of 8). Per pixel, back to front:
 
         dL/dc_i = w_i g,    dL/dalpha_i = T_i (c_i . g) - (sum over j > i of w_j (c_j . g)) / (1 - alpha_i)
 
@@ -366,27 +420,21 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
         # opacity, weight).
         colour_dot = np.zeros(LANES, np.float32)
         terms = np.zeros((7, LANES), np.float32)
-        row_drawn = np.zeros(TILE, np.int32)  # per tile row, the largest `last`
         for p in range(LANES):
             x, y = px0 + p % TILE, py0 + p // TILE
             if x <= px1 and y <= py1:
                 pixel = (cam * height + y) * width + x
                 trans[p] = final_t[pixel]
                 last[p] = drawn[pixel]
-                row_drawn[p // TILE] = max(row_drawn[p // TILE], last[p])
                 for f in range(num_features + 1):
                     grad_pixel[f, p] = grad_total[pixel, f]
         start = offsets[tile]
-        for e in range(start + row_drawn.max() - 1, start - 1, -1):
+        for e in range(start + last.max() - 1, start - 1, -1):
             index = np.int32(e - start)  # the entry is drawn on lanes whose last > index
-            row_first, row_last = TILE, -1
-            for r in range(TILE):
-                if row_drawn[r] > index:
-                    row_first = min(row_first, r)
-                    row_last = r
             k = entries[e]
-            first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last)
-            if first >= end:  # drawn on none of the live rows: a zero row
+            first = np.uint64(drawn_lanes[e, 0]) // np.uint64(8) * np.uint64(8)
+            end = (np.uint64(drawn_lanes[e, 1]) + np.uint64(7)) // np.uint64(8) * np.uint64(8)
+            if first >= end:  # drawn nowhere: a zero row
                 for column in range(pair_grads.shape[1]):
                     pair_grads[pair_offsets[tile] + index, column] = np.float32(0.0)
                 continue

@@ -158,13 +158,16 @@ class _NumbaComposite(torch.autograd.Function):
         final_t = np.ones(num_pixels, np.float32)
         drawn = np.zeros(num_pixels, np.int32)
         tile_drawn = np.zeros(tiles.offsets.shape[0] - 1, np.int64)
+        # Written up to each tile's last drawn entry, and only for a backward pass.
+        drawn_lanes = np.empty((tiles.entries.shape[0] if keep_for_backward else 0, 2), np.int16)
         with _parallel_settings():
             numba_kernels.forward(rows, *tiles.arrays(), tiles.width, tiles.height, tiles.tiles_x, tiles.tiles_y,
-                                  *_thresholds(), TRANSMITTANCE_MIN, total, final_t, drawn, tile_drawn)
+                                  *_thresholds(), TRANSMITTANCE_MIN, total, final_t, drawn, tile_drawn, drawn_lanes)
         if keep_for_backward:
             # Backward writes a gradient row per tile list entry up to the last one drawn.
             pair_offsets = np.concatenate([[0], np.cumsum(tile_drawn)])
             ctx.tiles, ctx.rows, ctx.final_t, ctx.drawn, ctx.pair_offsets = tiles, rows, final_t, drawn, pair_offsets
+            ctx.drawn_lanes = drawn_lanes
             ctx.num_gauss = packed.shape[0] // tiles.num_cams
         return torch.from_numpy(total)
 
@@ -177,7 +180,7 @@ class _NumbaComposite(torch.autograd.Function):
         pair_grads = np.empty((pair_offsets[-1], rows.shape[1]), np.float32)
         grad_rows = np.zeros((tiles.num_cams * ctx.num_gauss, rows.shape[1]), np.float32)
         with _parallel_settings():
-            numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn,
+            numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn, ctx.drawn_lanes,
                                    grad_total.to(torch.float32).contiguous().numpy(), tiles.width, tiles.height,
                                    tiles.tiles_x, tiles.tiles_y, *_thresholds(), pair_offsets, pair_grads)
             numba_kernels.sum_pairs(pair_grads, pair_offsets, tiles.gauss, tiles.offsets, tiles.entries,
