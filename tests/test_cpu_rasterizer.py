@@ -253,8 +253,8 @@ except InputError as error:
 
 
 def test_the_kernels_exponential_is_accurate_over_its_whole_range():
-    """The compositing kernels' own float32 exp, on every float32 step of its 2^-16 grid in
-    [-10, 0] and at the clamps: within 3e-7 of exp in float64, and never above 1."""
+    """The compositing kernels' own float32 exp, on a grid of step 2^-16 over [-10, 0] and
+    beyond both clamps: within 3e-7 of exp in float64, and never above 1."""
     from yonosplat.render import numba_kernels
 
     @numba.njit

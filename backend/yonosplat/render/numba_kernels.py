@@ -11,18 +11,19 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
-the lanes forward drew it on. The run is one branch-free loop, which LLVM turns into SIMD code. That is why `_exp`
-is written out (a call to the C library's expf keeps a loop scalar), why selections are
-products with 0/1 factors, and why lane indices are unsigned (no negative-index check).
-These loops are bound by the latency of their longest chain of dependent operations, which
-runs through the exponential, so `_exp` keeps that chain short.
+the lanes forward drew it on. A run is one branch-free loop, which LLVM turns into SIMD
+code. That is why `_exp` is written out (a call to the C library's expf keeps a loop
+scalar), why selections are products with 0/1 factors, and why lane indices are unsigned
+(no negative-index check). The loops' speed depends on their longest chain of dependent
+operations, which runs through the exponential, so `_exp` keeps that chain short.
 
-Forward keeps T in float32, negated once a pixel has stopped. In a dense reconstruction
-most list entries reached are drawn nowhere (their pixels have stopped), so recording
-where each was drawn spares backward about a quarter of its lanes. Backward walks each pixel's
-list back to front, recovering T in front of each Gaussian as T_after / (1 - alpha) as
-the CUDA rasterizers do, and writes one gradient row per (tile, Gaussian) pair, so that
-threads never add into the same row; `sum_pairs` adds them up per Gaussian.
+Forward keeps T in float32, negated once a pixel has stopped, and records the lanes it
+drew each list entry on: in a dense reconstruction many entries reached are drawn nowhere
+(on the demo's, they hold a quarter of the lanes), and backward skips them. Backward walks
+each pixel's list back to front, recovering T in front of each Gaussian as
+T_after / (1 - alpha) as the CUDA rasterizers do, and writes one gradient row per (tile,
+Gaussian) pair, so that threads never add into the same row; `sum_pairs` adds them up per
+Gaussian.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from numba import prange
 
 TILE = 16
 LANES = TILE * TILE
-# How often (in list entries) a tile re-checks which of its pixels are still live.
+# How often (in list entries) a tile re-checks which of its rows still have live pixels.
 _LIVE_CHECK = 8
 
 
@@ -351,6 +352,7 @@ def _live_lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last,
 
 @_jit()
 def _any_live(trans, row, c0, c1):
+    """Whether tile row `row` has a pixel in columns c0..c1 that has not stopped."""
     for j in range(c0, c1 + 1):
         if trans[row * TILE + j] > np.float32(0.0):
             return True
