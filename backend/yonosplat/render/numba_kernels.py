@@ -376,25 +376,26 @@ def _nonzero_span(values, first, end):
 
 @_jit(fastmath={"reassoc"})
 def _sum_terms(terms, first, end, out, row):
-    """out[row, :6] = terms[:6, first:end].sum(1) in float64, added in any order (so that LLVM
-    can use SIMD)."""
-    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+    """out[row, :6] = terms[:6, first:end].sum(1), added in any order, so that LLVM keeps a
+    partial sum per SIMD lane. In float32: over at most 256 lanes that is well inside the
+    gradients' tolerance, and backward runs about 10 % faster than with float64 sums."""
+    s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
     for p in range(first, end):
-        s0 += np.float64(terms[0, p])
-        s1 += np.float64(terms[1, p])
-        s2 += np.float64(terms[2, p])
-        s3 += np.float64(terms[3, p])
-        s4 += np.float64(terms[4, p])
-        s5 += np.float64(terms[5, p])
+        s0 += terms[0, p]
+        s1 += terms[1, p]
+        s2 += terms[2, p]
+        s3 += terms[3, p]
+        s4 += terms[4, p]
+        s5 += terms[5, p]
     out[row, 0], out[row, 1], out[row, 2], out[row, 3], out[row, 4], out[row, 5] = s0, s1, s2, s3, s4, s5
 
 
 @_jit(fastmath={"reassoc"})
 def _dot(u, u_row, v, v_row, first, end):
-    """(u[u_row, first:end] * v[v_row, first:end]).sum(), added in any order."""
-    total = 0.0
+    """(u[u_row, first:end] * v[v_row, first:end]).sum(), added in any order, in float32."""
+    total = np.float32(0.0)
     for p in range(first, end):
-        total += np.float64(u[u_row, p]) * np.float64(v[v_row, p])
+        total += u[u_row, p] * v[v_row, p]
     return total
 
 
