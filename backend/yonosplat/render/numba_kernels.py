@@ -206,16 +206,23 @@ def _tile_lanes(tile, tiles_x, tiles_y, width, height):
 
 
 @_jit()
-def _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last):
-    """Lanes to evaluate Gaussian k on: a run from the first to the last pixel of its box in
-    the tile, limited to rows row_first..row_last and widened to whole blocks of 8 lanes
-    (one SIMD register), as unsigned numbers so that indexing needs no negative-index
-    check; empty (first >= end) when box and rows do not meet. The run holds lanes outside
-    the box too: the loops over it test each lane (`_in_box_and_ellipse`, in both passes)."""
+def _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans):
+    """Lanes for forward to evaluate Gaussian k on: a run from the first to the last pixel
+    of its box in the tile, limited to rows row_first..row_last, then to the first and last
+    of those where the box holds a pixel that has not stopped (T > 0), and widened to whole
+    blocks of 8 lanes (one SIMD register), as unsigned numbers so that indexing needs no
+    negative-index check; empty (first >= end) when no such row is left. The scan for live
+    pixels ends at the first one, so it is short wherever the box is live; where it is not,
+    it saves a whole run. The run holds lanes outside the box too: the loop over it tests
+    each lane (`_in_box_and_ellipse`)."""
     r0 = max(y0[k] - py0, row_first)
     r1 = min(y1[k] - py0, row_last)
     c0 = max(x0[k], px0) - px0
     c1 = min(x1[k], px1) - px0
+    while r0 <= r1 and not _any_live(trans, r0, c0, c1):
+        r0 += 1
+    while r1 > r0 and not _any_live(trans, r1, c0, c1):
+        r1 -= 1
     if r0 > r1 or c0 > c1:
         return np.uint64(0), np.uint64(0)
     return np.uint64((r0 * TILE + c0) // 8 * 8), np.uint64((r1 * TILE + c1) // 8 * 8 + 8)
@@ -280,7 +287,7 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 if row_first > row_last:  # every pixel of the tile has stopped
                     break
             k = entries[e]
-            first, end = _live_lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans)
+            first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans)
             if record:
                 drawn_lanes[e, 0], drawn_lanes[e, 1] = 0, 0
             if first >= end:
@@ -332,22 +339,6 @@ def _live_rows(trans):
                 last = r
                 break
     return first, last
-
-
-@_jit()
-def _live_lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans):
-    """`_lane_range` of Gaussian k, from the first to the last row where its box holds a
-    pixel that has not stopped (T > 0). The scan ends at the first such pixel, so it is
-    short wherever the box is live; where it is not, it saves a whole run."""
-    r0 = max(y0[k] - py0, row_first)
-    r1 = min(y1[k] - py0, row_last)
-    c0 = max(x0[k], px0) - px0
-    c1 = min(x1[k], px1) - px0
-    while r0 <= r1 and not _any_live(trans, r0, c0, c1):
-        r0 += 1
-    while r1 > r0 and not _any_live(trans, r1, c0, c1):
-        r1 -= 1
-    return _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, r0, r1)
 
 
 @_jit()

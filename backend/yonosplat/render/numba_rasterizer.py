@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .projection import ALPHA_MAX, ALPHA_MIN, Projected, project
+from .projection import ALPHA_MAX, ALPHA_MIN, Projected, camera_centres, project
 from .splatting import TRANSMITTANCE_MIN
 from .torch_rasterizer import rasterize_torch
 
@@ -50,9 +50,7 @@ def project_numba(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, w
         return project(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
     means2d, conics, depths, cov2d, visible = _NumbaProject.apply(means, covars, viewmats, Ks, int(width),
                                                                    int(height), float(near_plane), float(far_plane))
-    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]
-    cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
-    return Projected(means2d, conics, depths, cov2d, visible, cam_centres)
+    return Projected(means2d, conics, depths, cov2d, visible, camera_centres(viewmats))
 
 
 class _NumbaProject(torch.autograd.Function):

@@ -68,8 +68,13 @@ def project(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: 
     det_safe = torch.where(visible, det, torch.ones_like(det))
     conics = torch.stack([cyy / det_safe, -cxy / det_safe, cxx / det_safe], dim=-1)
     means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
-    cam_centres = -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
-    return Projected(means2d, conics, z, torch.stack([cxx, cxy, cyy], -1), visible, cam_centres)
+    return Projected(means2d, conics, z, torch.stack([cxx, cxy, cyy], -1), visible, camera_centres(viewmats))
+
+
+def camera_centres(viewmats: Tensor) -> Tensor:
+    """(C, 3) world-space centres of world-to-camera matrices (C, 4, 4): -R^T t."""
+    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    return -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
 
 
 def _rotate_covariances(covars: Tensor, rot: Tensor) -> Tensor:
