@@ -4,18 +4,21 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 
 * `footprints`: the same Gaussians, pixel boxes and depth order as splatting's _Footprints;
 * `bin_tiles`: each Gaussian is listed on every tile its box touches, nearest first;
-* a Gaussian covers the pixels of its box inside its row spans (the ellipse
-  q <= 2 ln(255 o), solved for x in splatting's float32 operations: `_in_box_and_ellipse`);
-* per pixel, front to back: alpha = min(0.99, o exp(-q/2)), skipped below 1/255, and the
-  pixel stops at the first Gaussian that would leave T < 1e-4.
+* a Gaussian covers the pixels of its box where q <= q_max = 2 ln(255 o) (alpha >= 1/255),
+  with q = a dx^2 + 2 b dx dy + c dy^2 in splatting's float32 operations and order (`_q`),
+  so that both draw exactly the same pixels;
+* per pixel, front to back: alpha = min(0.99, o exp(-q/2)), and the pixel stops at the
+  first Gaussian that would leave T < 1e-4.
 
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
 the lanes forward drew it on. A run is one branch-free loop, which LLVM turns into SIMD
 code. That is why `_exp` is written out (a call to the C library's expf keeps a loop
-scalar), why selections are products with 0/1 factors, and why lane indices are unsigned
-(no negative-index check). The loops' speed depends on their longest chain of dependent
-operations, which runs through the exponential, so `_exp` keeps that chain short.
+scalar), why selections are products with 0/1 factors, why lane indices are unsigned
+(no negative-index check), and why forward counts entries in float32 (integer arithmetic
+on a loaded value let LLVM turn the store into a masked one, which is slow on AMD CPUs).
+The loops' speed depends on their longest chain of dependent operations, which runs
+through the exponential, so `_exp` keeps that chain short.
 
 Forward keeps T in float32, negated once a pixel has stopped, and records the lanes it
 drew each list entry on: in a dense reconstruction many entries reached are drawn nowhere
@@ -51,19 +54,16 @@ def _jit(parallel: bool = False, fastmath=False):
 
 
 @_jit(parallel=True)
-def footprints(means2d, cov2d, opacities, depths, visible, width, height):
+def footprints(means2d, cov2d, q_of, depths, visible, width, height):
     """splatting._Footprints.of, compiled: the Gaussians whose alpha reaches 1/255 in the
-    image, with the pixel box of their ellipse q <= q_max = 2 ln(255 o), computed in float32
-    as splatting computes it; camera by camera, each camera's nearest first (a stable sort,
+    image, with the pixel box of their ellipse q <= q_max (q_of (N,), from
+    splatting.coverage_limit), computed in float32 as splatting computes it; camera by
+    camera, each camera's nearest first (a stable sort,
     ties in index order: within a camera, splatting's order). Returns flat ids c * N + n,
     where each camera's run starts (C + 1), q_max, box columns x0..x1 and rows y0..y1 (the
     camera's own). Cameras are independent, so each thread takes whole cameras."""
     num_cams, num_gauss = visible.shape
     half = np.float32(0.5)
-    q_of = np.empty(num_gauss, np.float32)  # q_max depends on the opacity alone
-    for n in prange(num_gauss):
-        q_of[n] = max(np.float32(2.0) * np.log(max(opacities[n] * np.float32(255.0), np.float32(1e-20))),
-                      np.float32(0.0))
     kept = np.empty((num_cams * num_gauss, 5), np.int64)  # n, x0, x1, y0, y1; camera c from row c * N
     counts = np.zeros(num_cams, np.int64)
     for cam in prange(num_cams):
@@ -183,10 +183,18 @@ def _exp(p):
     return e * scale
 
 
+@_jit()
+def _q(dx, dy, a, b2, c):
+    """q = a dx^2 + 2 b dx dy + c dy^2 at offset (dx, dy) from the mean (b2 = 2 b), in
+    float32 operations in splatting's order and without fused multiply-adds, so that the
+    test q <= q_max decides every pixel as splatting does."""
+    return a * dx * dx + b2 * dx * dy + c * dy * dy
+
+
 @_jit(fastmath={'contract'})
-def _alpha(dx, dy, a, b2, c, opacity, alpha_max):
-    """alpha of a Gaussian at offset (dx, dy) from its mean, in float32 (b2 is twice the conic's b)."""
-    return min(opacity * _exp(np.float32(-0.5) * (a * dx * dx + b2 * dx * dy + c * dy * dy)), alpha_max)
+def _alpha(q, opacity, alpha_max):
+    """alpha = min(alpha_max, o exp(-q / 2)), in float32."""
+    return min(opacity * _exp(np.float32(-0.5) * q), alpha_max)
 
 
 @_jit()
@@ -213,8 +221,8 @@ def _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, tran
     blocks of 8 lanes (one SIMD register), as unsigned numbers so that indexing needs no
     negative-index check; empty (first >= end) when no such row is left. The scan for live
     pixels ends at the first one, so it is short wherever the box is live; where it is not,
-    it saves a whole run. The run holds lanes outside the box too: the loop over it tests
-    each lane (`_in_box_and_ellipse`)."""
+    it saves a whole run. Its lanes all lie in rows of the box, but it holds lanes left and
+    right of the box too: the loop over it tests each lane's column (`_box_columns`)."""
     r0 = max(y0[k] - py0, row_first)
     r1 = min(y1[k] - py0, row_last)
     c0 = max(x0[k], px0) - px0
@@ -229,30 +237,17 @@ def _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, tran
 
 
 @_jit()
-def _box(k, x0, x1, y0, y1):
-    """Gaussian k's pixel box as bounds on pixel centres: left, right, top, bottom."""
+def _box_columns(k, x0, x1):
+    """Gaussian k's box columns as bounds on pixel centres x: left, right. (The runs keep to
+    the box's rows, so that is the whole box test; it matters where rounding puts a pixel
+    just outside the box at q <= q_max, which splatting never visits.)"""
     half = np.float32(0.5)
-    return np.float32(x0[k]) + half, np.float32(x1[k]) + half, np.float32(y0[k]) + half, np.float32(y1[k]) + half
-
-
-@_jit()
-def _in_box_and_ellipse(x, y, left, right, top, bottom, dy, mx, a, b, c, q_max):
-    """Whether the pixel centred at (x, y), dy below the mean, is in the box and in its row's
-    run that splatting.py's row_spans gives: a dx^2 + 2 b dx dy + c dy^2 <= q_max solved for
-    x, in its float32 operations and order, so that both draw the same pixels (its clamping
-    to the image changes nothing for a pixel of the image). The box test only matters where
-    rounding puts a run's end a pixel beyond it; it keeps both passes on the same pixels."""
-    disc = max(a * q_max - dy * dy * (a * c - b * b), np.float32(0.0))
-    centre = mx - b * dy / a
-    half = np.sqrt(disc) / a
-    column = x - np.float32(0.5)
-    return (x >= left) & (x <= right) & (y >= top) & (y <= bottom) & \
-        (column >= np.ceil(centre - half - np.float32(0.5))) & (column <= np.floor(centre + half - np.float32(0.5)))
+    return np.float32(x0[k]) + half, np.float32(x1[k]) + half
 
 
 @_jit(parallel=True, fastmath={'contract'})
 def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, tiles_x, tiles_y,
-            alpha_min, alpha_max, t_min, total, final_t, drawn, tile_drawn, drawn_lanes):
+            alpha_max, t_min, total, final_t, drawn, tile_drawn, drawn_lanes):
     """packed (K, 6+F) rows (mx, my, a, b, c, opacity, features) of the footprints, in their
     order (nearest first, as the tile lists read them) -> per pixel of all cameras,
     written into the outputs: summed features and alpha total (P, F+1), final transmittance
@@ -278,7 +273,7 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 trans[p] = np.float32(-1.0)  # outside the image: never drawn
         acc = np.zeros((num_features + 1, LANES), np.float32)
         weights = np.zeros(LANES, np.float32)
-        last = np.zeros(LANES, np.int32)
+        last = np.zeros(LANES, np.float32)  # entry counts (exact in float32: lists hold < 2^24)
         row_first, row_last = 0, py1 - py0  # rows that may still have live pixels
         start = offsets[tile]
         for e in range(start, offsets[tile + 1]):
@@ -294,23 +289,23 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 continue
             mx, my, a, b2, c, opacity = packed[k, 0], packed[k, 1], packed[k, 2], np.float32(2.0) * packed[k, 3], \
                 packed[k, 4], packed[k, 5]
-            b, q_max = packed[k, 3], q_maxes[k]
-            left, right, top, bottom = _box(k, x0, x1, y0, y1)
-            index = np.int32(e - start + 1)
+            q_max = q_maxes[k]
+            left, right = _box_columns(k, x0, x1)
+            index = np.float32(e - start + 1)
             for p in range(first, end):
-                dy = ys[p] - my
-                alpha = _alpha(xs[p] - mx, dy, a, b2, c, opacity, alpha_max)
+                x = xs[p]
+                q = _q(x - mx, ys[p] - my, a, b2, c)
+                alpha = _alpha(q, opacity, alpha_max)
                 t = trans[p]
                 after = t * (np.float32(1.0) - alpha)
-                drawn_here = (alpha >= alpha_min) & (t > np.float32(0.0)) & \
-                    _in_box_and_ellipse(xs[p], ys[p], left, right, top, bottom, dy, mx, a, b, c, q_max)
+                drawn_here = (q <= q_max) & (t > np.float32(0.0)) & (x >= left) & (x <= right)
                 # Selections as arithmetic with 0/1 factors (exact): a Python "if" here would
                 # become masked stores, which are slow.
                 use = np.float32(drawn_here & (after >= t_min32))
                 stop = np.float32(drawn_here & (after < t_min32))
                 weights[p] = use * alpha * t
                 trans[p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop) * t
-                last[p] += np.int32(use) * (index - last[p])
+                last[p] += use * (index - last[p])
             if record:
                 drawn_lanes[e, 0], drawn_lanes[e, 1] = _nonzero_span(weights, first, end)
             for f in range(num_features + 1):
@@ -324,8 +319,8 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 for f in range(num_features + 1):
                     total[pixel, f] = acc[f, p]
                 final_t[pixel] = abs(trans[p])
-                drawn[pixel] = last[p]
-        tile_drawn[tile] = last.max()
+                drawn[pixel] = np.int32(last[p])
+        tile_drawn[tile] = np.int64(last.max())
 
 
 @_jit()
@@ -392,7 +387,7 @@ def _dot(u, u_row, v, v_row, first, end):
 
 @_jit(parallel=True, fastmath={'contract'})
 def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, drawn_lanes, grad_total, width,
-             height, tiles_x, tiles_y, alpha_min, alpha_max, pair_offsets, pair_grads):
+             height, tiles_x, tiles_y, alpha_max, pair_offsets, pair_grads):
     """Gradients of the loss with respect to packed's rows (forward's, in footprint order),
     one row per tile list entry that was drawn somewhere (tile t's entry i: row
     pair_offsets[t] + i), written into pair_grads (allocated by the caller, as in forward;
@@ -436,7 +431,7 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
                 packed[k, 5]
             b2 = np.float32(2.0) * b
             q_max = q_maxes[k]
-            left, right, top, bottom = _box(k, x0, x1, y0, y1)
+            left, right = _box_columns(k, x0, x1)
             for p in range(first, end):
                 colour_dot[p] = grad_pixel[num_features, p]
             for f in range(num_features):
@@ -444,10 +439,11 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
                 for p in range(first, end):
                     colour_dot[p] += value * grad_pixel[f, p]
             for p in range(first, end):
-                dx, dy = xs[p] - mx, ys[p] - my
-                alpha32 = _alpha(dx, dy, a, b2, c, opacity, alpha_max)
-                use = (alpha32 >= alpha_min) & (last[p] > index) & \
-                    _in_box_and_ellipse(xs[p], ys[p], left, right, top, bottom, dy, mx, a, b, c, q_max)
+                x = xs[p]
+                dx, dy = x - mx, ys[p] - my
+                q = _q(dx, dy, a, b2, c)
+                alpha32 = _alpha(q, opacity, alpha_max)
+                use = (q <= q_max) & (last[p] > index) & (x >= left) & (x <= right)
                 one = np.float32(1.0)
                 alpha = np.float32(use) * alpha32  # 0 where not drawn: no change, no gradient
                 inverse_keep = one / (one - alpha)

@@ -3,8 +3,8 @@ compositing in Numba.
 
 Projection follows projection.py operation for operation, with a hand-written backward
 (numba_projection.py); SH colours stay in torch. Compositing follows splatting.py's
-contract and rule (the same Gaussians, boxes, depth order, pixels and skip and stop
-rules) in compiled loops over 16x16 tiles, one thread per tile (numba_kernels.py).
+contract and rule (the same Gaussians, boxes, depth order, pixels and stop rule) in
+compiled loops over 16x16 tiles, one thread per tile (numba_kernels.py).
 Float32 CPU tensors only. numba is an optional dependency (``pip install yonosplat[cpu]``);
 nothing here imports it until a render needs it.
 """
@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .projection import ALPHA_MAX, ALPHA_MIN, Projected, camera_centres, project
-from .splatting import TRANSMITTANCE_MIN
+from .projection import ALPHA_MAX, Projected, camera_centres, project
+from .splatting import TRANSMITTANCE_MIN, coverage_limit
 from .torch_rasterizer import rasterize_torch
 
 TILE = 16  # numba_kernels.TILE, repeated so that this module loads without numba
@@ -128,7 +128,8 @@ class _Tiles:
     def __init__(self, means2d, cov2d, opacities, depths, visible, width: int, height: int):
         from . import numba_kernels
 
-        arrays = (t.detach().contiguous().numpy() for t in (means2d, cov2d, opacities, depths, visible))
+        arrays = (t.detach().contiguous().numpy() for t in (means2d, cov2d, coverage_limit(opacities.detach()),
+                                                             depths, visible))
         _set_threads()
         self.gauss, camera_starts, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
             *arrays, width, height)
@@ -160,7 +161,8 @@ class _NumbaComposite(torch.autograd.Function):
         drawn_lanes = np.empty((tiles.entries.shape[0] if keep_for_backward else 0, 2), np.int16)
         with _parallel_settings():
             numba_kernels.forward(rows, *tiles.arrays(), tiles.width, tiles.height, tiles.tiles_x, tiles.tiles_y,
-                                  *_thresholds(), TRANSMITTANCE_MIN, total, final_t, drawn, tile_drawn, drawn_lanes)
+                                  np.float32(ALPHA_MAX), TRANSMITTANCE_MIN, total, final_t, drawn, tile_drawn,
+                                  drawn_lanes)
         if keep_for_backward:
             # Backward writes a gradient row per tile list entry up to the last one drawn.
             pair_offsets = np.concatenate([[0], np.cumsum(tile_drawn)])
@@ -180,15 +182,10 @@ class _NumbaComposite(torch.autograd.Function):
         with _parallel_settings():
             numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn, ctx.drawn_lanes,
                                    grad_total.to(torch.float32).contiguous().numpy(), tiles.width, tiles.height,
-                                   tiles.tiles_x, tiles.tiles_y, *_thresholds(), pair_offsets, pair_grads)
+                                   tiles.tiles_x, tiles.tiles_y, np.float32(ALPHA_MAX), pair_offsets, pair_grads)
             numba_kernels.sum_pairs(pair_grads, pair_offsets, tiles.gauss, tiles.offsets, tiles.entries,
                                     tiles.tiles_x * tiles.tiles_y, grad_rows)
         return torch.from_numpy(grad_rows), None, None
-
-
-def _thresholds():
-    """ALPHA_MIN and ALPHA_MAX as the float32 values the reference compares float32 alphas with."""
-    return np.float32(ALPHA_MIN), np.float32(ALPHA_MAX)
 
 
 def _set_threads() -> None:

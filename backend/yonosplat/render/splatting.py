@@ -1,14 +1,18 @@
 """Front-to-back alpha compositing of projected Gaussians, vectorised over pixels.
 
 Work is organised per *fragment*: one (Gaussian, pixel) pair where the Gaussian's alpha
-reaches 1/255. Each Gaussian's fragments are found row by row by solving its ellipse
-q <= 2 ln(255 o) for the pixel span, so no pixel outside it is evaluated. Fragments are
-sorted by pixel (stably, so each pixel's fragments stay nearest first), and the
-transmittance in front of each fragment is a segmented cumulative product, computed as
-a cumulative sum of log(1 - alpha) in float64. This gives exactly the 3DGS rule
+reaches 1/255, that is q <= q_max = 2 ln(255 o) with q = a dx^2 + 2 b dx dy + c dy^2
+(`coverage_limit`). The test is on q, computed in fixed float32 operations, rather than on
+alpha, whose exp differs in its last bits between implementations: so the compiled
+rasterizer draws exactly the same pixels. Each Gaussian's candidate pixels are found row
+by row by solving its ellipse for the pixel span (widened by a pixel against rounding, so
+few pixels outside it are evaluated). Fragments are sorted by pixel (stably, so each
+pixel's fragments stay nearest first), and the transmittance in front of each fragment is
+a segmented cumulative product, computed as a cumulative sum of log(1 - alpha) in
+float64. This gives exactly the 3DGS rule
 
-    for each Gaussian of a pixel, nearest first:
-        alpha = min(0.99, o * exp(-q / 2));  skip if alpha < 1/255
+    for each Gaussian of a pixel, nearest first, where q <= q_max (alpha >= 1/255):
+        alpha = min(0.99, o * exp(-q / 2))
         if T * (1 - alpha) < 1e-4: stop
         C += T * alpha * c;  T *= 1 - alpha
 
@@ -43,6 +47,13 @@ _LOG_T_MIN = float(torch.log(torch.tensor(TRANSMITTANCE_MIN, dtype=torch.float64
 # a cap that bounds the memory of one slab's temporaries (about 100 bytes per fragment).
 _FIRST_SLAB_FRAGMENTS = 1 << 18
 MAX_SLAB_FRAGMENTS = 1 << 19
+
+
+def coverage_limit(opacities: Tensor) -> Tensor:
+    """q_max = 2 ln(255 o), clamped at 0: a Gaussian covers the pixels where q <= q_max,
+    where its alpha o exp(-q / 2) reaches 1/255 (ALPHA_MIN). Every rasterizer takes it from
+    here, so that all of them compare q with the same float32 numbers."""
+    return (2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))).clamp_min(0.0)  # 255 = 1 / ALPHA_MIN
 
 
 def composite(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
@@ -86,7 +97,7 @@ class _Footprints:
     @classmethod
     def of(cls, means2d, cov2d, opacities, depths, visible, width, height) -> "_Footprints | None":
         num_cams, num_gauss = visible.shape
-        q_max = (2.0 * torch.log((opacities * 255.0).clamp_min(1e-20))).clamp_min(0.0).expand(visible.shape)
+        q_max = coverage_limit(opacities).expand(visible.shape)
         ext_x = torch.sqrt(q_max * cov2d[..., 0].clamp_min(0))
         ext_y = torch.sqrt(q_max * cov2d[..., 2].clamp_min(0))
         mx, my = means2d.unbind(-1)
@@ -132,9 +143,11 @@ class _Footprints:
                       - flat.index_select(0, bottom + left) + flat.index_select(0, top + left))
         return self.take((live_count > 0).nonzero()[:, 0])
 
-    def row_spans(self, packed: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
-        """(gauss, start, length): for each Gaussian and row of its box, the pixel run
-        [start, start + length) (flat pixel ids) inside its alpha ellipse; nearest first."""
+    def row_spans(self, packed: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(gauss, start, length, q_max): for each Gaussian and row of its box, the pixel run
+        [start, start + length) (flat pixel ids) that holds its pixels at q <= q_max: the
+        ellipse solved for x, a pixel wider on each side than the solution (its rounding is
+        coarser than q's), within the box; nearest first."""
         counts = self.y1 - self.y0 + 1
         total = int(counts.sum())
         first = counts.cumsum(0) - counts
@@ -149,11 +162,13 @@ class _Footprints:
         disc = (a * self.q_max.index_select(0, owner) - dy * dy * (a * c - b * b)).clamp_min(0)
         centre = mx - b * dy / a
         half = torch.sqrt(disc) / a
-        x0 = torch.ceil(centre - half - 0.5).clamp(0, width).to(row.dtype)
-        x1 = torch.floor(centre + half - 0.5).clamp(-1, width - 1).to(row.dtype)
+        box_x0, box_x1 = (t.index_select(0, owner) for t in (self.x0, self.x1))
+        x0 = torch.maximum(torch.ceil(centre - half - 1.5).clamp(0, width).to(row.dtype), box_x0)
+        x1 = torch.minimum(torch.floor(centre + half + 0.5).clamp(-1, width - 1).to(row.dtype), box_x1)
         nonempty = (x0 <= x1).nonzero()[:, 0]
         start = row * width + x0
-        return gauss.index_select(0, nonempty), start.index_select(0, nonempty), (x1 - x0 + 1).index_select(0, nonempty)
+        q_max = self.q_max.index_select(0, owner)
+        return tuple(t.index_select(0, nonempty) for t in (gauss, start, x1 - x0 + 1, q_max))
 
 
 def _depth_slabs(fragments: Tensor) -> list[tuple[int, int]]:
@@ -248,41 +263,42 @@ class _Composite(torch.autograd.Function):
 
 def _drop_finished_spans(spans, live: Tensor):
     """Remove the spans all of whose pixels are finished (T < 1e-4)."""
-    gauss, start, length = spans
+    _, start, length, _ = spans
     live_before = torch.nn.functional.pad(live.to(torch.int32).cumsum(0), (1, 0))
     live_count = live_before.index_select(0, start + length) - live_before.index_select(0, start)
     keep = (live_count > 0).nonzero()[:, 0]
-    return gauss.index_select(0, keep), start.index_select(0, keep), length.index_select(0, keep)
+    return tuple(t.index_select(0, keep) for t in spans)
 
 
 def _slab_fragments(packed, spans, live, log_t, width, height):
-    """Expand a slab's row spans into fragments with alpha >= 1/255 on live pixels, sorted by
+    """Expand a slab's row spans into fragments at q <= q_max on live pixels, sorted by
     pixel (nearest first within a pixel): (gauss, pixel, alpha, transmittance in front,
     log(1 - alpha)), or None when there are none."""
     if live is not None:
         spans = _drop_finished_spans(spans, live)
-    span_gauss, span_start, span_length = spans
+    span_gauss, span_start, span_length, span_q_max = spans
     total = int(span_length.sum())
     if total == 0:
         return None
     run_first = span_length.cumsum(0) - span_length
     gauss = torch.repeat_interleave(span_gauss, span_length, output_size=total)
+    q_max = torch.repeat_interleave(span_q_max, span_length, output_size=total)
     pixel = torch.repeat_interleave(span_start - run_first, span_length, output_size=total)
     pixel += torch.arange(total, dtype=pixel.dtype, device=pixel.device)
-    if live is not None:
-        on_live = live.index_select(0, pixel).nonzero()[:, 0]
-        gauss, pixel = gauss.index_select(0, on_live), pixel.index_select(0, on_live)
-    if pixel.shape[0] == 0:
-        return None
-    # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
-    pixel, order = torch.sort(pixel, stable=True)
-    gauss = gauss.index_select(0, order)
     mx, my, ca, cb, cc, opacity = packed[:, :6].index_select(0, gauss).unbind(-1)
     dx, dy = _pixel_offsets(pixel, mx, my, width, height)
-    alpha = (opacity * torch.exp(-0.5 * (ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy))).clamp_max(ALPHA_MAX)
-    # Rounding at span ends may admit a fragment a hair under 1/255: skip it, as 3DGS does
-    # (an alpha of 0 has no effect on the pixel and gets no gradient).
-    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
+    q = ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy  # in this order: the compiled kernels' _q
+    keep = q <= q_max
+    if live is not None:
+        keep &= live.index_select(0, pixel)
+    keep = keep.nonzero()[:, 0]
+    if keep.shape[0] == 0:
+        return None
+    # Fragments come out nearest first; a stable sort by pixel keeps that order per pixel.
+    pixel, order = torch.sort(pixel.index_select(0, keep), stable=True)
+    keep = keep.index_select(0, order)
+    gauss, q, opacity = gauss.index_select(0, keep), q.index_select(0, keep), opacity.index_select(0, keep)
+    alpha = (opacity * torch.exp(-0.5 * q)).clamp_max(ALPHA_MAX)
     log_keep = torch.log1p(-alpha.double())
     before = log_keep.cumsum(0) - log_keep  # sum of log(1 - alpha) of everything earlier
     run_start = _run_starts(pixel)
