@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from yonosplat.core.geometry import build_covariance
+from yonosplat.errors import InputError
 from yonosplat.render import rasterize as library_rasterize
 
 SH_C0 = 0.28209479177387814
@@ -264,6 +265,27 @@ def test_bad_shapes_give_clear_errors():
         rasterize(means, None, None, opacities, sh, torch.eye(4)[None], K, 8, 8, sh_degree=1)
     with pytest.raises(ValueError, match="Ks must be"):
         rasterize(means, quats, scales, opacities, sh, torch.eye(4)[None], K.expand(2, 3, 3), 8, 8, sh_degree=1)
+
+
+def test_rgb_mode_renders_the_same_colours_and_gradients_without_depth():
+    """render_mode="RGB" (refinement's) drops the depth feature: colours, alphas and the
+    gradients they give must be those of the default mode, and depths None."""
+    means, quats, scales, opacities, sh = random_scene(200, 1, 3)
+    viewmats = torch.stack([look_at_viewmat([0.2, 0.1, 0.0], [0, 0, 4.0]), look_at_viewmat([0.9, -0.3, 0.5], [0, 0, 4.0])])
+    Ks = torch.tensor([[50.0, 0, 24.0], [0, 50.0, 18.0], [0, 0, 1]]).expand(2, 3, 3).clone()
+    results = {}
+    for mode in ("RGB+ED", "RGB"):
+        leaf_means, leaf_sh = means.clone().requires_grad_(True), sh.clone().requires_grad_(True)
+        colours, alphas, depths = rasterize(leaf_means, quats, scales, opacities, leaf_sh, viewmats, Ks, 48, 36,
+                                            sh_degree=1, render_mode=mode)
+        (colours.square().sum() + alphas.sum()).backward()
+        results[mode] = (colours.detach(), alphas.detach(), depths, leaf_means.grad, leaf_sh.grad)
+    assert results["RGB"][2] is None and results["RGB+ED"][2].shape == (2, 36, 48, 1)
+    assert float(results["RGB"][1].mean()) > 0.3  # the scene is really drawn
+    for index in (0, 1, 3, 4):
+        torch.testing.assert_close(results["RGB"][index], results["RGB+ED"][index], rtol=1e-5, atol=1e-6)
+    with pytest.raises(InputError, match="render_mode must be one of 'RGB\+ED', 'RGB'"):
+        rasterize(means, quats, scales, opacities, sh, viewmats, Ks, 8, 8, sh_degree=1, render_mode="D")
 
 
 def test_capped_slabs_equal_one_slab(monkeypatch):

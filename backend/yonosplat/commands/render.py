@@ -56,7 +56,7 @@ def render_frames(scene, cameras, out_dir: Path, background, device, progress=No
     written = []
     for index, name in enumerate(output_names(cameras.names)):
         with torch.no_grad():
-            colours = render(scene, cameras[index], background=background).colors
+            colours = render(scene, cameras[index], background=background, render_mode="RGB").colors
         written.append(write_png(out_dir / name, to_uint8(colours[0])))
         if progress is not None:
             progress(index + 1)

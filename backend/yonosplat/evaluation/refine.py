@@ -51,7 +51,7 @@ def render_at(scene: GaussianScene, c2w: Tensor, K: Tensor, width: int, height: 
     from ..render import render
 
     return render(scene, Cameras.of_size(c2w, K, width, height), background=background,
-                  near_plane=float(depth_range[0]), far_plane=float(depth_range[1])).colors
+                  near_plane=float(depth_range[0]), far_plane=float(depth_range[1]), render_mode="RGB").colors
 
 
 def _skew(w: Tensor) -> Tensor:

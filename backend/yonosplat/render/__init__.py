@@ -22,19 +22,24 @@ from ..errors import InputError
 __all__ = ["Rendering", "rasterize", "render", "render_preview"]
 
 
+RENDER_MODES = ("RGB+ED", "RGB")  # gsplat's names: colours with expected depth, colours alone
+
+
 class Rendering(NamedTuple):
     colors: Tensor  # (C, H, W, 3)
     alphas: Tensor  # (C, H, W, 1)
-    depths: Tensor  # (C, H, W, 1) alpha-normalised camera z; 0 where nothing was drawn
+    depths: Tensor | None  # (C, H, W, 1) alpha-normalised camera z, 0 where nothing was drawn; None in "RGB" mode
 
 
 def render(scene: GaussianScene, cameras: Cameras, background=None, near_plane: float = 0.01,
-           far_plane: float = 1e10, backend: str = "auto", device=None) -> Rendering:
+           far_plane: float = 1e10, backend: str = "auto", device=None, render_mode: str = "RGB+ED") -> Rendering:
     """Render ``scene`` from every camera; differentiable in the scene's and cameras' tensors.
 
     The cameras must share one image size (``cameras.resized(w, h)`` gives them one).
     numpy inputs become float32 tensors on ``device`` (default: the scene's device, else
     the CPU). ``background``: an RGB colour in [0, 1], or (C, 3) colours; None is black.
+    ``render_mode="RGB"`` skips the depth map (depths is None): a loss on colours alone,
+    such as refinement's, saves its compositing that way.
     """
     if len(cameras) == 0:
         raise ValueError("render: no cameras")
@@ -52,13 +57,14 @@ def render(scene: GaussianScene, cameras: Cameras, background=None, near_plane: 
     return Rendering(*rasterize(scene.means, scene.rotations, scene.scales, scene.opacities, scene.sh,
                                 cameras.w2c(), cameras.K, width, height, sh_degree=scene.sh_degree,
                                 backgrounds=backgrounds, near_plane=near_plane, far_plane=far_plane,
-                                backend=backend))
+                                backend=backend, render_mode=render_mode))
 
 
 def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacities: Tensor, colors: Tensor,
               viewmats: Tensor, Ks: Tensor, width: int, height: int, sh_degree: int | None = None,
               covars: Tensor | None = None, backgrounds: Tensor | None = None, near_plane: float = 0.01,
-              far_plane: float = 1e10, backend: str = "auto") -> tuple[Tensor, Tensor, Tensor]:
+              far_plane: float = 1e10, backend: str = "auto",
+              render_mode: str = "RGB+ED") -> tuple[Tensor, Tensor, Tensor | None]:
     """Render N Gaussians into C cameras, with gsplat's conventions.
 
     means (N,3); either quats (N,4) wxyz + scales (N,3) standard deviations, or covars
@@ -69,10 +75,14 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     numba is installed; else torch), "torch", "numba" or "gsplat".
 
     Returns colours (C,H,W,D), alphas (C,H,W,1) and expected depths (C,H,W,1)
-    (alpha-normalised camera z; 0 where nothing was drawn).
+    (alpha-normalised camera z; 0 where nothing was drawn), or None for the depths when
+    render_mode is "RGB" (gsplat's modes; "RGB+ED", the default, renders both).
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                   backgrounds)
+    if render_mode not in RENDER_MODES:
+        raise InputError(f"rasterize: render_mode must be one of {', '.join(map(repr, RENDER_MODES))}, "
+                         f"got {render_mode!r}")
     if backend not in ("auto", "torch", "numba", "gsplat"):
         raise InputError(f"rasterize: backend must be 'auto', 'torch', 'numba' or 'gsplat', got {backend!r}")
     if backend == "gsplat" and not (means.is_cuda and _gsplat_available()):
@@ -89,7 +99,7 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
         from .gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(means, quats, scales, covars, opacities, colors, viewmats, Ks, width, height,
-                                sh_degree, backgrounds, near_plane, far_plane)
+                                sh_degree, backgrounds, near_plane, far_plane, render_mode)
     if covars is None:
         covars = build_covariance(scales, quats)
     if backend == "numba" or (backend == "auto" and numba_fits and _numba_available()):
@@ -97,7 +107,7 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     else:
         from .torch_rasterizer import rasterize_torch as rasterize_cpu
     return rasterize_cpu(means, covars, opacities, colors, viewmats, Ks, int(width), int(height), sh_degree,
-                         backgrounds, near_plane, far_plane)
+                         backgrounds, near_plane, far_plane, render_mode)
 
 
 def _all_float32(*tensors: Tensor | None) -> bool:

@@ -24,7 +24,7 @@ def gsplat_available() -> bool:
 def rasterize_gsplat(means: Tensor, quats: Tensor | None, scales: Tensor | None, covars: Tensor | None,
                      opacities: Tensor, colors: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
                      sh_degree: int | None, backgrounds: Tensor | None, near_plane: float,
-                     far_plane: float) -> tuple[Tensor, Tensor, Tensor]:
+                     far_plane: float, render_mode: str = "RGB+ED") -> tuple[Tensor, Tensor, Tensor | None]:
     import gsplat  # deferred: compiles CUDA kernels on first use
 
     if covars is not None:
@@ -46,7 +46,9 @@ def rasterize_gsplat(means: Tensor, quats: Tensor | None, scales: Tensor | None,
         sh_degree=sh_degree,
         packed=False,
         backgrounds=backgrounds,
-        render_mode="RGB+ED",
+        render_mode=render_mode,
         rasterize_mode="classic",
     )
+    if render_mode == "RGB":
+        return render, alphas, None
     return render[..., :-1], alphas, render[..., -1:]

@@ -35,11 +35,12 @@ def numba_available() -> bool:
 
 def rasterize_numba(means: Tensor, covars: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor,
                     Ks: Tensor, width: int, height: int, sh_degree: int | None, backgrounds: Tensor | None,
-                    near_plane: float, far_plane: float) -> tuple[Tensor, Tensor, Tensor]:
+                    near_plane: float, far_plane: float,
+                    render_mode: str = "RGB+ED") -> tuple[Tensor, Tensor, Tensor | None]:
     """torch_rasterizer.rasterize_torch's steps and results, with `project_numba` and
     `composite_numba`."""
     return rasterize_torch(means, covars, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds,
-                           near_plane, far_plane, compositor=composite_numba, projector=project_numba)
+                           near_plane, far_plane, render_mode, compositor=composite_numba, projector=project_numba)
 
 
 def project_numba(means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,

@@ -37,7 +37,7 @@ def render_view(rec, view: int, max_side: int, background=(0.0, 0.0, 0.0)) -> np
 
     camera = rec.cameras[view].fit_within(max_side)
     with torch.no_grad():
-        colours = render(rec, camera, background=background, backend="auto").colors
+        colours = render(rec, camera, background=background, backend="auto", render_mode="RGB").colors
     return to_uint8(colours[0])
 
 

@@ -36,7 +36,7 @@ def render_views(scene: GaussianScene, c2w: Tensor, intrinsics: Tensor, height: 
     from ..render import render
 
     cameras = Cameras.of_size(c2w.float(), denormalize_intrinsics(intrinsics.float(), width, height), width, height)
-    return render(scene, cameras, near_plane=near).colors.permute(0, 3, 1, 2)
+    return render(scene, cameras, near_plane=near, render_mode="RGB").colors.permute(0, 3, 1, 2)
 
 
 def compute_step(model, batch: dict, use_gt_poses: bool, weights: LossWeights = LossWeights(),
