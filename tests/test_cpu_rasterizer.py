@@ -29,20 +29,22 @@ def test_numba_is_installed():
 
 
 def render_both(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None, covars=None,
-                backgrounds=None, seed=0):
-    """Images and the gradients of one fixed random loss, per backend."""
+                backgrounds=None, seed=0, trainable=None):
+    """Images and the gradients of one fixed random loss, per backend, with respect to the
+    inputs named in ``trainable`` (default: all)."""
     inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
               "colors": colors, "viewmats": viewmats}
     out = {}
     for backend in ("torch", "numba"):
-        leaves = {k: v.clone().requires_grad_(True) for k, v in inputs.items() if v is not None}
+        leaves = {k: v.clone().requires_grad_(trainable is None or k in trainable) for k, v in inputs.items()
+                  if v is not None}
         images = rasterize(leaves["means"], leaves.get("quats"), leaves.get("scales"), leaves["opacities"],
                            leaves["colors"], leaves["viewmats"], Ks, width, height, sh_degree=sh_degree,
                            covars=leaves.get("covars"), backgrounds=backgrounds, backend=backend)
         gen = torch.Generator().manual_seed(seed)
         loss = sum((image * torch.rand(image.shape, generator=gen)).sum() for image in images)
         loss.backward()
-        out[backend] = ([image.detach() for image in images], {k: v.grad for k, v in leaves.items()})
+        out[backend] = ([image.detach() for image in images], {k: v.grad for k, v in leaves.items() if v.requires_grad})
     return out
 
 
@@ -94,6 +96,18 @@ def test_dense_faint_overlapping_splats_like_a_reconstruction():
     out = render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=0)
     assert_same(out)
     assert float(out["torch"][0][1].min()) < 0.999  # faint: most pixels are not opaque
+
+
+@pytest.mark.parametrize("trainable", [("viewmats",), ("means", "colors", "viewmats")])
+def test_only_the_gradients_asked_for_as_in_alignment_and_post_optimisation(trainable):
+    """Pose alignment wants the cameras' gradient alone, post-optimisation means, colours and
+    cameras: the compiled passes skip the rest, and what they do give must still match."""
+    means, quats, scales, opacities, sh = random_scene(400, 0, seed=7)
+    viewmats, Ks, width, height = cameras([[0.3, -0.2, 0.0], [1.5, 0.5, 1.0]])
+    out = render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=0,
+                      trainable=trainable)
+    assert set(out["numba"][1]) == set(out["torch"][1]) == set(trainable)
+    assert_same(out)
 
 
 def test_opaque_stacks_stop_by_the_transmittance_rule():

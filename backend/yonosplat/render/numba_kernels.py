@@ -387,13 +387,14 @@ def _dot(u, u_row, v, v_row, first, end):
 
 @_jit(parallel=True, fastmath={'contract'})
 def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, drawn_lanes, grad_total, width,
-             height, tiles_x, tiles_y, alpha_max, pair_offsets, pair_grads):
+             height, tiles_x, tiles_y, alpha_max, feature_grads, pair_offsets, pair_grads):
     """Gradients of the loss with respect to packed's rows (forward's, in footprint order),
     one row per tile list entry that was drawn somewhere (tile t's entry i: row
     pair_offsets[t] + i), written into pair_grads (allocated by the caller, as in forward;
     every row is written, so it need not be zeroed), given the gradient grad_total (P, F+1)
     with respect to forward's total; each entry on the lanes forward drew it on (drawn_lanes,
-    widened to blocks of 8). Per pixel, back to front:
+    widened to blocks of 8). Without feature_grads the feature columns are left at zero (pose
+    alignment moves cameras past fixed colours). Per pixel, back to front:
 
         dL/dc_i = w_i g,    dL/dalpha_i = T_i (c_i . g) - (sum over j > i of w_j (c_j . g)) / (1 - alpha_i)
 
@@ -465,7 +466,8 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
             pair = pair_offsets[tile] + index
             _sum_terms(terms, first, end, pair_grads, pair)
             for f in range(num_features):
-                pair_grads[pair, 6 + f] = _dot(terms, 6, grad_pixel, f, first, end)
+                pair_grads[pair, 6 + f] = _dot(terms, 6, grad_pixel, f, first, end) if feature_grads else \
+                    np.float32(0.0)
 
 
 @_jit(parallel=True)

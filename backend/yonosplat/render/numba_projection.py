@@ -115,11 +115,12 @@ def project_forward(means, covars, viewmats, Ks, width, height, near_plane, far_
 
 @_jit(parallel=True)
 def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_means2d, grad_conics, grad_depths,
-                     grad_means, grad_covars, grad_view_blocks):
+                     want_means, want_covars, want_view, grad_means, grad_covars, grad_view_blocks):
     """Gradients of the loss through project_forward, given those of its means2d, conics and
     depths: into grad_means (N,3) and grad_covars (N,3,3), and per block of Gaussians b into
-    grad_view_blocks[b] (C, 12: the rotation's gradient row-major, then the translation's).
-    Invisible pairs get none: nothing downstream reads them. Each pair's forward quantities
+    grad_view_blocks[b] (C, 12: the rotation's gradient row-major, then the translation's);
+    each only where want_* says it is needed, and left at zero otherwise (pose alignment
+    needs the cameras' alone). Invisible pairs get none: nothing downstream reads them. Each pair's forward quantities
     are computed again here rather than kept from the forward pass: a few dozen flops
     against a (C, N, 3, 3) camera covariance in memory."""
     num_cams, num_gauss = viewmats.shape[0], means.shape[0]
@@ -182,25 +183,33 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
                 g_z += -(gu * fx * x + gv * fy * y) / z2 + grad_depths[c, n]
                 # p = R m + t
                 gp[0], gp[1], gp[2] = g_x, g_y, g_z
-                gm0 += R[0, 0] * g_x + R[1, 0] * g_y + R[2, 0] * g_z
-                gm1 += R[0, 1] * g_x + R[1, 1] * g_y + R[2, 1] * g_z
-                gm2 += R[0, 2] * g_x + R[1, 2] * g_y + R[2, 2] * g_z
-                view = grad_view_blocks[block, c]
-                for i in range(3):
-                    view[9 + i] += gp[i]
-                    for j in range(3):
-                        view[3 * i + j] += gp[i] * means[n, j]
+                if want_means:
+                    gm0 += R[0, 0] * g_x + R[1, 0] * g_y + R[2, 0] * g_z
+                    gm1 += R[0, 1] * g_x + R[1, 1] * g_y + R[2, 1] * g_z
+                    gm2 += R[0, 2] * g_x + R[1, 2] * g_y + R[2, 2] * g_z
                 # R Sigma R^T: dSigma = R^T (G R), dR = G (R Sigma^T) + G^T (R Sigma)
-                for i in range(3):
-                    for j in range(3):
-                        g_r[i, j] = g_cam[i, 0] * R[0, j] + g_cam[i, 1] * R[1, j] + g_cam[i, 2] * R[2, j]
-                        r_s[i, j] = R[i, 0] * S[0, j] + R[i, 1] * S[1, j] + R[i, 2] * S[2, j]
-                        r_st[i, j] = R[i, 0] * S[j, 0] + R[i, 1] * S[j, 1] + R[i, 2] * S[j, 2]
-                for i in range(3):
-                    for j in range(3):
-                        gs[i, j] += R[0, i] * g_r[0, j] + R[1, i] * g_r[1, j] + R[2, i] * g_r[2, j]
-                        view[3 * i + j] += (g_cam[i, 0] * r_st[0, j] + g_cam[i, 1] * r_st[1, j] + g_cam[i, 2] * r_st[2, j]
-                                            + g_cam[0, i] * r_s[0, j] + g_cam[1, i] * r_s[1, j] + g_cam[2, i] * r_s[2, j])
+                if want_covars:
+                    for i in range(3):
+                        for j in range(3):
+                            g_r[i, j] = g_cam[i, 0] * R[0, j] + g_cam[i, 1] * R[1, j] + g_cam[i, 2] * R[2, j]
+                    for i in range(3):
+                        for j in range(3):
+                            gs[i, j] += R[0, i] * g_r[0, j] + R[1, i] * g_r[1, j] + R[2, i] * g_r[2, j]
+                if want_view:
+                    view = grad_view_blocks[block, c]
+                    for i in range(3):
+                        view[9 + i] += gp[i]
+                        for j in range(3):
+                            view[3 * i + j] += gp[i] * means[n, j]
+                    for i in range(3):
+                        for j in range(3):
+                            r_s[i, j] = R[i, 0] * S[0, j] + R[i, 1] * S[1, j] + R[i, 2] * S[2, j]
+                            r_st[i, j] = R[i, 0] * S[j, 0] + R[i, 1] * S[j, 1] + R[i, 2] * S[j, 2]
+                    for i in range(3):
+                        for j in range(3):
+                            view[3 * i + j] += (g_cam[i, 0] * r_st[0, j] + g_cam[i, 1] * r_st[1, j]
+                                                + g_cam[i, 2] * r_st[2, j] + g_cam[0, i] * r_s[0, j]
+                                                + g_cam[1, i] * r_s[1, j] + g_cam[2, i] * r_s[2, j])
             grad_means[n, 0], grad_means[n, 1], grad_means[n, 2] = gm0, gm1, gm2
             for i in range(3):
                 for j in range(3):

@@ -98,12 +98,13 @@ class _NumbaProject(torch.autograd.Function):
                                           as_array(grad_means2d, (num_cams, num_gauss, 2)),
                                           as_array(grad_conics, (num_cams, num_gauss, 3)),
                                           as_array(grad_depths, (num_cams, num_gauss)),
-                                          grad_means, grad_covars, grad_view_blocks)
+                                          *ctx.needs_input_grad[:3], grad_means, grad_covars, grad_view_blocks)
         grad_view = grad_view_blocks.sum(axis=0)
         grad_viewmats = torch.zeros(num_cams, 4, 4, dtype=torch.float32)
         grad_viewmats[:, :3, :3] = torch.from_numpy(grad_view[:, :9].reshape(num_cams, 3, 3))
         grad_viewmats[:, :3, 3] = torch.from_numpy(grad_view[:, 9:])
-        return torch.from_numpy(grad_means), torch.from_numpy(grad_covars), grad_viewmats, None, None, None, None, None
+        grads = (torch.from_numpy(grad_means), torch.from_numpy(grad_covars), grad_viewmats)
+        return tuple(g if wanted else None for g, wanted in zip(grads, ctx.needs_input_grad[:3])) + (None,) * 5
 
 
 def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
@@ -116,7 +117,8 @@ def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features
     if tiles.gauss.shape[0] == 0:
         total = packed.new_zeros(num_cams * height * width, features.shape[-1] + 1) + 0 * packed.sum()
     else:
-        total = _NumbaComposite.apply(packed, tiles, torch.is_grad_enabled() and packed.requires_grad)
+        total = _NumbaComposite.apply(packed, tiles, torch.is_grad_enabled() and packed.requires_grad,
+                                      features.requires_grad)
     image = total.reshape(num_cams, height, width, -1)
     return image[..., :-1], image[..., -1]
 
@@ -144,10 +146,12 @@ class _Tiles:
 
 
 class _NumbaComposite(torch.autograd.Function):
-    """packed (C*N, 6+F) Gaussian rows -> (P, F+1) weighted feature sums (last column: alpha)."""
+    """packed (C*N, 6+F) Gaussian rows -> (P, F+1) weighted feature sums (last column: alpha).
+    Without feature_grads (features that need no gradient), backward leaves the gradient's
+    feature columns at zero instead of computing them."""
 
     @staticmethod
-    def forward(ctx, packed: Tensor, tiles: _Tiles, keep_for_backward: bool) -> Tensor:
+    def forward(ctx, packed: Tensor, tiles: _Tiles, keep_for_backward: bool, feature_grads: bool) -> Tensor:
         from . import numba_kernels
 
         # The footprints' rows in their own order, which the tile lists read in: a gather
@@ -168,7 +172,7 @@ class _NumbaComposite(torch.autograd.Function):
             # Backward writes a gradient row per tile list entry up to the last one drawn.
             pair_offsets = np.concatenate([[0], np.cumsum(tile_drawn)])
             ctx.tiles, ctx.rows, ctx.final_t, ctx.drawn, ctx.pair_offsets = tiles, rows, final_t, drawn, pair_offsets
-            ctx.drawn_lanes = drawn_lanes
+            ctx.drawn_lanes, ctx.feature_grads = drawn_lanes, feature_grads
             ctx.num_gauss = packed.shape[0] // tiles.num_cams
         return torch.from_numpy(total)
 
@@ -183,10 +187,11 @@ class _NumbaComposite(torch.autograd.Function):
         with _parallel_settings():
             numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn, ctx.drawn_lanes,
                                    grad_total.to(torch.float32).contiguous().numpy(), tiles.width, tiles.height,
-                                   tiles.tiles_x, tiles.tiles_y, np.float32(ALPHA_MAX), pair_offsets, pair_grads)
+                                   tiles.tiles_x, tiles.tiles_y, np.float32(ALPHA_MAX), ctx.feature_grads,
+                                   pair_offsets, pair_grads)
             numba_kernels.sum_pairs(pair_grads, pair_offsets, tiles.gauss, tiles.offsets, tiles.entries,
                                     tiles.tiles_x * tiles.tiles_y, grad_rows)
-        return torch.from_numpy(grad_rows), None, None
+        return torch.from_numpy(grad_rows), None, None, None
 
 
 def _set_threads() -> None:
