@@ -168,18 +168,13 @@ def _exp(p):
     k = np.int32(p * np.float32(1.4426950408889634) - np.float32(0.5))
     kf = np.float32(k)
     r = p - kf * np.float32(0.693145751953125) - kf * np.float32(1.4286067653302226e-06)  # ln 2 in two parts
-    # Estrin's scheme and a pairwise product: dependency chains of 4 and 2 operations
-    # where Horner's rule and a running product had 7 and 4.
+    # Estrin's scheme: a dependency chain of 4 operations where Horner's rule has 7.
     r2 = r * r
     low = (np.float32(1.0) + r) + r2 * (np.float32(0.5) + r * np.float32(1.0 / 6.0))
     high = (np.float32(1.0 / 24.0) + r * np.float32(1.0 / 120.0)) + \
         r2 * (np.float32(1.0 / 720.0) + r * np.float32(1.0 / 5040.0))
     e = low + (r2 * r2) * high
-    m = -k  # 0..15: 2^-m from its four bits
-    scale = ((np.float32(0.5) if (m & np.int32(1)) != np.int32(0) else np.float32(1.0)) *
-             (np.float32(0.25) if (m & np.int32(2)) != np.int32(0) else np.float32(1.0))) * \
-        ((np.float32(0.0625) if (m & np.int32(4)) != np.int32(0) else np.float32(1.0)) *
-         (np.float32(0.00390625) if (m & np.int32(8)) != np.int32(0) else np.float32(1.0)))
+    scale = np.int32((k + np.int32(127)) << np.int32(23)).view(np.float32)  # 2^k: its exponent bits
     return e * scale
 
 
