@@ -284,7 +284,7 @@ def test_rgb_mode_renders_the_same_colours_and_gradients_without_depth():
     assert float(results["RGB"][1].mean()) > 0.3  # the scene is really drawn
     for index in (0, 1, 3, 4):
         torch.testing.assert_close(results["RGB"][index], results["RGB+ED"][index], rtol=1e-5, atol=1e-6)
-    with pytest.raises(InputError, match="render_mode must be one of 'RGB\+ED', 'RGB'"):
+    with pytest.raises(InputError, match=r"render_mode must be one of 'RGB\+ED', 'RGB'"):
         rasterize(means, quats, scales, opacities, sh, viewmats, Ks, 8, 8, sh_degree=1, render_mode="D")
 
 

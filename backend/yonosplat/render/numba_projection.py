@@ -9,8 +9,12 @@ means, the 3D covariances and the world-to-camera matrices. It matches autograd 
 (only the six entries R Sigma R^T is read at, turned back by R), and at a clamped
 Jacobian the position gets no gradient through it.
 
-Each thread takes a block of Gaussians with all their cameras, so a Gaussian's gradient
-has one writer; each block sums its own share of the camera gradients, in float64.
+Both loop over blocks of Gaussians (one thread each), then cameras, then the block's
+Gaussians: that innermost loop is straight-line code over arrays indexed by the Gaussian
+(means and covariances come in transposed, one row per component), which LLVM turns
+into SIMD code, eight Gaussians at a time. So selections are conditional expressions,
+not branches, and a block is small enough for its gradient rows to stay in cache while
+every camera adds to them. 3x3 matrices are 9-tuples, row-major.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from .numba_kernels import _jit
 from .projection import DILATION_PX2
 
 _DILATION = np.float32(DILATION_PX2)
+# Gaussians per block: the block's gradient rows (12 float64 each) stay in the L1/L2 cache.
+BLOCK = 512
 
 
 @_jit()
@@ -42,175 +48,184 @@ def _camera_constants(Ks, width, height):
 
 
 @_jit()
-def _camera_point(viewmats, c, means, n):
-    """Gaussian n's mean in camera c's frame: R m + t."""
-    view = viewmats[c]
-    x = view[0, 0] * means[n, 0] + view[0, 1] * means[n, 1] + view[0, 2] * means[n, 2] + view[0, 3]
-    y = view[1, 0] * means[n, 0] + view[1, 1] * means[n, 1] + view[1, 2] * means[n, 2] + view[1, 3]
-    z = view[2, 0] * means[n, 0] + view[2, 1] * means[n, 1] + view[2, 2] * means[n, 2] + view[2, 3]
-    return x, y, z
+def _rotation(viewmats, c):
+    """Camera c's rotation as a 9-tuple and its translation."""
+    v = viewmats[c]
+    return (v[0, 0], v[0, 1], v[0, 2], v[1, 0], v[1, 1], v[1, 2], v[2, 0], v[2, 1], v[2, 2]), \
+        (v[0, 3], v[1, 3], v[2, 3])
 
 
 @_jit()
-def _rotated_covariance(R, S, out):
-    """out = R S R^T (3x3 arrays), as R (S R^T)."""
-    half = np.empty((3, 3), np.float32)
-    for i in range(3):
-        for j in range(3):
-            half[i, j] = S[i, 0] * R[j, 0] + S[i, 1] * R[j, 1] + S[i, 2] * R[j, 2]
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = R[i, 0] * half[0, j] + R[i, 1] * half[1, j] + R[i, 2] * half[2, j]
+def _matmul(a, b):
+    """a b for 9-tuples: out[i, j] = a[i, 0] b[0, j] + a[i, 1] b[1, j] + a[i, 2] b[2, j]."""
+    return (a[0] * b[0] + a[1] * b[3] + a[2] * b[6], a[0] * b[1] + a[1] * b[4] + a[2] * b[7],
+            a[0] * b[2] + a[1] * b[5] + a[2] * b[8], a[3] * b[0] + a[4] * b[3] + a[5] * b[6],
+            a[3] * b[1] + a[4] * b[4] + a[5] * b[7], a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
+            a[6] * b[0] + a[7] * b[3] + a[8] * b[6], a[6] * b[1] + a[7] * b[4] + a[8] * b[7],
+            a[6] * b[2] + a[7] * b[5] + a[8] * b[8])
 
 
 @_jit()
-def _jacobian(x, y, z, fx, fy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg):
-    """The EWA Jacobian's four non-zero entries at the clamped point, with the clamped
-    tx, ty and whether each was clamped."""
-    rx, ry = x / z, y / z
-    clamped_x = max(min(rx, lim_x_pos), -lim_x_neg)
-    clamped_y = max(min(ry, lim_y_pos), -lim_y_neg)
-    tx, ty = z * clamped_x, z * clamped_y
-    z2 = z * z
-    return (fx / z, -fx * tx / z2, fy / z, -fy * ty / z2, tx, ty, clamped_x, clamped_y,
-            clamped_x != rx, clamped_y != ry)
+def _transpose(a):
+    return a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8]
 
 
 @_jit()
-def _covariance_2d(j00, j02, j11, j12, s):
-    cxx = j00 * j00 * s[0, 0] + np.float32(2.0) * j00 * j02 * s[0, 2] + j02 * j02 * s[2, 2] + _DILATION
-    cxy = j00 * j11 * s[0, 1] + j00 * j12 * s[0, 2] + j02 * j11 * s[1, 2] + j02 * j12 * s[2, 2]
-    cyy = j11 * j11 * s[1, 1] + np.float32(2.0) * j11 * j12 * s[1, 2] + j12 * j12 * s[2, 2] + _DILATION
-    return cxx, cxy, cyy
+def _covariance(covars_t, n):
+    return (covars_t[0, n], covars_t[1, n], covars_t[2, n], covars_t[3, n], covars_t[4, n], covars_t[5, n],
+            covars_t[6, n], covars_t[7, n], covars_t[8, n])
+
+
+@_jit()
+def _camera_point(means_t, n, R, t):
+    """Gaussian n's mean in the camera's frame: R m + t."""
+    m0, m1, m2 = means_t[0, n], means_t[1, n], means_t[2, n]
+    return R[0] * m0 + R[1] * m1 + R[2] * m2 + t[0], R[3] * m0 + R[4] * m1 + R[5] * m2 + t[1], \
+        R[6] * m0 + R[7] * m1 + R[8] * m2 + t[2]
+
+
+@_jit()
+def _project_pair(x, y, zs, R, S, fx, fy, lxp, lxn, lyp, lyn):
+    """A Gaussian at camera point (x, y, zs) as projection.project continues (zs: its depth,
+    or 1 where it is not seen): R S R^T, the Jacobian's entries at the clamped point, the
+    clamped tx, ty and whether each coordinate was clamped, and the 2D covariance (xx, xy, yy)."""
+    # R (S R^T), as the reference's two matrix products
+    cov = _matmul(R, _transpose(_matmul(R, _transpose(S))))
+    rx, ry = x / zs, y / zs
+    clx, cly = max(min(rx, lxp), -lxn), max(min(ry, lyp), -lyn)
+    tx, ty = zs * clx, zs * cly
+    z2 = zs * zs
+    j00, j02, j11, j12 = fx / zs, -fx * tx / z2, fy / zs, -fy * ty / z2
+    two = np.float32(2.0)
+    cxx = j00 * j00 * cov[0] + two * j00 * j02 * cov[2] + j02 * j02 * cov[8] + _DILATION
+    cxy = j00 * j11 * cov[1] + j00 * j12 * cov[2] + j02 * j11 * cov[5] + j02 * j12 * cov[8]
+    cyy = j11 * j11 * cov[4] + two * j11 * j12 * cov[5] + j12 * j12 * cov[8] + _DILATION
+    return cov, (j00, j02, j11, j12), (tx, ty, clx, cly, clx != rx, cly != ry), (cxx, cxy, cyy)
 
 
 @_jit(parallel=True)
-def project_forward(means, covars, viewmats, Ks, width, height, near_plane, far_plane,
+def project_forward(means_t, covars_t, viewmats, Ks, width, height, near_plane, far_plane,
                     means2d, conics, depths, cov2d, visible):
     """Fill means2d (C,N,2), conics (C,N,3), depths (C,N), cov2d (C,N,3) and visible (C,N),
-    allocated by the caller, as projection.project returns them."""
-    num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+    allocated by the caller, as projection.project returns them; means_t (3, N) and covars_t
+    (9, N) are the means and covariances transposed."""
+    num_cams, num_gauss = viewmats.shape[0], means_t.shape[1]
     near, far = np.float32(near_plane), np.float32(far_plane)
     constants = _camera_constants(Ks, width, height)
-    for n in prange(num_gauss):
-        cov_cam = np.empty((3, 3), np.float32)
+    one, zero = np.float32(1.0), np.float32(0.0)
+    for block in prange((num_gauss + BLOCK - 1) // BLOCK):
         for c in range(num_cams):
-            R = viewmats[c, :3, :3]
+            R, t = _rotation(viewmats, c)
             fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
-            x, y, z = _camera_point(viewmats, c, means, n)
-            seen = (z > near) & (z < far)
-            zs = z if seen else np.float32(1.0)
-            _rotated_covariance(R, covars[n], cov_cam)
-            j00, j02, j11, j12, tx, ty, _, _, _, _ = _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn)
-            cxx, cxy, cyy = _covariance_2d(j00, j02, j11, j12, cov_cam)
-            det = cxx * cyy - cxy * cxy
-            seen = seen & (det > np.float32(0.0))
-            ds = det if seen else np.float32(1.0)
-            conics[c, n, 0], conics[c, n, 1], conics[c, n, 2] = cyy / ds, -cxy / ds, cxx / ds
-            means2d[c, n, 0], means2d[c, n, 1] = fx * x / zs + cx, fy * y / zs + cy
-            depths[c, n] = z
-            cov2d[c, n, 0], cov2d[c, n, 1], cov2d[c, n, 2] = cxx, cxy, cyy
-            visible[c, n] = seen
+            for n in range(block * BLOCK, min((block + 1) * BLOCK, num_gauss)):
+                x, y, z = _camera_point(means_t, n, R, t)
+                in_range = (z > near) & (z < far)
+                zs = z if in_range else one  # avoids dividing by ~0; masked out below
+                _, _, _, (cxx, cxy, cyy) = _project_pair(x, y, zs, R, _covariance(covars_t, n), fx, fy, lxp, lxn,
+                                                         lyp, lyn)
+                det = cxx * cyy - cxy * cxy
+                is_seen = in_range & (det > zero)
+                ds = det if is_seen else one
+                conics[c, n, 0], conics[c, n, 1], conics[c, n, 2] = cyy / ds, -cxy / ds, cxx / ds
+                means2d[c, n, 0], means2d[c, n, 1] = fx * x / zs + cx, fy * y / zs + cy
+                depths[c, n] = z
+                cov2d[c, n, 0], cov2d[c, n, 1], cov2d[c, n, 2] = cxx, cxy, cyy
+                visible[c, n] = is_seen
+
+
+@_jit(fastmath={"reassoc"})
+def _plus(total, value):
+    """total + value, in any order: lets LLVM keep a partial sum per SIMD lane."""
+    return total + value
 
 
 @_jit(parallel=True)
-def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_means2d, grad_conics, grad_depths,
-                     want_means, want_covars, want_view, grad_means, grad_covars, grad_view_blocks):
+def project_backward(means_t, covars_t, viewmats, Ks, width, height, visible, grad_means2d, grad_conics, grad_depths,
+                     grad_means_t, grad_covars_t, grad_view_blocks):
     """Gradients of the loss through project_forward, given those of its means2d, conics and
-    depths: into grad_means (N,3) and grad_covars (N,3,3), and per block of Gaussians b into
-    grad_view_blocks[b] (C, 12: the rotation's gradient row-major, then the translation's);
-    each only where want_* says it is needed, and left at zero otherwise (pose alignment
-    needs the cameras' alone). Invisible pairs get none: nothing downstream reads them. Each pair's forward quantities
-    are computed again here rather than kept from the forward pass: a few dozen flops
-    against a (C, N, 3, 3) camera covariance in memory."""
-    num_cams, num_gauss = viewmats.shape[0], means.shape[0]
-    blocks = grad_view_blocks.shape[0]
+    depths: into grad_means_t (3, N) and grad_covars_t (9, N), float64, zeroed by the
+    caller (sums over the cameras), and per block of Gaussians b into grad_view_blocks[b]
+    (C, 12: the rotation's gradient row-major, then the translation's). Invisible pairs give
+    none: nothing downstream reads them. Each pair's forward quantities are computed again
+    here rather than kept from the forward pass: a few dozen flops against a (C, N, 3, 3)
+    camera covariance in memory."""
+    num_cams, num_gauss = viewmats.shape[0], means_t.shape[1]
     constants = _camera_constants(Ks, width, height)
-    for block in prange(blocks):
-        cov_cam = np.empty((3, 3), np.float32)
-        g_cam = np.empty((3, 3), np.float32)  # gradient at R Sigma R^T (its six read entries)
-        gs = np.empty((3, 3), np.float64)  # gradient at Sigma, summed over the cameras
-        gp = np.empty(3, np.float32)  # gradient at the camera-space point
-        g_r, r_s, r_st = np.empty((3, 3), np.float32), np.empty((3, 3), np.float32), np.empty((3, 3), np.float32)
-        for n in range(block * num_gauss // blocks, (block + 1) * num_gauss // blocks):
-            S = covars[n]
-            gm0 = gm1 = gm2 = 0.0
-            gs[:] = 0.0
-            for c in range(num_cams):
-                if not visible[c, n]:
-                    continue
-                R = viewmats[c, :3, :3]
-                fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
-                x, y, z = _camera_point(viewmats, c, means, n)
-                _rotated_covariance(R, S, cov_cam)
-                j00, j02, j11, j12, tx, ty, clx, cly, out_x, out_y = _jacobian(x, y, z, fx, fy, lxp, lxn, lyp, lyn)
-                cxx, cxy, cyy = _covariance_2d(j00, j02, j11, j12, cov_cam)
+    zero, one, two = np.float32(0.0), np.float32(1.0), np.float32(2.0)
+    for block in prange(grad_view_blocks.shape[0]):
+        for c in range(num_cams):
+            R, t = _rotation(viewmats, c)
+            fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
+            v0 = v1 = v2 = v3 = v4 = v5 = v6 = v7 = v8 = v9 = v10 = v11 = 0.0  # this block's share, float64
+            for n in range(block * BLOCK, min((block + 1) * BLOCK, num_gauss)):
+                S = _covariance(covars_t, n)
+                vis = visible[c, n]
+                x, y, z = _camera_point(means_t, n, R, t)
+                zs = z if vis else one  # invisible pairs only need finite values: their gradients are zero
+                cov, (j00, j02, j11, j12), (tx, ty, clx, cly, out_x, out_y), (cxx, cxy, cyy) = \
+                    _project_pair(x, y, zs, R, S, fx, fy, lxp, lxn, lyp, lyn)
                 det = cxx * cyy - cxy * cxy
-                # conics = (cyy, -cxy, cxx) / det
-                ga, gb, gc = grad_conics[c, n, 0], grad_conics[c, n, 1], grad_conics[c, n, 2]
+                det = det if vis else one
+                # conics = (cyy, -cxy, cxx) / det; invisible pairs pass on zeros from here
+                ga = grad_conics[c, n, 0] if vis else zero
+                gb = grad_conics[c, n, 1] if vis else zero
+                gc = grad_conics[c, n, 2] if vis else zero
+                gu = grad_means2d[c, n, 0] if vis else zero
+                gv = grad_means2d[c, n, 1] if vis else zero
+                gd = grad_depths[c, n] if vis else zero
                 g_det = -(ga * cyy - gb * cxy + gc * cxx) / (det * det)
                 g_cxx = gc / det + g_det * cyy
                 g_cyy = ga / det + g_det * cxx
-                g_cxy = -gb / det - np.float32(2.0) * g_det * cxy
-                # the 2D covariance, at the camera covariance and at the Jacobian
-                s = cov_cam
-                g_cam[:] = 0.0
-                g_cam[0, 0] = g_cxx * j00 * j00
-                g_cam[0, 1] = g_cxy * j00 * j11
-                g_cam[0, 2] = g_cxx * np.float32(2.0) * j00 * j02 + g_cxy * j00 * j12
-                g_cam[1, 1] = g_cyy * j11 * j11
-                g_cam[1, 2] = g_cxy * j02 * j11 + g_cyy * np.float32(2.0) * j11 * j12
-                g_cam[2, 2] = g_cxx * j02 * j02 + g_cxy * j02 * j12 + g_cyy * j12 * j12
-                g_j00 = g_cxx * np.float32(2.0) * (j00 * s[0, 0] + j02 * s[0, 2]) + g_cxy * (j11 * s[0, 1] + j12 * s[0, 2])
-                g_j02 = g_cxx * np.float32(2.0) * (j00 * s[0, 2] + j02 * s[2, 2]) + g_cxy * (j11 * s[1, 2] + j12 * s[2, 2])
-                g_j11 = g_cyy * np.float32(2.0) * (j11 * s[1, 1] + j12 * s[1, 2]) + g_cxy * (j00 * s[0, 1] + j02 * s[1, 2])
-                g_j12 = g_cyy * np.float32(2.0) * (j11 * s[1, 2] + j12 * s[2, 2]) + g_cxy * (j00 * s[0, 2] + j02 * s[2, 2])
+                g_cxy = -gb / det - two * g_det * cxy
+                # the 2D covariance, at the camera covariance (its six read entries) and at the Jacobian
+                G = (g_cxx * j00 * j00, g_cxy * j00 * j11, g_cxx * two * j00 * j02 + g_cxy * j00 * j12,
+                     zero, g_cyy * j11 * j11, g_cxy * j02 * j11 + g_cyy * two * j11 * j12,
+                     zero, zero, g_cxx * j02 * j02 + g_cxy * j02 * j12 + g_cyy * j12 * j12)
+                s = cov
+                g_j00 = g_cxx * two * (j00 * s[0] + j02 * s[2]) + g_cxy * (j11 * s[1] + j12 * s[2])
+                g_j02 = g_cxx * two * (j00 * s[2] + j02 * s[8]) + g_cxy * (j11 * s[5] + j12 * s[8])
+                g_j11 = g_cyy * two * (j11 * s[4] + j12 * s[5]) + g_cxy * (j00 * s[1] + j02 * s[5])
+                g_j12 = g_cyy * two * (j11 * s[5] + j12 * s[8]) + g_cxy * (j00 * s[2] + j02 * s[8])
                 # J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]], tx = z clamp(x/z), ty likewise
-                z2 = z * z
+                z2 = zs * zs
                 g_tx = -g_j02 * fx / z2
                 g_ty = -g_j12 * fy / z2
-                g_x = np.float32(0.0) if out_x else g_tx
-                g_y = np.float32(0.0) if out_y else g_ty
-                g_z = -g_j00 * fx / z2 - g_j11 * fy / z2 + np.float32(2.0) * (g_j02 * fx * tx + g_j12 * fy * ty) / (z2 * z)
-                if out_x:  # tx = z * limit: its gradient goes to z alone
-                    g_z += g_tx * clx
-                if out_y:
-                    g_z += g_ty * cly
+                g_x = zero if out_x else g_tx
+                g_y = zero if out_y else g_ty
+                g_z = -g_j00 * fx / z2 - g_j11 * fy / z2 + two * (g_j02 * fx * tx + g_j12 * fy * ty) / (z2 * zs)
+                g_z += (g_tx * clx if out_x else zero) + (g_ty * cly if out_y else zero)  # tx = z * limit
                 # means2d = (fx x / z + cx, fy y / z + cy); depths = z
-                gu, gv = grad_means2d[c, n, 0], grad_means2d[c, n, 1]
-                g_x += gu * fx / z
-                g_y += gv * fy / z
-                g_z += -(gu * fx * x + gv * fy * y) / z2 + grad_depths[c, n]
+                g_x += gu * fx / zs
+                g_y += gv * fy / zs
+                g_z += -(gu * fx * x + gv * fy * y) / z2 + gd
                 # p = R m + t
-                gp[0], gp[1], gp[2] = g_x, g_y, g_z
-                if want_means:
-                    gm0 += R[0, 0] * g_x + R[1, 0] * g_y + R[2, 0] * g_z
-                    gm1 += R[0, 1] * g_x + R[1, 1] * g_y + R[2, 1] * g_z
-                    gm2 += R[0, 2] * g_x + R[1, 2] * g_y + R[2, 2] * g_z
+                grad_means_t[0, n] += R[0] * g_x + R[3] * g_y + R[6] * g_z
+                grad_means_t[1, n] += R[1] * g_x + R[4] * g_y + R[7] * g_z
+                grad_means_t[2, n] += R[2] * g_x + R[5] * g_y + R[8] * g_z
                 # R Sigma R^T: dSigma = R^T (G R), dR = G (R Sigma^T) + G^T (R Sigma)
-                if want_covars:
-                    for i in range(3):
-                        for j in range(3):
-                            g_r[i, j] = g_cam[i, 0] * R[0, j] + g_cam[i, 1] * R[1, j] + g_cam[i, 2] * R[2, j]
-                    for i in range(3):
-                        for j in range(3):
-                            gs[i, j] += R[0, i] * g_r[0, j] + R[1, i] * g_r[1, j] + R[2, i] * g_r[2, j]
-                if want_view:
-                    view = grad_view_blocks[block, c]
-                    for i in range(3):
-                        view[9 + i] += gp[i]
-                        for j in range(3):
-                            view[3 * i + j] += gp[i] * means[n, j]
-                    for i in range(3):
-                        for j in range(3):
-                            r_s[i, j] = R[i, 0] * S[0, j] + R[i, 1] * S[1, j] + R[i, 2] * S[2, j]
-                            r_st[i, j] = R[i, 0] * S[j, 0] + R[i, 1] * S[j, 1] + R[i, 2] * S[j, 2]
-                    for i in range(3):
-                        for j in range(3):
-                            view[3 * i + j] += (g_cam[i, 0] * r_st[0, j] + g_cam[i, 1] * r_st[1, j]
-                                                + g_cam[i, 2] * r_st[2, j] + g_cam[0, i] * r_s[0, j]
-                                                + g_cam[1, i] * r_s[1, j] + g_cam[2, i] * r_s[2, j])
-            grad_means[n, 0], grad_means[n, 1], grad_means[n, 2] = gm0, gm1, gm2
-            for i in range(3):
-                for j in range(3):
-                    grad_covars[n, i, j] = gs[i, j]
+                gs = _matmul(_transpose(R), _matmul(G, R))
+                grad_covars_t[0, n] += gs[0]
+                grad_covars_t[1, n] += gs[1]
+                grad_covars_t[2, n] += gs[2]
+                grad_covars_t[3, n] += gs[3]
+                grad_covars_t[4, n] += gs[4]
+                grad_covars_t[5, n] += gs[5]
+                grad_covars_t[6, n] += gs[6]
+                grad_covars_t[7, n] += gs[7]
+                grad_covars_t[8, n] += gs[8]
+                r_s, r_st = _matmul(R, S), _matmul(R, _transpose(S))
+                a, b = _matmul(G, r_st), _matmul(_transpose(G), r_s)
+                m0, m1, m2 = means_t[0, n], means_t[1, n], means_t[2, n]
+                v0 = _plus(v0, a[0] + b[0] + g_x * m0)
+                v1 = _plus(v1, a[1] + b[1] + g_x * m1)
+                v2 = _plus(v2, a[2] + b[2] + g_x * m2)
+                v3 = _plus(v3, a[3] + b[3] + g_y * m0)
+                v4 = _plus(v4, a[4] + b[4] + g_y * m1)
+                v5 = _plus(v5, a[5] + b[5] + g_y * m2)
+                v6 = _plus(v6, a[6] + b[6] + g_z * m0)
+                v7 = _plus(v7, a[7] + b[7] + g_z * m1)
+                v8 = _plus(v8, a[8] + b[8] + g_z * m2)
+                v9, v10, v11 = _plus(v9, g_x), _plus(v10, g_y), _plus(v11, g_z)
+            view = grad_view_blocks[block, c]
+            view[0], view[1], view[2], view[3], view[4], view[5] = v0, v1, v2, v3, v4, v5
+            view[6], view[7], view[8], view[9], view[10], view[11] = v6, v7, v8, v9, v10, v11

@@ -61,8 +61,10 @@ class _NumbaProject(torch.autograd.Function):
     def forward(ctx, means, covars, viewmats, Ks, width, height, near_plane, far_plane):
         from . import numba_projection
 
-        inputs = [t.detach().contiguous().numpy() for t in (means, covars, viewmats, Ks)]
         num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+        # Means and covariances transposed (one row per component), for the kernels' SIMD loops.
+        inputs = [t.detach().reshape(num_gauss, size).t().contiguous().numpy() for t, size in ((means, 3), (covars, 9))]
+        inputs += [t.detach().contiguous().numpy() for t in (viewmats, Ks)]
         means2d = np.empty((num_cams, num_gauss, 2), np.float32)
         conics = np.empty((num_cams, num_gauss, 3), np.float32)
         depths = np.empty((num_cams, num_gauss), np.float32)
@@ -81,29 +83,31 @@ class _NumbaProject(torch.autograd.Function):
     def backward(ctx, grad_means2d, grad_conics, grad_depths, _grad_cov2d, _grad_visible):
         from . import numba_projection
 
-        means, covars, viewmats, Ks = ctx.inputs
-        num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+        means, covars, viewmats, Ks = ctx.inputs  # means and covariances transposed
+        num_cams, num_gauss = viewmats.shape[0], means.shape[1]
 
         def as_array(grad, shape):  # autograd passes None for an output nothing used
             if grad is None:
                 return np.zeros(shape, np.float32)
             return grad.to(torch.float32).contiguous().numpy()
 
-        grad_means = np.empty((num_gauss, 3), np.float32)
-        grad_covars = np.empty((num_gauss, 3, 3), np.float32)
-        blocks = max(1, min(num_gauss, 64))  # each block sums its share of the camera gradients
+        grad_means_t = np.zeros((3, num_gauss), np.float64)  # sums over the cameras
+        grad_covars_t = np.zeros((9, num_gauss), np.float64)
+        blocks = -(-num_gauss // numba_projection.BLOCK)  # each block sums its share of the camera gradients
         grad_view_blocks = np.zeros((blocks, num_cams, 12), np.float64)
         _set_threads()
         numba_projection.project_backward(means, covars, viewmats, Ks, *ctx.size, ctx.visible,
                                           as_array(grad_means2d, (num_cams, num_gauss, 2)),
                                           as_array(grad_conics, (num_cams, num_gauss, 3)),
                                           as_array(grad_depths, (num_cams, num_gauss)),
-                                          *ctx.needs_input_grad[:3], grad_means, grad_covars, grad_view_blocks)
+                                          grad_means_t, grad_covars_t, grad_view_blocks)
         grad_view = grad_view_blocks.sum(axis=0)
         grad_viewmats = torch.zeros(num_cams, 4, 4, dtype=torch.float32)
         grad_viewmats[:, :3, :3] = torch.from_numpy(grad_view[:, :9].reshape(num_cams, 3, 3))
         grad_viewmats[:, :3, 3] = torch.from_numpy(grad_view[:, 9:])
-        grads = (torch.from_numpy(grad_means), torch.from_numpy(grad_covars), grad_viewmats)
+        grad_means = torch.from_numpy(grad_means_t.T.astype(np.float32))
+        grad_covars = torch.from_numpy(grad_covars_t.T.astype(np.float32).reshape(num_gauss, 3, 3))
+        grads = (grad_means, grad_covars, grad_viewmats)
         return tuple(g if wanted else None for g, wanted in zip(grads, ctx.needs_input_grad[:3])) + (None,) * 5
 
 
