@@ -466,6 +466,14 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
 
 
 @_jit(parallel=True)
+def gather_rows(table, index, out):
+    """out[i] = table[index[i]]: np.take over rows, on every thread."""
+    for i in prange(index.shape[0]):
+        for j in range(table.shape[1]):
+            out[i, j] = table[index[i], j]
+
+
+@_jit(parallel=True)
 def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, grad_packed):
     """Add backward's gradient rows into their Gaussians' rows of grad_packed. Tiles are
     numbered camera by camera and each camera has its own rows, so cameras are independent."""

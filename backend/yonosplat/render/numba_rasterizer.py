@@ -160,7 +160,10 @@ class _NumbaComposite(torch.autograd.Function):
 
         # The footprints' rows in their own order, which the tile lists read in: a gather
         # here, then memory the kernels walk forwards instead of a random row per entry.
-        rows = np.take(packed.detach().contiguous().numpy(), tiles.gauss, axis=0)
+        table = packed.detach().contiguous().numpy()
+        rows = np.empty((tiles.gauss.shape[0], table.shape[1]), np.float32)
+        _set_threads()
+        numba_kernels.gather_rows(table, tiles.gauss, rows)
         num_pixels, num_features = tiles.num_cams * tiles.height * tiles.width, rows.shape[1] - 6
         total = np.zeros((num_pixels, num_features + 1), np.float32)
         final_t = np.ones(num_pixels, np.float32)
