@@ -5,8 +5,8 @@
 
 (flock: another benchmark on the machine at the same time would skew both.) Writes
 benchmarks/results/cpu_rasterizer.json and .md. Cases, each with both backends in this run:
-  * the demo's reconstruction seen from its own cameras, one camera per call as
-    `yonosplat render` does: forward, and forward+backward;
+  * the demo's reconstruction seen from its own cameras, one camera per call and colours
+    only (render_mode "RGB") as `yonosplat render` does: forward, and forward+backward;
   * 50k and 300k random Gaussians at 224x224 (bench_render.py's scene), the same two.
 Forward+backward: loss = sum(image * fixed random weights), gradients with respect to
 means, scales, rotations, opacities and SH. Each case also records how far numba's images
@@ -51,13 +51,13 @@ def frames_case(name: str, scene: GaussianScene, cameras, repeats: int) -> dict:
 
     def forward(backend):
         with torch.no_grad():
-            return [render(scene, cameras[i], backend=backend).colors for i in range(len(cameras))]
+            return [render(scene, cameras[i], backend=backend, render_mode="RGB").colors for i in range(len(cameras))]
 
     def forward_backward(backend):
         params = {k: getattr(scene, k).detach().clone().requires_grad_(True) for k in PARAMS}
         trainable = GaussianScene(**params)
         for i in range(len(cameras)):
-            (render(trainable, cameras[i], backend=backend).colors * weights[i]).sum().backward()
+            (render(trainable, cameras[i], backend=backend, render_mode="RGB").colors * weights[i]).sum().backward()
         return {k: v.grad for k, v in params.items()}
 
     row = {"case": name, "gaussians": scene.num_gaussians, "cameras": len(cameras),

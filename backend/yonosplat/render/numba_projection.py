@@ -10,11 +10,11 @@ means, the 3D covariances and the world-to-camera matrices. It matches autograd 
 Jacobian the position gets no gradient through it.
 
 Both loop over blocks of Gaussians (one thread each), then cameras, then the block's
-Gaussians: that innermost loop is straight-line code over arrays indexed by the Gaussian
-(means and covariances come in transposed, one row per component), which LLVM turns
-into SIMD code, eight Gaussians at a time. So selections are conditional expressions,
-not branches, and a block is small enough for its gradient rows to stay in cache while
-every camera adds to them. 3x3 matrices are 9-tuples, row-major.
+Gaussians, whose means and covariances come in transposed (one row per component). A
+block is small enough for its gradient rows to stay in cache while every camera adds to
+them. The innermost loop is straight-line code (selections are conditional expressions,
+3x3 matrices are 9-tuples, row-major) with no allocation in it; LLVM still compiles it to
+scalar code, not SIMD.
 """
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ class _NumbaProject(torch.autograd.Function):
         from . import numba_projection
 
         num_cams, num_gauss = viewmats.shape[0], means.shape[0]
-        # Means and covariances transposed (one row per component), for the kernels' SIMD loops.
+        # Means and covariances transposed: one row per component, which the kernels walk along.
         inputs = [t.detach().reshape(num_gauss, size).t().contiguous().numpy() for t, size in ((means, 3), (covars, 9))]
         inputs += [t.detach().contiguous().numpy() for t in (viewmats, Ks)]
         means2d = np.empty((num_cams, num_gauss, 2), np.float32)
