@@ -85,22 +85,26 @@ def _camera_point(means_t, n, R, t):
 
 
 @_jit()
-def _project_pair(x, y, zs, R, S, fx, fy, lxp, lxn, lyp, lyn):
-    """A Gaussian at camera point (x, y, zs) as projection.project continues (zs: its depth,
-    or 1 where it is not seen): R S R^T, the Jacobian's entries at the clamped point, the
-    clamped tx, ty and whether each coordinate was clamped, and the 2D covariance (xx, xy, yy)."""
-    # R (S R^T), as the reference's two matrix products
-    cov = _matmul(R, _transpose(_matmul(R, _transpose(S))))
+def _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn):
+    """The EWA Jacobian's four non-zero entries at the point (x, y, zs) clamped to a little
+    beyond the image (zs: the depth, or 1 where the Gaussian is not seen), with the clamped
+    tx, ty, the clamped x / z, y / z and whether each was clamped."""
     rx, ry = x / zs, y / zs
     clx, cly = max(min(rx, lxp), -lxn), max(min(ry, lyp), -lyn)
     tx, ty = zs * clx, zs * cly
     z2 = zs * zs
-    j00, j02, j11, j12 = fx / zs, -fx * tx / z2, fy / zs, -fy * ty / z2
+    return (fx / zs, -fx * tx / z2, fy / zs, -fy * ty / z2), (tx, ty, clx, cly, clx != rx, cly != ry)
+
+
+@_jit()
+def _covariance_2d(j, cov):
+    """J cov J^T (xx, xy, yy) plus the dilation, J's zeros written out; cov is R S R^T."""
+    j00, j02, j11, j12 = j
     two = np.float32(2.0)
     cxx = j00 * j00 * cov[0] + two * j00 * j02 * cov[2] + j02 * j02 * cov[8] + _DILATION
     cxy = j00 * j11 * cov[1] + j00 * j12 * cov[2] + j02 * j11 * cov[5] + j02 * j12 * cov[8]
     cyy = j11 * j11 * cov[4] + two * j11 * j12 * cov[5] + j12 * j12 * cov[8] + _DILATION
-    return cov, (j00, j02, j11, j12), (tx, ty, clx, cly, clx != rx, cly != ry), (cxx, cxy, cyy)
+    return cxx, cxy, cyy
 
 
 @_jit(parallel=True)
@@ -121,8 +125,9 @@ def project_forward(means_t, covars_t, viewmats, Ks, width, height, near_plane, 
                 x, y, z = _camera_point(means_t, n, R, t)
                 in_range = (z > near) & (z < far)
                 zs = z if in_range else one  # avoids dividing by ~0; masked out below
-                _, _, _, (cxx, cxy, cyy) = _project_pair(x, y, zs, R, _covariance(covars_t, n), fx, fy, lxp, lxn,
-                                                         lyp, lyn)
+                cov = _matmul(R, _transpose(_matmul(R, _transpose(_covariance(covars_t, n)))))  # R (S R^T)
+                j, _ = _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn)
+                cxx, cxy, cyy = _covariance_2d(j, cov)
                 det = cxx * cyy - cxy * cxy
                 is_seen = in_range & (det > zero)
                 ds = det if is_seen else one
@@ -162,8 +167,9 @@ def project_backward(means_t, covars_t, viewmats, Ks, width, height, visible, gr
                 vis = visible[c, n]
                 x, y, z = _camera_point(means_t, n, R, t)
                 zs = z if vis else one  # invisible pairs only need finite values: their gradients are zero
-                cov, (j00, j02, j11, j12), (tx, ty, clx, cly, out_x, out_y), (cxx, cxy, cyy) = \
-                    _project_pair(x, y, zs, R, S, fx, fy, lxp, lxn, lyp, lyn)
+                cov = _matmul(R, _transpose(_matmul(R, _transpose(S))))  # R (S R^T)
+                (j00, j02, j11, j12), (tx, ty, clx, cly, out_x, out_y) = _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn)
+                cxx, cxy, cyy = _covariance_2d((j00, j02, j11, j12), cov)
                 det = cxx * cyy - cxy * cxy
                 det = det if vis else one
                 # conics = (cyy, -cxy, cxx) / det; invisible pairs pass on zeros from here
