@@ -18,6 +18,7 @@ import traceback
 import warnings
 
 from . import __version__
+from .allocator import keep_freed_memory
 from .errors import Cancelled, YoNoSplatError
 
 # Order is the order shown in --help.
@@ -52,6 +53,7 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.showwarning = _one_line_warning
+    keep_freed_memory()  # this process is ours: big per-step arrays are reused, not re-faulted
     try:
         return int(args.func(args) or 0)
     except Cancelled:
