@@ -11,6 +11,7 @@ import torch
 
 from yonosplat.core import Cameras, GaussianScene
 from yonosplat.core import geometry, sh
+from yonosplat.core.geometry import build_covariance
 from yonosplat.errors import InputError
 from yonosplat.render import rasterize, render
 
@@ -180,3 +181,7 @@ def test_render_is_rasterize_of_the_scene_and_cameras():
     mixed = Cameras.concatenate([cameras[0], cameras[1].resized(20, 15)])
     with pytest.raises(ValueError, match="different image sizes"):
         render(scene, mixed)
+    # Covariances a caller keeps (refinement's fixed shapes) draw what the scales and rotations do.
+    kept = build_covariance(t.scales, t.rotations)
+    for got, want in zip(render(scene, cameras, background=(0.2, 0.3, 0.4), covars=kept), (colors, alphas, depths)):
+        torch.testing.assert_close(got, want)

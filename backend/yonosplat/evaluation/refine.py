@@ -24,7 +24,7 @@ from torch import Tensor
 
 from ..errors import Cancelled, InputError
 from ..core import Cameras, GaussianScene
-from ..core.geometry import max_pairwise_distance
+from ..core.geometry import build_covariance, max_pairwise_distance
 
 Progress = Callable[[str, float], None]
 
@@ -45,13 +45,16 @@ def scene_tensors(gaussians: GaussianScene, device=None) -> GaussianScene:
 
 
 def render_at(scene: GaussianScene, c2w: Tensor, K: Tensor, width: int, height: int,
-              background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE) -> Tensor:
+              background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
+              covars: Tensor | None = None) -> Tensor:
     """(C, H, W, 3) images of ``scene`` from c2w (C, 4, 4) cameras with pixel K (C, 3, 3);
-    Gaussians outside ``depth_range`` (near, far) in camera z are not drawn."""
+    Gaussians outside ``depth_range`` (near, far) in camera z are not drawn. ``covars``: the
+    scene's 3D covariances, when the caller keeps them (its shapes stay fixed)."""
     from ..render import render
 
     return render(scene, Cameras.of_size(c2w, K, width, height), background=background,
-                  near_plane=float(depth_range[0]), far_plane=float(depth_range[1]), render_mode="RGB").colors
+                  near_plane=float(depth_range[0]), far_plane=float(depth_range[1]), render_mode="RGB",
+                  covars=covars).colors
 
 
 def _skew(w: Tensor) -> Tensor:
@@ -130,12 +133,13 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     rotation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
     translation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
     optimizer = torch.optim.Adam([rotation, translation], lr=lr)
+    covars = build_covariance(splats.scales, splats.rotations)  # the shapes stay fixed: once, not every step
     decay = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=final_lr_fraction ** (1 / max(steps, 1)))
     losses = []
     for step in range(steps + 1):
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation, translation)
-        rendered = render_at(splats, c2w, intrinsics, width, height, background, depth_range)
+        rendered = render_at(splats, c2w, intrinsics, width, height, background, depth_range, covars)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:  # the last pass only measures the final loss
@@ -187,6 +191,7 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
         {"params": [means], "lr": lr_means * scene_scale},
         {"params": [sh], "lr": lr_colors},
     ])
+    covars = build_covariance(splats.scales, splats.rotations)  # fixed shapes: once, not every step
     free = torch.ones(num_views, 1, device=device)
     if fix_first_pose:
         free[0] = 0
@@ -195,7 +200,7 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
         _check_cancel(cancel)
         c2w = c2w_init @ pose_delta(rotation * free, translation * free)
         rendered = render_at(dataclasses.replace(splats, means=means, sh=sh), c2w, intrinsics, width, height,
-                             background, depth_range)
+                             background, depth_range, covars)
         loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:

@@ -32,14 +32,17 @@ class Rendering(NamedTuple):
 
 
 def render(scene: GaussianScene, cameras: Cameras, background=None, near_plane: float = 0.01,
-           far_plane: float = 1e10, backend: str = "auto", device=None, render_mode: str = "RGB+ED") -> Rendering:
+           far_plane: float = 1e10, backend: str = "auto", device=None, render_mode: str = "RGB+ED",
+           covars: Tensor | None = None) -> Rendering:
     """Render ``scene`` from every camera; differentiable in the scene's and cameras' tensors.
 
     The cameras must share one image size (``cameras.resized(w, h)`` gives them one).
     numpy inputs become float32 tensors on ``device`` (default: the scene's device, else
     the CPU). ``background``: an RGB colour in [0, 1], or (C, 3) colours; None is black.
     ``render_mode="RGB"`` skips the depth map (depths is None): a loss on colours alone,
-    such as refinement's, saves its compositing that way.
+    such as refinement's, saves its compositing that way. ``covars`` (N, 3, 3): the 3D
+    covariances to draw instead of those of the scene's scales and rotations, for a caller
+    that renders the same shapes many times (refinement computes them once).
     """
     if len(cameras) == 0:
         raise ValueError("render: no cameras")
@@ -54,8 +57,9 @@ def render(scene: GaussianScene, cameras: Cameras, background=None, near_plane: 
     if background is not None:
         backgrounds = torch.as_tensor(background, dtype=torch.float32, device=device).reshape(-1, 3)
         backgrounds = backgrounds.expand(len(cameras), 3)
-    return Rendering(*rasterize(scene.means, scene.rotations, scene.scales, scene.opacities, scene.sh,
-                                cameras.w2c(), cameras.K, width, height, sh_degree=scene.sh_degree,
+    quats, scales = (scene.rotations, scene.scales) if covars is None else (None, None)
+    return Rendering(*rasterize(scene.means, quats, scales, scene.opacities, scene.sh,
+                                cameras.w2c(), cameras.K, width, height, sh_degree=scene.sh_degree, covars=covars,
                                 backgrounds=backgrounds, near_plane=near_plane, far_plane=far_plane,
                                 backend=backend, render_mode=render_mode))
 
