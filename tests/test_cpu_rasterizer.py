@@ -267,22 +267,22 @@ except InputError as error:
 
 
 def test_the_kernels_exponential_is_accurate_over_its_whole_range():
-    """The compositing kernels' own float32 exp, on a grid of step 2^-16 over [-10, 0] and
-    beyond both clamps: within 3e-7 of exp in float64, and never above 1."""
+    """The compositing kernels' own float32 exp(-q / 2), on a grid of step 2^-16 over
+    q in [0, 20] and beyond both clamps: within 3e-7 of exp in float64, and never above 1."""
     from yonosplat.render import numba_kernels
 
     @numba.njit
     def evaluate(values):
         out = np.empty_like(values)
         for i in range(values.shape[0]):
-            out[i] = numba_kernels._exp(values[i])
+            out[i] = numba_kernels._exp_half(values[i])
         return out
 
-    p = -np.arange(0, 10 * 65536 + 1, dtype=np.float32) / np.float32(65536)
-    got = evaluate(p)
-    assert np.abs(got / np.exp(p.astype(np.float64)) - 1).max() < 3e-7
+    q = np.arange(0, 20 * 65536 + 1, dtype=np.float32) / np.float32(65536)
+    got = evaluate(q)
+    assert np.abs(got / np.exp(-0.5 * q.astype(np.float64)) - 1).max() < 3e-7
     assert got.max() <= 1.0
-    clamped = evaluate(np.array([-30.0, 0.5], np.float32))  # clamped to [-10, 0]
+    clamped = evaluate(np.array([60.0, -1.0], np.float32))  # clamped to [0, 20]
     np.testing.assert_allclose(clamped, [np.exp(-10.0), 1.0], rtol=3e-7)
 
 

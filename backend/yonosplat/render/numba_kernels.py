@@ -13,12 +13,12 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
 the lanes forward drew it on. A run is one branch-free loop, which LLVM turns into SIMD
-code. That is why `_exp` is written out (a call to the C library's expf keeps a loop
+code. That is why the exponential (`_exp_half`) is written out (a call to the C library's expf keeps a loop
 scalar), why selections are products with 0/1 factors, why lane indices are unsigned
 (no negative-index check), and why forward counts entries in float32 (integer arithmetic
 on a loaded value let LLVM turn the store into a masked one, which is slow on AMD CPUs).
 The loops' speed depends on their longest chain of dependent operations, which runs
-through the exponential, so `_exp` keeps that chain short.
+through the exponential, so `_exp_half` keeps that chain short.
 
 Forward keeps T in float32, negated once a pixel has stopped, and records the lanes it
 drew each list entry on: in a dense reconstruction many entries reached are drawn nowhere
@@ -160,20 +160,27 @@ def bin_tiles(starts, x0, x1, y0, y1, num_cams, tiles_x, tiles_y):
 
 
 @_jit(fastmath={'contract'})
-def _exp(p):
-    """exp(p) in float32 for p <= 0, to 2e-7 relative, branch-free: 2^k e^r with
-    k = round(p / ln 2) and a degree-7 polynomial for e^r, |r| <= ln(2) / 2. p is clamped
-    to [-10, 0]; below that alpha is under 1/255 for any opacity up to e^4.4."""
-    p = min(max(p, np.float32(-10.0)), np.float32(0.0))
-    k = np.int32(p * np.float32(1.4426950408889634) - np.float32(0.5))
-    kf = np.float32(k)
-    r = p - kf * np.float32(0.693145751953125) - kf * np.float32(1.4286067653302226e-06)  # ln 2 in two parts
-    # Estrin's scheme: a dependency chain of 4 operations where Horner's rule has 7.
+def _exp_half(q):
+    """exp(-q / 2) in float32 for q >= 0, to 2e-7 relative, branch-free: 2^-k e^r with k the
+    integer nearest q / (2 ln 2) and a degree-7 polynomial for e^r, |r| <= ln(2) / 2. q is
+    clamped to [0, 20]; beyond that alpha is under 1/255 for any opacity up to e^4.4.
+
+    Its dependency chain is short because that chain bounds the lane loops: adding 1.5 * 2^23
+    rounds to the integer k and leaves it in the low bits, Estrin's scheme evaluates the
+    polynomial 4 operations deep where Horner's rule takes 7, and 2^-k is written into the
+    exponent bits."""
+    q = min(max(q, np.float32(0.0)), np.float32(20.0))
+    magic = np.float32(12582912.0)  # 1.5 * 2^23
+    t = q * np.float32(-0.7213475204444817) + magic  # -q / (2 ln 2), rounded, plus magic
+    kf = t - magic
+    # r = -q / 2 - k ln 2, with ln 2 in two parts: k times the first is exact
+    r = q * np.float32(-0.5) - kf * np.float32(0.693145751953125) - kf * np.float32(1.4286067653302226e-06)
     r2 = r * r
     low = (np.float32(1.0) + r) + r2 * (np.float32(0.5) + r * np.float32(1.0 / 6.0))
     high = (np.float32(1.0 / 24.0) + r * np.float32(1.0 / 120.0)) + \
         r2 * (np.float32(1.0 / 720.0) + r * np.float32(1.0 / 5040.0))
     e = low + (r2 * r2) * high
+    k = np.float32(t).view(np.int32) - np.int32(0x4B400000)  # the bits of t less those of magic
     scale = np.int32((k + np.int32(127)) << np.int32(23)).view(np.float32)  # 2^k: its exponent bits
     return e * scale
 
@@ -189,7 +196,7 @@ def _q(dx, dy, a, b2, c):
 @_jit(fastmath={'contract'})
 def _alpha(q, opacity, alpha_max):
     """alpha = min(alpha_max, o exp(-q / 2)), in float32."""
-    return min(opacity * _exp(np.float32(-0.5) * q), alpha_max)
+    return min(opacity * _exp_half(q), alpha_max)
 
 
 @_jit()
