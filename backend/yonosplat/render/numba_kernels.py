@@ -13,10 +13,11 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
 the lanes forward drew it on. A run is one branch-free loop, which LLVM turns into SIMD
-code. That is why the exponential (`_exp_half`) is written out (a call to the C library's expf keeps a loop
-scalar), why selections are products with 0/1 factors, why lane indices are unsigned
-(no negative-index check), and why forward counts entries in float32 (integer arithmetic
-on a loaded value let LLVM turn the store into a masked one, which is slow on AMD CPUs).
+code. That is why the exponential (`_exp_half`) is written out (a call to the C library's
+expf keeps a loop scalar), why selections are products with 0/1 factors, why lane indices
+are unsigned (no negative-index check), and why forward counts entries in float32 (integer
+arithmetic on a loaded value let LLVM turn the store into a masked one, slow on AMD CPUs;
+float32 counts are exact while a tile's list is shorter than MAX_TILE_LIST).
 The loops' speed depends on their longest chain of dependent operations, which runs
 through the exponential, so `_exp_half` keeps that chain short.
 
@@ -37,6 +38,8 @@ from numba import prange
 
 TILE = 16
 LANES = TILE * TILE
+# Forward counts list entries in float32, exact below 2^24; longer lists go to splatting.py.
+MAX_TILE_LIST = 1 << 24
 # How often (in list entries) a tile re-checks which of its rows still have live pixels.
 _LIVE_CHECK = 8
 
@@ -275,7 +278,7 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 trans[p] = np.float32(-1.0)  # outside the image: never drawn
         acc = np.zeros((num_features + 1, LANES), np.float32)
         weights = np.zeros(LANES, np.float32)
-        last = np.zeros(LANES, np.float32)  # entry counts (exact in float32: lists hold < 2^24)
+        last = np.zeros(LANES, np.float32)  # entry counts: exact, lists being shorter than MAX_TILE_LIST
         row_first, row_last = 0, py1 - py0  # rows that may still have live pixels
         start = offsets[tile]
         for e in range(start, offsets[tile + 1]):

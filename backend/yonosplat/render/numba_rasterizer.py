@@ -18,10 +18,11 @@ import torch
 from torch import Tensor
 
 from .projection import ALPHA_MAX, Projected, camera_centres, project
-from .splatting import TRANSMITTANCE_MIN, coverage_limit
+from .splatting import TRANSMITTANCE_MIN, composite, coverage_limit
 from .torch_rasterizer import rasterize_torch
 
-TILE = 16  # numba_kernels.TILE, repeated so that this module loads without numba
+TILE = 16  # numba_kernels.TILE and MAX_TILE_LIST, repeated so that this module loads without numba
+MAX_TILE_LIST = 1 << 24
 
 
 @functools.cache
@@ -113,11 +114,16 @@ class _NumbaProject(torch.autograd.Function):
 
 def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
                     visible: Tensor, cov2d: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
-    """splatting.composite, compiled: accumulated features (C,H,W,F) and alpha (C,H,W)."""
+    """splatting.composite, compiled: accumulated features (C,H,W,F) and alpha (C,H,W).
+    A tile whose list reaches MAX_TILE_LIST entries (tens of millions of Gaussians over one
+    16x16 tile) is beyond the kernels' float32 entry counts: such a render goes to
+    splatting.composite."""
     num_cams, num_gauss = visible.shape
+    tiles = _Tiles(means2d, cov2d, opacities, depths, visible, width, height)
+    if tiles.longest_list() >= MAX_TILE_LIST:
+        return composite(means2d, conics, opacities, features, depths, visible, cov2d, width, height)
     packed = torch.cat([means2d, conics, opacities.expand(num_cams, num_gauss)[..., None], features],
                        dim=-1).reshape(num_cams * num_gauss, 6 + features.shape[-1])
-    tiles = _Tiles(means2d, cov2d, opacities, depths, visible, width, height)
     if tiles.gauss.shape[0] == 0:
         total = packed.new_zeros(num_cams * height * width, features.shape[-1] + 1) + 0 * packed.sum()
     else:
@@ -147,6 +153,9 @@ class _Tiles:
 
     def arrays(self):
         return self.q_max, self.x0, self.x1, self.y0, self.y1, self.offsets, self.entries
+
+    def longest_list(self) -> int:
+        return int(np.diff(self.offsets).max()) if self.offsets.shape[0] > 1 else 0
 
 
 class _NumbaComposite(torch.autograd.Function):
