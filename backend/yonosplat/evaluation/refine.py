@@ -84,13 +84,16 @@ def _images_tensor(images, device, what: str, count: int, width: int | None = No
 
 
 def _optimisation_inputs(gaussians, c2w, K, images, what: str):
-    """The scene, float32 poses and pixel K on the scene's device, and the images as (V, H, W, 3)
-    float, checked against the number of poses -- the common start of every refinement."""
+    """The scene, its 3D covariances (both loops keep its shapes fixed, so they are built once,
+    not every step), float32 poses and pixel K on the scene's device, and the images as
+    (V, H, W, 3) float, checked against the number of poses -- the common start of every
+    refinement."""
     splats = scene_tensors(gaussians)
     device = splats.means.device
     poses = torch.as_tensor(c2w, dtype=torch.float32).to(device)
     intrinsics = torch.as_tensor(K, dtype=torch.float32).to(device)
-    return splats, poses, intrinsics, _images_tensor(images, device, what, poses.shape[0])
+    covars = build_covariance(splats.scales, splats.rotations)
+    return splats, covars, poses, intrinsics, _images_tensor(images, device, what, poses.shape[0])
 
 
 def _check_cancel(cancel) -> None:
@@ -125,7 +128,8 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     fraction decays it exponentially, which settles closer to the optimum in few steps.
     """
     start = time.perf_counter()
-    splats, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, target_c2w_init, K, images, "target images")
+    splats, covars, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, target_c2w_init, K, images,
+                                                                        "target images")
     device = splats.means.device
     num_targets = c2w_init.shape[0]
     height, width = target.shape[1:3]
@@ -133,7 +137,6 @@ def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, 
     rotation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
     translation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
     optimizer = torch.optim.Adam([rotation, translation], lr=lr)
-    covars = build_covariance(splats.scales, splats.rotations)  # the shapes stay fixed: once, not every step
     decay = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=final_lr_fraction ** (1 / max(steps, 1)))
     losses = []
     for step in range(steps + 1):
@@ -176,7 +179,8 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
     The loss is MSE (+ lpips_weight * LPIPS when a model is given).
     """
     start = time.perf_counter()
-    splats, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, context_c2w, K, images, "context images")
+    splats, covars, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, context_c2w, K, images,
+                                                                        "context images")
     device = splats.means.device
     num_views = c2w_init.shape[0]
     height, width = target.shape[1:3]
@@ -191,7 +195,6 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
         {"params": [means], "lr": lr_means * scene_scale},
         {"params": [sh], "lr": lr_colors},
     ])
-    covars = build_covariance(splats.scales, splats.rotations)  # fixed shapes: once, not every step
     free = torch.ones(num_views, 1, device=device)
     if fix_first_pose:
         free[0] = 0

@@ -158,8 +158,9 @@ class _Footprints:
         gauss = self.gauss.index_select(0, owner)
         # Solve a dx^2 + 2 b dx dy + c dy^2 <= q_max for dx on this row.
         mx, my, a, b, c = packed[:, :5].index_select(0, gauss).unbind(-1)
+        q_max = self.q_max.index_select(0, owner)
         dy = (row % height).to(mx.dtype) + 0.5 - my
-        disc = (a * self.q_max.index_select(0, owner) - dy * dy * (a * c - b * b)).clamp_min(0)
+        disc = (a * q_max - dy * dy * (a * c - b * b)).clamp_min(0)
         centre = mx - b * dy / a
         half = torch.sqrt(disc) / a
         box_x0, box_x1 = (t.index_select(0, owner) for t in (self.x0, self.x1))
@@ -167,7 +168,6 @@ class _Footprints:
         x1 = torch.minimum(torch.floor(centre + half + 0.5).clamp(-1, width - 1).to(row.dtype), box_x1)
         nonempty = (x0 <= x1).nonzero()[:, 0]
         start = row * width + x0
-        q_max = self.q_max.index_select(0, owner)
         return tuple(t.index_select(0, nonempty) for t in (gauss, start, x1 - x0 + 1, q_max))
 
 
