@@ -12,8 +12,8 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
-the lanes forward drew it on. A run is one branch-free loop, which LLVM turns into SIMD
-code. That is why the exponential (`_exp_half`) is written out (a call to the C library's
+the lanes forward drew it on. A run is walked by branch-free loops (in forward, one per
+block of 8 lanes inside the box's columns), which LLVM turns into SIMD code. That is why the exponential (`_exp_half`) is written out (a call to the C library's
 expf keeps a loop scalar), why selections are products with 0/1 factors, why lane indices
 are unsigned (no negative-index check), and why forward counts entries in float32 (integer
 arithmetic on a loaded value let LLVM turn the store into a masked one, slow on AMD CPUs;
@@ -34,7 +34,10 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 TILE = 16
 LANES = TILE * TILE
@@ -42,6 +45,12 @@ LANES = TILE * TILE
 MAX_TILE_LIST = 1 << 24
 # How often (in list entries) a tile re-checks which of its rows still have live pixels.
 _LIVE_CHECK = 8
+# How many list entries ahead the compositor asks for a Gaussian's rows (`_prefetch`).
+_PREFETCH = 8
+# Forward's per-lane state lives in one float32 buffer per tile, a section of LANES values
+# each: pixel centres x and y, T, this entry's weights, entry counts. Offsets are unsigned,
+# as lane indices are (see the module docstring).
+_X, _Y, _T, _W, _N = (np.uint64(i * LANES) for i in range(5))
 
 
 def _jit(parallel: bool = False, fastmath=False):
@@ -54,6 +63,29 @@ def _jit(parallel: bool = False, fastmath=False):
         except RuntimeError:
             return numba.njit(cache=False, **options)(function)
     return decorate
+
+
+@intrinsic
+def _prefetch(typingctx, array, row):
+    """A hint to the CPU to bring array[row] (the row's first element) into cache.
+
+    The tile lists visit Gaussians in depth order, which is random in memory: on the demo's
+    lists, about a tenth of forward's time was the first load of each entry's row. Asked
+    for _PREFETCH entries ahead, the row is there when the entry comes."""
+    def codegen(context, builder, signature, args):
+        array_type, row_type = signature.args
+        data = context.make_array(array_type)(context, builder, args[0])
+        index = [context.cast(builder, args[1], row_type, types.intp)]
+        index += [context.get_constant(types.intp, 0)] * (array_type.ndim - 1)
+        pointer = cgutils.get_item_pointer(context, builder, array_type, data, index, wraparound=False)
+        byte_pointer = ir.IntType(8).as_pointer()
+        int32 = ir.IntType(32)
+        function = builder.module.declare_intrinsic(
+            "llvm.prefetch", [byte_pointer], fnty=ir.FunctionType(ir.VoidType(), [byte_pointer, int32, int32, int32]))
+        # read, keep in all cache levels, data cache
+        builder.call(function, [builder.bitcast(pointer, byte_pointer), int32(0), int32(3), int32(1)])
+        return context.get_dummy_value()
+    return types.void(array, row), codegen
 
 
 @_jit(parallel=True)
@@ -103,6 +135,8 @@ def footprints(means2d, cov2d, q_of, depths, visible, width, height):
             keys[i] = key ^ np.uint32(0xFFFFFFFF) if key >> np.uint32(31) else key | np.uint32(0x80000000)
         order = _radix_argsort(keys)
         for i in range(counts[cam]):
+            if i + 2 * _PREFETCH < counts[cam]:  # rows in depth order: random in memory
+                _prefetch(kept, first + order[i + 2 * _PREFETCH])
             j, out = first + order[i], starts[cam] + i
             gauss[out] = cam * num_gauss + kept[j, 0]
             x0s[out], x1s[out], y0s[out], y1s[out] = kept[j, 1], kept[j, 2], kept[j, 3], kept[j, 4]
@@ -263,7 +297,12 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
     render that will not be differentiated passes an empty array and skips this).
 
     Each entry is evaluated on the rows of its box that still hold a live pixel, and
-    skipped where none does: in a finished region of a dense reconstruction, most are.
+    skipped where none does: in a finished region of a dense reconstruction, most are. Its
+    run is walked in blocks of 8 lanes, half tile rows, and the blocks outside the box's
+    columns are skipped (on the demo's lists, 13 % of the lanes). A block is a loop of
+    constant length 8 over one buffer of per-lane state, at constant distances from each
+    other: LLVM turns it into SIMD code without runtime checks that the arrays overlap
+    (with separate arrays, such checks before each block cost more than the skipping saves).
 
     The outputs are allocated by the caller: numba would fill new arrays in parallel loops,
     and those would take the chunk size of 1 meant for the tiles (one element per chunk)."""
@@ -272,20 +311,24 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
     record = drawn_lanes.shape[0] > 0
     for tile in prange(offsets.shape[0] - 1):
         cam, px0, px1, py0, py1, xs, ys = _tile_lanes(tile, tiles_x, tiles_y, width, height)
-        trans = np.ones(LANES, np.float32)  # T, negated once the pixel has stopped
-        for p in range(LANES):
-            if p % TILE > px1 - px0 or p // TILE > py1 - py0:
-                trans[p] = np.float32(-1.0)  # outside the image: never drawn
+        lane = _forward_lanes(xs, ys, px1 - px0, py1 - py0)
+        trans, weights, last = lane[_T:_T + LANES], lane[_W:_W + LANES], lane[_N:_N + LANES]
         acc = np.zeros((num_features + 1, LANES), np.float32)
-        weights = np.zeros(LANES, np.float32)
-        last = np.zeros(LANES, np.float32)  # entry counts: exact, lists being shorter than MAX_TILE_LIST
         row_first, row_last = 0, py1 - py0  # rows that may still have live pixels
-        start = offsets[tile]
-        for e in range(start, offsets[tile + 1]):
+        start, stop = offsets[tile], offsets[tile + 1]
+        for e in range(start, stop):
             if (e - start) % _LIVE_CHECK == 0:
                 row_first, row_last = _live_rows(trans)
                 if row_first > row_last:  # every pixel of the tile has stopped
                     break
+            if e + _PREFETCH < stop:
+                ahead = entries[e + _PREFETCH]
+                _prefetch(packed, ahead)
+                _prefetch(q_maxes, ahead)
+                _prefetch(x0, ahead)
+                _prefetch(x1, ahead)
+                _prefetch(y0, ahead)
+                _prefetch(y1, ahead)
             k = entries[e]
             first, end = _lane_range(k, x0, x1, y0, y1, px0, px1, py0, py1, row_first, row_last, trans)
             if record:
@@ -297,20 +340,33 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
             q_max = q_maxes[k]
             left, right = _box_columns(k, x0, x1)
             index = np.float32(e - start + 1)
-            for p in range(first, end):
-                x = xs[p]
-                q = _q(x - mx, ys[p] - my, a, b2, c)
-                alpha = _alpha(q, opacity, alpha_max)
-                t = trans[p]
-                after = t * (np.float32(1.0) - alpha)
-                drawn_here = (q <= q_max) & (t > np.float32(0.0)) & (x >= left) & (x <= right)
-                # Selections as arithmetic with 0/1 factors (exact): a Python "if" here would
-                # become masked stores, which are slow.
-                use = np.float32(drawn_here & (after >= t_min32))
-                stop = np.float32(drawn_here & (after < t_min32))
-                weights[p] = use * alpha * t
-                trans[p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop) * t
-                last[p] += use * (index - last[p])
+            # The run's blocks of 8 lanes are half tile rows; those outside the box's columns
+            # only get zero weights.
+            half_first = np.uint64((max(x0[k], px0) - px0) >> 3)
+            half_last = np.uint64((min(x1[k], px1) - px0) >> 3)
+            for block in range(first >> np.uint64(3), end >> np.uint64(3)):
+                base = block << np.uint64(3)
+                half = block & np.uint64(1)
+                if half < half_first or half > half_last:
+                    for j in range(8):
+                        lane[_W + base + np.uint64(j)] = np.float32(0.0)
+                    continue
+                for j in range(8):
+                    p = base + np.uint64(j)
+                    x = lane[_X + p]
+                    q = _q(x - mx, lane[_Y + p] - my, a, b2, c)
+                    alpha = _alpha(q, opacity, alpha_max)
+                    t = lane[_T + p]
+                    after = t * (np.float32(1.0) - alpha)
+                    drawn_here = (q <= q_max) & (t > np.float32(0.0)) & (x >= left) & (x <= right)
+                    # Selections as arithmetic with 0/1 factors (exact): a Python "if" here
+                    # would become masked stores, which are slow.
+                    use = np.float32(drawn_here & (after >= t_min32))
+                    stop_here = np.float32(drawn_here & (after < t_min32))
+                    lane[_W + p] = use * alpha * t
+                    lane[_T + p] = use * after + (np.float32(1.0) - use) * (np.float32(1.0) - np.float32(2.0) * stop_here) * t
+                    count = lane[_N + p]
+                    lane[_N + p] = count + use * (index - count)
             if record:
                 drawn_lanes[e, 0], drawn_lanes[e, 1] = _nonzero_span(weights, first, end)
             for f in range(num_features + 1):
@@ -326,6 +382,19 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 final_t[pixel] = abs(trans[p])
                 drawn[pixel] = np.int32(last[p])
         tile_drawn[tile] = np.int64(last.max())
+
+
+@_jit()
+def _forward_lanes(xs, ys, columns, rows):
+    """Forward's per-lane state buffer (sections _X, _Y, _T, _W, _N) at the start of a tile:
+    T is 1, or -1 (stopped) on lanes beyond the image's columns..rows (tile-relative)."""
+    lane = np.zeros(5 * LANES, np.float32)
+    for p in range(LANES):
+        lane[_X + np.uint64(p)] = xs[p]
+        lane[_Y + np.uint64(p)] = ys[p]
+        outside = p % TILE > columns or p // TILE > rows
+        lane[_T + np.uint64(p)] = np.float32(-1.0) if outside else np.float32(1.0)
+    return lane
 
 
 @_jit()
@@ -426,6 +495,12 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
         start = offsets[tile]
         for e in range(start + last.max() - 1, start - 1, -1):
             index = np.int32(e - start)  # the entry is drawn on lanes whose last > index
+            if e - _PREFETCH >= start:
+                ahead = entries[e - _PREFETCH]
+                _prefetch(packed, ahead)
+                _prefetch(q_maxes, ahead)
+                _prefetch(x0, ahead)
+                _prefetch(x1, ahead)
             k = entries[e]
             first = np.uint64(drawn_lanes[e, 0]) // np.uint64(8) * np.uint64(8)
             end = (np.uint64(drawn_lanes[e, 1]) + np.uint64(7)) // np.uint64(8) * np.uint64(8)
@@ -477,8 +552,12 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
 
 @_jit(parallel=True)
 def gather_rows(table, index, out):
-    """out[i] = table[index[i]]: np.take over rows, on every thread."""
-    for i in prange(index.shape[0]):
+    """out[i] = table[index[i]]: np.take over rows, on every thread (index is in depth
+    order, so the rows are asked for ahead)."""
+    count = index.shape[0]
+    for i in prange(count):
+        if i + 4 * _PREFETCH < count:
+            _prefetch(table, index[i + 4 * _PREFETCH])
         for j in range(table.shape[1]):
             out[i, j] = table[index[i], j]
 
@@ -489,7 +568,12 @@ def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, 
     numbered camera by camera and each camera has its own rows, so cameras are independent."""
     for cam in prange((offsets.shape[0] - 1) // tiles_per_cam):
         for tile in range(cam * tiles_per_cam, (cam + 1) * tiles_per_cam):
-            for i in range(pair_offsets[tile + 1] - pair_offsets[tile]):
+            count = pair_offsets[tile + 1] - pair_offsets[tile]
+            for i in range(count):
+                if i + 2 * _PREFETCH < count:  # the rows of entries ahead, which are in random order
+                    _prefetch(gauss, entries[offsets[tile] + i + 2 * _PREFETCH])
+                if i + _PREFETCH < count:
+                    _prefetch(grad_packed, gauss[entries[offsets[tile] + i + _PREFETCH]])
                 g = gauss[entries[offsets[tile] + i]]
                 for column in range(grad_packed.shape[1]):
                     grad_packed[g, column] += pair_grads[pair_offsets[tile] + i, column]
