@@ -66,18 +66,23 @@ def _jit(parallel: bool = False, fastmath=False):
 
 
 @intrinsic
-def _prefetch(typingctx, array, row):
-    """A hint to the CPU to bring array[row] (the row's first element) into cache.
+def _prefetch(typingctx, array, index):
+    """A hint to the CPU to bring array[index] (an integer or a tuple of them; the element
+    there, missing trailing indices taken as 0) into cache.
 
     The tile lists visit Gaussians in depth order, which is random in memory: on the demo's
     lists, about a tenth of forward's time was the first load of each entry's row. Asked
     for _PREFETCH entries ahead, the row is there when the entry comes."""
     def codegen(context, builder, signature, args):
-        array_type, row_type = signature.args
+        array_type, index_type = signature.args
         data = context.make_array(array_type)(context, builder, args[0])
-        index = [context.cast(builder, args[1], row_type, types.intp)]
-        index += [context.get_constant(types.intp, 0)] * (array_type.ndim - 1)
-        pointer = cgutils.get_item_pointer(context, builder, array_type, data, index, wraparound=False)
+        if isinstance(index_type, types.BaseTuple):
+            values, value_types = cgutils.unpack_tuple(builder, args[1]), list(index_type)
+        else:
+            values, value_types = [args[1]], [index_type]
+        indices = [context.cast(builder, v, t, types.intp) for v, t in zip(values, value_types)]
+        indices += [context.get_constant(types.intp, 0)] * (array_type.ndim - len(indices))
+        pointer = cgutils.get_item_pointer(context, builder, array_type, data, indices, wraparound=False)
         byte_pointer = ir.IntType(8).as_pointer()
         int32 = ir.IntType(32)
         function = builder.module.declare_intrinsic(
@@ -85,7 +90,7 @@ def _prefetch(typingctx, array, row):
         # read, keep in all cache levels, data cache
         builder.call(function, [builder.bitcast(pointer, byte_pointer), int32(0), int32(3), int32(1)])
         return context.get_dummy_value()
-    return types.void(array, row), codegen
+    return types.void(array, index), codegen
 
 
 @_jit(parallel=True)
@@ -551,21 +556,34 @@ def backward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, final_t, drawn, 
 
 
 @_jit(parallel=True)
-def gather_rows(table, index, out):
-    """out[i] = table[index[i]]: np.take over rows, on every thread (index is in depth
-    order, so the rows are asked for ahead)."""
-    count = index.shape[0]
-    for i in prange(count):
-        if i + 4 * _PREFETCH < count:
-            _prefetch(table, index[i + 4 * _PREFETCH])
-        for j in range(table.shape[1]):
-            out[i, j] = table[index[i], j]
+def gather_rows(means2d, conics, opacities, features, gauss, camera_starts, out):
+    """The compositor's rows (K, 6+F) of the footprints, in their order: out[i] = mean (2),
+    conic (3), opacity, features of footprint i, Gaussian n of camera c where gauss[i] = c N + n
+    (camera c's footprints at camera_starts[c]..camera_starts[c + 1]), from means2d (C,N,2),
+    conics (C,N,3), opacities (N,) and features (C,N,F) (any strides). The footprints are
+    in depth order, so the rows are asked for ahead."""
+    num_gauss, num_features = opacities.shape[0], features.shape[2]
+    for c in range(camera_starts.shape[0] - 1):
+        first, end = camera_starts[c], camera_starts[c + 1]
+        for i in prange(first, end):
+            if i + 4 * _PREFETCH < end:
+                ahead = gauss[i + 4 * _PREFETCH] - c * num_gauss
+                _prefetch(means2d, (c, ahead))
+                _prefetch(conics, (c, ahead))
+                _prefetch(features, (c, ahead))
+            n = gauss[i] - c * num_gauss
+            out[i, 0], out[i, 1] = means2d[c, n, 0], means2d[c, n, 1]
+            out[i, 2], out[i, 3], out[i, 4] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]
+            out[i, 5] = opacities[n]
+            for f in range(num_features):
+                out[i, 6 + f] = features[c, n, f]
 
 
 @_jit(parallel=True)
-def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, grad_packed):
-    """Add backward's gradient rows into their Gaussians' rows of grad_packed. Tiles are
-    numbered camera by camera and each camera has its own rows, so cameras are independent."""
+def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, grad_rows):
+    """Add backward's gradient rows into the rows (c N + n, zeroed by the caller) of their
+    Gaussians: grad_rows (C*N, 6+F), columns as gather_rows'. Tiles are numbered camera by
+    camera and each camera has its own rows, so cameras are independent."""
     for cam in prange((offsets.shape[0] - 1) // tiles_per_cam):
         for tile in range(cam * tiles_per_cam, (cam + 1) * tiles_per_cam):
             count = pair_offsets[tile + 1] - pair_offsets[tile]
@@ -573,7 +591,7 @@ def sum_pairs(pair_grads, pair_offsets, gauss, offsets, entries, tiles_per_cam, 
                 if i + 2 * _PREFETCH < count:  # the rows of entries ahead, which are in random order
                     _prefetch(gauss, entries[offsets[tile] + i + 2 * _PREFETCH])
                 if i + _PREFETCH < count:
-                    _prefetch(grad_packed, gauss[entries[offsets[tile] + i + _PREFETCH]])
+                    _prefetch(grad_rows, gauss[entries[offsets[tile] + i + _PREFETCH]])
                 g = gauss[entries[offsets[tile] + i]]
-                for column in range(grad_packed.shape[1]):
-                    grad_packed[g, column] += pair_grads[pair_offsets[tile] + i, column]
+                for column in range(grad_rows.shape[1]):
+                    grad_rows[g, column] += pair_grads[pair_offsets[tile] + i, column]

@@ -10,11 +10,11 @@ means, the 3D covariances and the world-to-camera matrices. It matches autograd 
 Jacobian the position gets no gradient through it.
 
 Both loop over blocks of Gaussians (one thread each), then cameras, then the block's
-Gaussians, whose means and covariances come in transposed (one row per component). A
-block is small enough for its gradient rows to stay in cache while every camera adds to
-them. The innermost loop is straight-line code (selections are conditional expressions,
-3x3 matrices are 9-tuples, row-major) with no allocation in it; LLVM still compiles it to
-scalar code, not SIMD.
+Gaussians. A block is small enough for its gradient rows to stay in cache while every
+camera adds to them. The innermost loop is straight-line code (selections are
+conditional expressions, 3x3 matrices are 9-tuples, row-major) with no allocation in it;
+LLVM compiles it to scalar code, not SIMD (it finds too many arrays that might overlap),
+so the means and covariances are read as they come, a row per Gaussian.
 """
 
 from __future__ import annotations
@@ -71,15 +71,15 @@ def _transpose(a):
 
 
 @_jit()
-def _covariance(covars_t, n):
-    return (covars_t[0, n], covars_t[1, n], covars_t[2, n], covars_t[3, n], covars_t[4, n], covars_t[5, n],
-            covars_t[6, n], covars_t[7, n], covars_t[8, n])
+def _covariance(covars, n):
+    return (covars[n, 0], covars[n, 1], covars[n, 2], covars[n, 3], covars[n, 4], covars[n, 5],
+            covars[n, 6], covars[n, 7], covars[n, 8])
 
 
 @_jit()
-def _camera_point(means_t, n, R, t):
+def _camera_point(means, n, R, t):
     """Gaussian n's mean in the camera's frame: R m + t."""
-    m0, m1, m2 = means_t[0, n], means_t[1, n], means_t[2, n]
+    m0, m1, m2 = means[n, 0], means[n, 1], means[n, 2]
     return R[0] * m0 + R[1] * m1 + R[2] * m2 + t[0], R[3] * m0 + R[4] * m1 + R[5] * m2 + t[1], \
         R[6] * m0 + R[7] * m1 + R[8] * m2 + t[2]
 
@@ -108,12 +108,12 @@ def _covariance_2d(j, cov):
 
 
 @_jit(parallel=True)
-def project_forward(means_t, covars_t, viewmats, Ks, width, height, near_plane, far_plane,
+def project_forward(means, covars, viewmats, Ks, width, height, near_plane, far_plane,
                     means2d, conics, depths, cov2d, visible):
     """Fill means2d (C,N,2), conics (C,N,3), depths (C,N), cov2d (C,N,3) and visible (C,N),
-    allocated by the caller, as projection.project returns them; means_t (3, N) and covars_t
-    (9, N) are the means and covariances transposed."""
-    num_cams, num_gauss = viewmats.shape[0], means_t.shape[1]
+    allocated by the caller, as projection.project returns them, from means (N, 3) and
+    covariances (N, 9, row-major)."""
+    num_cams, num_gauss = viewmats.shape[0], means.shape[0]
     near, far = np.float32(near_plane), np.float32(far_plane)
     constants = _camera_constants(Ks, width, height)
     one, zero = np.float32(1.0), np.float32(0.0)
@@ -122,10 +122,10 @@ def project_forward(means_t, covars_t, viewmats, Ks, width, height, near_plane, 
             R, t = _rotation(viewmats, c)
             fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
             for n in range(block * BLOCK, min((block + 1) * BLOCK, num_gauss)):
-                x, y, z = _camera_point(means_t, n, R, t)
+                x, y, z = _camera_point(means, n, R, t)
                 in_range = (z > near) & (z < far)
                 zs = z if in_range else one  # avoids dividing by ~0; masked out below
-                cov = _matmul(R, _transpose(_matmul(R, _transpose(_covariance(covars_t, n)))))  # R (S R^T)
+                cov = _matmul(R, _transpose(_matmul(R, _transpose(_covariance(covars, n)))))  # R (S R^T)
                 j, _ = _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn)
                 cxx, cxy, cyy = _covariance_2d(j, cov)
                 det = cxx * cyy - cxy * cxy
@@ -145,16 +145,18 @@ def _plus(total, value):
 
 
 @_jit(parallel=True)
-def project_backward(means_t, covars_t, viewmats, Ks, width, height, visible, grad_means2d, grad_conics, grad_depths,
-                     grad_means_t, grad_covars_t, grad_view_blocks):
+def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_means2d, grad_conics, grad_depths,
+                     grad_means, grad_covars, grad_view_blocks):
     """Gradients of the loss through project_forward, given those of its means2d, conics and
-    depths: into grad_means_t (3, N) and grad_covars_t (9, N), float64, zeroed by the
-    caller (sums over the cameras), and per block of Gaussians b into grad_view_blocks[b]
-    (C, 12: the rotation's gradient row-major, then the translation's). Invisible pairs give
-    none: nothing downstream reads them. Each pair's forward quantities are computed again
-    here rather than kept from the forward pass: a few dozen flops against a (C, N, 3, 3)
-    camera covariance in memory."""
-    num_cams, num_gauss = viewmats.shape[0], means_t.shape[1]
+    depths: into grad_means (N, 3) and grad_covars (N, 9), float64, zeroed by the caller
+    (sums over the cameras), and per block of Gaussians b into grad_view_blocks[b] (C, 12:
+    the rotation's gradient row-major, then the translation's). An empty grad_covars (0, 9)
+    asks for no covariance gradient (fixed covariances, as in pose alignment): about a
+    fifth of the work. Invisible pairs give none: nothing downstream reads them. Each pair's
+    forward quantities are computed again here rather than kept from the forward pass: a
+    few dozen flops against a (C, N, 3, 3) camera covariance in memory."""
+    num_cams, num_gauss = viewmats.shape[0], means.shape[0]
+    covariance_grads = grad_covars.shape[0] > 0
     constants = _camera_constants(Ks, width, height)
     zero, one, two = np.float32(0.0), np.float32(1.0), np.float32(2.0)
     for block in prange(grad_view_blocks.shape[0]):
@@ -163,9 +165,9 @@ def project_backward(means_t, covars_t, viewmats, Ks, width, height, visible, gr
             fx, fy, cx, cy, lxp, lxn, lyp, lyn = constants[c]
             v0 = v1 = v2 = v3 = v4 = v5 = v6 = v7 = v8 = v9 = v10 = v11 = 0.0  # this block's share, float64
             for n in range(block * BLOCK, min((block + 1) * BLOCK, num_gauss)):
-                S = _covariance(covars_t, n)
+                S = _covariance(covars, n)
                 vis = visible[c, n]
-                x, y, z = _camera_point(means_t, n, R, t)
+                x, y, z = _camera_point(means, n, R, t)
                 zs = z if vis else one  # invisible pairs only need finite values: their gradients are zero
                 cov = _matmul(R, _transpose(_matmul(R, _transpose(S))))  # R (S R^T)
                 (j00, j02, j11, j12), (tx, ty, clx, cly, out_x, out_y) = _jacobian(x, y, zs, fx, fy, lxp, lxn, lyp, lyn)
@@ -205,23 +207,17 @@ def project_backward(means_t, covars_t, viewmats, Ks, width, height, visible, gr
                 g_y += gv * fy / zs
                 g_z += -(gu * fx * x + gv * fy * y) / z2 + gd
                 # p = R m + t
-                grad_means_t[0, n] += R[0] * g_x + R[3] * g_y + R[6] * g_z
-                grad_means_t[1, n] += R[1] * g_x + R[4] * g_y + R[7] * g_z
-                grad_means_t[2, n] += R[2] * g_x + R[5] * g_y + R[8] * g_z
+                grad_means[n, 0] += R[0] * g_x + R[3] * g_y + R[6] * g_z
+                grad_means[n, 1] += R[1] * g_x + R[4] * g_y + R[7] * g_z
+                grad_means[n, 2] += R[2] * g_x + R[5] * g_y + R[8] * g_z
                 # R Sigma R^T: dSigma = R^T (G R), dR = G (R Sigma^T) + G^T (R Sigma)
-                gs = _matmul(_transpose(R), _matmul(G, R))
-                grad_covars_t[0, n] += gs[0]
-                grad_covars_t[1, n] += gs[1]
-                grad_covars_t[2, n] += gs[2]
-                grad_covars_t[3, n] += gs[3]
-                grad_covars_t[4, n] += gs[4]
-                grad_covars_t[5, n] += gs[5]
-                grad_covars_t[6, n] += gs[6]
-                grad_covars_t[7, n] += gs[7]
-                grad_covars_t[8, n] += gs[8]
+                if covariance_grads:
+                    gs = _matmul(_transpose(R), _matmul(G, R))
+                    for i in range(9):
+                        grad_covars[n, i] += gs[i]
                 r_s, r_st = _matmul(R, S), _matmul(R, _transpose(S))
                 a, b = _matmul(G, r_st), _matmul(_transpose(G), r_s)
-                m0, m1, m2 = means_t[0, n], means_t[1, n], means_t[2, n]
+                m0, m1, m2 = means[n, 0], means[n, 1], means[n, 2]
                 v0 = _plus(v0, a[0] + b[0] + g_x * m0)
                 v1 = _plus(v1, a[1] + b[1] + g_x * m1)
                 v2 = _plus(v2, a[2] + b[2] + g_x * m2)

@@ -63,8 +63,7 @@ class _NumbaProject(torch.autograd.Function):
         from . import numba_projection
 
         num_cams, num_gauss = viewmats.shape[0], means.shape[0]
-        # Means and covariances transposed: one row per component, which the kernels walk along.
-        inputs = [t.detach().reshape(num_gauss, size).t().contiguous().numpy() for t, size in ((means, 3), (covars, 9))]
+        inputs = [t.detach().reshape(num_gauss, size).contiguous().numpy() for t, size in ((means, 3), (covars, 9))]
         inputs += [t.detach().contiguous().numpy() for t in (viewmats, Ks)]
         means2d = np.empty((num_cams, num_gauss, 2), np.float32)
         conics = np.empty((num_cams, num_gauss, 3), np.float32)
@@ -84,16 +83,16 @@ class _NumbaProject(torch.autograd.Function):
     def backward(ctx, grad_means2d, grad_conics, grad_depths, _grad_cov2d, _grad_visible):
         from . import numba_projection
 
-        means, covars, viewmats, Ks = ctx.inputs  # means and covariances transposed
-        num_cams, num_gauss = viewmats.shape[0], means.shape[1]
+        means, covars, viewmats, Ks = ctx.inputs
+        num_cams, num_gauss = viewmats.shape[0], means.shape[0]
 
         def as_array(grad, shape):  # autograd passes None for an output nothing used
             if grad is None:
                 return np.zeros(shape, np.float32)
-            return grad.to(torch.float32).contiguous().numpy()
+            return grad.to(torch.float32).numpy()  # any strides: the compositor's are views
 
-        grad_means_t = np.zeros((3, num_gauss), np.float64)  # sums over the cameras
-        grad_covars_t = np.zeros((9, num_gauss), np.float64)
+        grad_means = np.zeros((num_gauss, 3), np.float64)  # sums over the cameras
+        grad_covars = np.zeros((num_gauss if ctx.needs_input_grad[1] else 0, 9), np.float64)
         blocks = -(-num_gauss // numba_projection.BLOCK)  # each block sums its share of the camera gradients
         grad_view_blocks = np.zeros((blocks, num_cams, 12), np.float64)
         _set_threads()
@@ -101,14 +100,13 @@ class _NumbaProject(torch.autograd.Function):
                                           as_array(grad_means2d, (num_cams, num_gauss, 2)),
                                           as_array(grad_conics, (num_cams, num_gauss, 3)),
                                           as_array(grad_depths, (num_cams, num_gauss)),
-                                          grad_means_t, grad_covars_t, grad_view_blocks)
+                                          grad_means, grad_covars, grad_view_blocks)
         grad_view = grad_view_blocks.sum(axis=0)
         grad_viewmats = torch.zeros(num_cams, 4, 4, dtype=torch.float32)
         grad_viewmats[:, :3, :3] = torch.from_numpy(grad_view[:, :9].reshape(num_cams, 3, 3))
         grad_viewmats[:, :3, 3] = torch.from_numpy(grad_view[:, 9:])
-        grad_means = torch.from_numpy(grad_means_t.T.astype(np.float32))
-        grad_covars = torch.from_numpy(grad_covars_t.T.astype(np.float32).reshape(num_gauss, 3, 3))
-        grads = (grad_means, grad_covars, grad_viewmats)
+        grads = (torch.from_numpy(grad_means.astype(np.float32)),
+                 torch.from_numpy(grad_covars.astype(np.float32).reshape(-1, 3, 3)), grad_viewmats)
         return tuple(g if wanted else None for g, wanted in zip(grads, ctx.needs_input_grad[:3])) + (None,) * 5
 
 
@@ -122,13 +120,13 @@ def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features
     tiles = _Tiles(means2d, cov2d, opacities, depths, visible, width, height)
     if tiles.longest_list() >= MAX_TILE_LIST:
         return composite(means2d, conics, opacities, features, depths, visible, cov2d, width, height)
-    packed = torch.cat([means2d, conics, opacities.expand(num_cams, num_gauss)[..., None], features],
-                       dim=-1).reshape(num_cams * num_gauss, 6 + features.shape[-1])
+    inputs = (means2d, conics, opacities, features.expand(num_cams, num_gauss, -1))
     if tiles.gauss.shape[0] == 0:
-        total = packed.new_zeros(num_cams * height * width, features.shape[-1] + 1) + 0 * packed.sum()
+        total = means2d.new_zeros(num_cams * height * width, features.shape[-1] + 1) + \
+            0 * sum(t.sum() for t in inputs)  # keeps the graph: zero gradients
     else:
-        total = _NumbaComposite.apply(packed, tiles, torch.is_grad_enabled() and packed.requires_grad,
-                                      features.requires_grad)
+        total = _NumbaComposite.apply(tiles, torch.is_grad_enabled() and any(t.requires_grad for t in inputs),
+                                      *inputs)
     image = total.reshape(num_cams, height, width, -1)
     return image[..., :-1], image[..., -1]
 
@@ -144,11 +142,11 @@ class _Tiles:
         arrays = (t.detach().contiguous().numpy() for t in (means2d, cov2d, coverage_limit(opacities.detach()),
                                                              depths, visible))
         _set_threads()
-        self.gauss, camera_starts, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
+        self.gauss, self.camera_starts, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
             *arrays, width, height)
-        self.num_cams, self.width, self.height = visible.shape[0], width, height
+        self.num_cams, self.num_gauss, self.width, self.height = visible.shape[0], visible.shape[1], width, height
         self.tiles_x, self.tiles_y = -(-width // TILE), -(-height // TILE)
-        self.offsets, self.entries = numba_kernels.bin_tiles(camera_starts, self.x0, self.x1, self.y0, self.y1,
+        self.offsets, self.entries = numba_kernels.bin_tiles(self.camera_starts, self.x0, self.x1, self.y0, self.y1,
                                                              self.num_cams, self.tiles_x, self.tiles_y)
 
     def arrays(self):
@@ -159,20 +157,21 @@ class _Tiles:
 
 
 class _NumbaComposite(torch.autograd.Function):
-    """packed (C*N, 6+F) Gaussian rows -> (P, F+1) weighted feature sums (last column: alpha).
-    Without feature_grads (features that need no gradient), backward leaves the gradient's
-    feature columns at zero instead of computing them."""
+    """means2d (C,N,2), conics (C,N,3), opacities (N,), features (C,N,F) -> (P, F+1) weighted
+    feature sums (last column: alpha). Backward computes only the feature gradients asked
+    for: none for features that need no gradient."""
 
     @staticmethod
-    def forward(ctx, packed: Tensor, tiles: _Tiles, keep_for_backward: bool, feature_grads: bool) -> Tensor:
+    def forward(ctx, tiles: _Tiles, keep_for_backward: bool, means2d: Tensor, conics: Tensor, opacities: Tensor,
+                features: Tensor) -> Tensor:
         from . import numba_kernels
 
-        # The footprints' rows in their own order, which the tile lists read in: a gather
+        # The footprints' rows in their own order, which the tile lists read in: one gather
         # here, then memory the kernels walk forwards instead of a random row per entry.
-        table = packed.detach().contiguous().numpy()
-        rows = np.empty((tiles.gauss.shape[0], table.shape[1]), np.float32)
+        arrays = [t.detach().numpy() for t in (means2d, conics, opacities, features)]  # any strides
+        rows = np.empty((tiles.gauss.shape[0], 6 + features.shape[-1]), np.float32)
         _set_threads()
-        numba_kernels.gather_rows(table, tiles.gauss, rows)
+        numba_kernels.gather_rows(*arrays, tiles.gauss, tiles.camera_starts, rows)
         num_pixels, num_features = tiles.num_cams * tiles.height * tiles.width, rows.shape[1] - 6
         total = np.zeros((num_pixels, num_features + 1), np.float32)
         final_t = np.ones(num_pixels, np.float32)
@@ -188,8 +187,7 @@ class _NumbaComposite(torch.autograd.Function):
             # Backward writes a gradient row per tile list entry up to the last one drawn.
             pair_offsets = np.concatenate([[0], np.cumsum(tile_drawn)])
             ctx.tiles, ctx.rows, ctx.final_t, ctx.drawn, ctx.pair_offsets = tiles, rows, final_t, drawn, pair_offsets
-            ctx.drawn_lanes, ctx.feature_grads = drawn_lanes, feature_grads
-            ctx.num_gauss = packed.shape[0] // tiles.num_cams
+            ctx.drawn_lanes = drawn_lanes
         return torch.from_numpy(total)
 
     @staticmethod
@@ -198,16 +196,21 @@ class _NumbaComposite(torch.autograd.Function):
         from . import numba_kernels
 
         tiles, rows, pair_offsets = ctx.tiles, ctx.rows, ctx.pair_offsets
+        feature_grads = ctx.needs_input_grad[5]
+        num_cams, num_gauss = tiles.num_cams, tiles.num_gauss
         pair_grads = np.empty((pair_offsets[-1], rows.shape[1]), np.float32)
-        grad_rows = np.zeros((tiles.num_cams * ctx.num_gauss, rows.shape[1]), np.float32)
+        grad_rows = np.zeros((num_cams * num_gauss, rows.shape[1]), np.float32)
         with _parallel_settings():
             numba_kernels.backward(rows, *tiles.arrays(), ctx.final_t, ctx.drawn, ctx.drawn_lanes,
                                    grad_total.to(torch.float32).contiguous().numpy(), tiles.width, tiles.height,
-                                   tiles.tiles_x, tiles.tiles_y, np.float32(ALPHA_MAX), ctx.feature_grads,
+                                   tiles.tiles_x, tiles.tiles_y, np.float32(ALPHA_MAX), feature_grads,
                                    pair_offsets, pair_grads)
             numba_kernels.sum_pairs(pair_grads, pair_offsets, tiles.gauss, tiles.offsets, tiles.entries,
                                     tiles.tiles_x * tiles.tiles_y, grad_rows)
-        return torch.from_numpy(grad_rows), None, None, None
+        # Views of the one array: the projection's backward reads them in place.
+        grad_rows = torch.from_numpy(grad_rows).reshape(num_cams, num_gauss, -1)
+        grads = (grad_rows[..., 0:2], grad_rows[..., 2:5], grad_rows[..., 5].sum(0), grad_rows[..., 6:])
+        return (None, None) + tuple(g if wanted else None for g, wanted in zip(grads, ctx.needs_input_grad[2:]))
 
 
 def _set_threads() -> None:
