@@ -294,7 +294,8 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
             alpha_max, t_min, total, final_t, drawn, tile_drawn, drawn_lanes):
     """packed (K, 6+F) rows (mx, my, a, b, c, opacity, features) of the footprints, in their
     order (nearest first, as the tile lists read them) -> per pixel of all cameras,
-    written into the outputs: summed features and alpha total (P, F+1), final transmittance
+    written into the outputs: summed features and alpha total (P, F+1; alpha as 1 - T, which
+    is the weights' sum and saves accumulating a column), final transmittance
     final_t (P,) and drawn (P,), the number of entries of the pixel's tile list up to the
     last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn; per
     list entry up to the last one drawn, drawn_lanes (E, 2): the first lane it was drawn on
@@ -318,7 +319,7 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
         cam, px0, px1, py0, py1, xs, ys = _tile_lanes(tile, tiles_x, tiles_y, width, height)
         lane = _forward_lanes(xs, ys, px1 - px0, py1 - py0)
         trans, weights, last = lane[_T:_T + LANES], lane[_W:_W + LANES], lane[_N:_N + LANES]
-        acc = np.zeros((num_features + 1, LANES), np.float32)
+        acc = np.zeros((num_features, LANES), np.float32)
         row_first, row_last = 0, py1 - py0  # rows that may still have live pixels
         start, stop = offsets[tile], offsets[tile + 1]
         for e in range(start, stop):
@@ -374,17 +375,18 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                     lane[_N + p] = count + use * (index - count)
             if record:
                 drawn_lanes[e, 0], drawn_lanes[e, 1] = _nonzero_span(weights, first, end)
-            for f in range(num_features + 1):
-                value = packed[k, 6 + f] if f < num_features else np.float32(1.0)
+            for f in range(num_features):
+                value = packed[k, 6 + f]
                 for p in range(first, end):
                     acc[f, p] += weights[p] * value
         for p in range(LANES):
             x, y = px0 + p % TILE, py0 + p // TILE
             if x <= px1 and y <= py1:
                 pixel = (cam * height + y) * width + x
-                for f in range(num_features + 1):
+                for f in range(num_features):
                     total[pixel, f] = acc[f, p]
                 final_t[pixel] = abs(trans[p])
+                total[pixel, num_features] = np.float32(1.0) - final_t[pixel]  # the weights' sum
                 drawn[pixel] = np.int32(last[p])
         tile_drawn[tile] = np.int64(last.max())
 
