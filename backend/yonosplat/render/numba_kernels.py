@@ -13,8 +13,9 @@ The rule is splatting.py's, evaluated one 16x16 tile of one camera at a time:
 Each Gaussian is evaluated on a run of whole tile rows ("lanes": the tile's 256 pixels,
 row-major): in forward, the rows of its box that still hold a live pixel; in backward,
 the lanes forward drew it on. A run is walked by branch-free loops (in forward, one per
-block of 8 lanes inside the box's columns), which LLVM turns into SIMD code. That is why the exponential (`_exp_half`) is written out (a call to the C library's
-expf keeps a loop scalar), why selections are products with 0/1 factors, why lane indices
+block of 8 lanes inside the box's columns), which LLVM turns into SIMD code. That is why
+the exponential (`_exp_half`) is written out (a call to the C library's expf keeps a loop
+scalar), why selections are products with 0/1 factors, why lane indices
 are unsigned (no negative-index check), and why forward counts entries in float32 (integer
 arithmetic on a loaded value let LLVM turn the store into a masked one, slow on AMD CPUs;
 float32 counts are exact while a tile's list is shorter than MAX_TILE_LIST).

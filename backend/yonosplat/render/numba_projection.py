@@ -151,10 +151,10 @@ def project_backward(means, covars, viewmats, Ks, width, height, visible, grad_m
     depths: into grad_means (N, 3) and grad_covars (N, 9), float64, zeroed by the caller
     (sums over the cameras), and per block of Gaussians b into grad_view_blocks[b] (C, 12:
     the rotation's gradient row-major, then the translation's). An empty grad_covars (0, 9)
-    asks for no covariance gradient (fixed covariances, as in pose alignment): about a
-    fifth of the work. Invisible pairs give none: nothing downstream reads them. Each pair's
-    forward quantities are computed again here rather than kept from the forward pass: a
-    few dozen flops against a (C, N, 3, 3) camera covariance in memory."""
+    asks for no covariance gradient (fixed covariances, as in alignment and
+    post-optimisation). Invisible pairs give none: nothing downstream reads them. Each
+    pair's forward quantities are computed again here rather than kept from the forward
+    pass: a few dozen flops against a (C, N, 3, 3) camera covariance in memory."""
     num_cams, num_gauss = viewmats.shape[0], means.shape[0]
     covariance_grads = grad_covars.shape[0] > 0
     constants = _camera_constants(Ks, width, height)
