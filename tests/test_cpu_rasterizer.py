@@ -29,7 +29,7 @@ def test_numba_is_installed():
 
 
 def render_both(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None, covars=None,
-                backgrounds=None, seed=0, trainable=None):
+                backgrounds=None, seed=0, trainable=None, render_mode="RGB+ED"):
     """Images and the gradients of one fixed random loss, per backend, with respect to the
     inputs named in ``trainable`` (default: all)."""
     inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
@@ -40,11 +40,13 @@ def render_both(means, quats, scales, opacities, colors, viewmats, Ks, width, he
                   if v is not None}
         images = rasterize(leaves["means"], leaves.get("quats"), leaves.get("scales"), leaves["opacities"],
                            leaves["colors"], leaves["viewmats"], Ks, width, height, sh_degree=sh_degree,
-                           covars=leaves.get("covars"), backgrounds=backgrounds, backend=backend)
+                           covars=leaves.get("covars"), backgrounds=backgrounds, backend=backend,
+                           render_mode=render_mode)
         gen = torch.Generator().manual_seed(seed)
-        loss = sum((image * torch.rand(image.shape, generator=gen)).sum() for image in images)
+        loss = sum((image * torch.rand(image.shape, generator=gen)).sum() for image in images if image is not None)
         loss.backward()
-        out[backend] = ([image.detach() for image in images], {k: v.grad for k, v in leaves.items() if v.requires_grad})
+        out[backend] = ([None if image is None else image.detach() for image in images],
+                        {k: v.grad for k, v in leaves.items() if v.requires_grad})
     return out
 
 
@@ -54,8 +56,10 @@ def assert_same(out, min_coverage=0.3):
     assert float(ref_alphas.mean()) > min_coverage  # the scene really covers the images
     assert float((colours - ref_colours).abs().max()) <= 1 / 255
     assert float((alphas - ref_alphas).abs().max()) <= 1 / 255
-    drawn = ref_alphas > 0.05
-    assert float(((depths - ref_depths).abs() / ref_depths.abs().clamp_min(1e-6))[drawn].max()) <= 1e-3
+    assert (depths is None) == (ref_depths is None)
+    if depths is not None:
+        drawn = ref_alphas > 0.05
+        assert float(((depths - ref_depths).abs() / ref_depths.abs().clamp_min(1e-6))[drawn].max()) <= 1e-3
     for name, ref in ref_grads.items():
         grad = grads[name]
         scale = float(ref.abs().max())
@@ -98,14 +102,17 @@ def test_dense_faint_overlapping_splats_like_a_reconstruction():
     assert float(out["torch"][0][1].min()) < 0.999  # faint: most pixels are not opaque
 
 
+@pytest.mark.parametrize("render_mode", ["RGB+ED", "RGB"])
 @pytest.mark.parametrize("trainable", [("viewmats",), ("means", "colors", "viewmats")])
-def test_only_the_gradients_asked_for_as_in_alignment_and_post_optimisation(trainable):
+def test_only_the_gradients_asked_for_as_in_alignment_and_post_optimisation(trainable, render_mode):
     """Pose alignment wants the cameras' gradient alone, post-optimisation means, colours and
-    cameras: the compiled passes skip the rest, and what they do give must still match."""
+    cameras: the compiled passes skip the rest, and what they do give must still match. Both
+    render colours only ("RGB"), where SH degree 0 hands the compositor one colour per
+    Gaussian shared by the cameras (a stride-0 view)."""
     means, quats, scales, opacities, sh = random_scene(400, 0, seed=7)
     viewmats, Ks, width, height = cameras([[0.3, -0.2, 0.0], [1.5, 0.5, 1.0]])
     out = render_both(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree=0,
-                      trainable=trainable)
+                      trainable=trainable, render_mode=render_mode)
     assert set(out["numba"][1]) == set(out["torch"][1]) == set(trainable)
     assert_same(out)
 
@@ -326,3 +333,29 @@ def test_kernels_compile_without_any_cache_location(monkeypatch):
 
 def _double(x):
     return 2 * x
+
+
+def test_the_prefetch_hint_takes_integer_indices_only():
+    """`_prefetch` (llvm.prefetch) compiles for integer indices, one per dimension or fewer, and
+    changes nothing; a float index, the int64 + uint64 slip numba turns into float64, is a
+    typing error rather than a silently truncated address."""
+    from yonosplat.render.numba_kernels import _prefetch
+
+    @numba.njit
+    def read_after_hint(table, row):
+        _prefetch(table, (row, 1))
+        _prefetch(table, row)
+        return table[row, 1]
+
+    table = np.arange(12.0).reshape(4, 3)
+    assert read_after_hint(table, 2) == 7.0 and table[2, 1] == 7.0
+
+    @numba.njit
+    def hint(values, where):
+        _prefetch(values, where)
+
+    hint(np.zeros(3), 1)
+    with pytest.raises(numba.core.errors.TypingError):
+        hint(np.zeros(3), 1.5)
+    with pytest.raises(numba.core.errors.TypingError):
+        hint(np.zeros(3), (1, 0))  # two indices into a 1-D array

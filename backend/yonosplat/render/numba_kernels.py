@@ -40,13 +40,14 @@ from numba import prange
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
-TILE = 16
+TILE = 16  # the kernels rely on it: >> 4 for // TILE, and two 8-lane blocks per tile row
 LANES = TILE * TILE
 # Forward counts list entries in float32, exact below 2^24; longer lists go to splatting.py.
 MAX_TILE_LIST = 1 << 24
 # How often (in list entries) a tile re-checks which of its rows still have live pixels.
 _LIVE_CHECK = 8
-# How many list entries ahead the compositor asks for a Gaussian's rows (`_prefetch`).
+# How many list entries ahead forward and backward ask for a Gaussian's rows (`_prefetch`);
+# the loops with less work per row (footprints, gather_rows, sum_pairs) ask 2 or 4 times as far.
 _PREFETCH = 8
 # Forward's per-lane state lives in one float32 buffer per tile, a section of LANES values
 # each: pixel centres x and y, T, this entry's weights, entry counts. Offsets are unsigned,
@@ -68,12 +69,18 @@ def _jit(parallel: bool = False, fastmath=False):
 
 @intrinsic
 def _prefetch(typingctx, array, index):
-    """A hint to the CPU to bring array[index] (an integer or a tuple of them; the element
-    there, missing trailing indices taken as 0) into cache.
+    """A hint to the CPU to bring array[index] (an integer or a tuple of integers, at most
+    one per dimension, missing trailing ones taken as 0) into cache.
 
-    The tile lists visit Gaussians in depth order, which is random in memory: on the demo's
-    lists, about a tenth of forward's time was the first load of each entry's row. Asked
-    for _PREFETCH entries ahead, the row is there when the entry comes."""
+    A tile list's rows are in increasing order but far apart (each tile holds a few of the
+    camera's Gaussians), too far for the hardware prefetcher: on the demo's lists, about a
+    tenth of forward's time was the first load of each entry's row. Asked for _PREFETCH
+    entries ahead, the row is there when the entry comes. Other loops gather rows in random
+    order and use it too."""
+    indices = list(index) if isinstance(index, types.BaseTuple) else [index]
+    if not (isinstance(array, types.Array) and len(indices) <= array.ndim and
+            all(isinstance(i, types.Integer) for i in indices)):
+        return None  # a typing error for anything but integer indices into an array
     def codegen(context, builder, signature, args):
         array_type, index_type = signature.args
         data = context.make_array(array_type)(context, builder, args[0])
@@ -295,8 +302,9 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
             alpha_max, t_min, total, final_t, drawn, tile_drawn, drawn_lanes):
     """packed (K, 6+F) rows (mx, my, a, b, c, opacity, features) of the footprints, in their
     order (nearest first, as the tile lists read them) -> per pixel of all cameras,
-    written into the outputs: summed features and alpha total (P, F+1; alpha as 1 - T, which
-    is the weights' sum and saves accumulating a column), final transmittance
+    written into the outputs: summed features and alpha total (P, F+1; alpha as 1 - T, as
+    gsplat writes it: the weights' sum up to float32 rounding, without accumulating a
+    column), final transmittance
     final_t (P,) and drawn (P,), the number of entries of the pixel's tile list up to the
     last Gaussian drawn on it; per tile, tile_drawn, the largest of its pixels' drawn; per
     list entry up to the last one drawn, drawn_lanes (E, 2): the first lane it was drawn on
@@ -387,7 +395,7 @@ def forward(packed, q_maxes, x0, x1, y0, y1, offsets, entries, width, height, ti
                 for f in range(num_features):
                     total[pixel, f] = acc[f, p]
                 final_t[pixel] = abs(trans[p])
-                total[pixel, num_features] = np.float32(1.0) - final_t[pixel]  # the weights' sum
+                total[pixel, num_features] = np.float32(1.0) - final_t[pixel]  # sum of the weights, up to rounding
                 drawn[pixel] = np.int32(last[p])
         tile_drawn[tile] = np.int64(last.max())
 
@@ -573,7 +581,9 @@ def gather_rows(means2d, conics, opacities, features, gauss, camera_starts, out)
                 ahead = gauss[i + 4 * _PREFETCH] - c * num_gauss
                 _prefetch(means2d, (c, ahead))
                 _prefetch(conics, (c, ahead))
-                _prefetch(features, (c, ahead))
+                _prefetch(opacities, ahead)
+                if num_features > 0:
+                    _prefetch(features, (c, ahead))
             n = gauss[i] - c * num_gauss
             out[i, 0], out[i, 1] = means2d[c, n, 0], means2d[c, n, 1]
             out[i, 2], out[i, 3], out[i, 4] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]

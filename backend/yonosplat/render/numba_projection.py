@@ -13,8 +13,8 @@ Both loop over blocks of Gaussians (one thread each), then cameras, then the blo
 Gaussians. A block is small enough for its gradient rows to stay in cache while every
 camera adds to them. The innermost loop is straight-line code (selections are
 conditional expressions, 3x3 matrices are 9-tuples, row-major) with no allocation in it;
-LLVM compiles it to scalar code, not SIMD (it finds too many arrays that might overlap),
-so the means and covariances are read as they come, a row per Gaussian.
+LLVM compiles it to scalar code, not SIMD, so the means and covariances are read as they
+come, a row per Gaussian.
 """
 
 from __future__ import annotations

@@ -63,8 +63,7 @@ class _NumbaProject(torch.autograd.Function):
         from . import numba_projection
 
         num_cams, num_gauss = viewmats.shape[0], means.shape[0]
-        inputs = [t.detach().reshape(num_gauss, size).contiguous().numpy() for t, size in ((means, 3), (covars, 9))]
-        inputs += [t.detach().contiguous().numpy() for t in (viewmats, Ks)]
+        inputs = _projection_arrays(means, covars, viewmats, Ks)
         means2d = np.empty((num_cams, num_gauss, 2), np.float32)
         conics = np.empty((num_cams, num_gauss, 3), np.float32)
         depths = np.empty((num_cams, num_gauss), np.float32)
@@ -73,7 +72,10 @@ class _NumbaProject(torch.autograd.Function):
         _set_threads()
         numba_projection.project_forward(*inputs, width, height, near_plane, far_plane, means2d, conics, depths,
                                          cov2d, visible)
-        ctx.inputs, ctx.size, ctx.visible = inputs, (width, height), visible
+        # Saved as tensors (the arrays may share their memory): autograd then refuses a
+        # backward after they were changed in place, instead of using the new values.
+        ctx.save_for_backward(means, covars, viewmats, Ks)
+        ctx.size, ctx.visible = (width, height), visible
         outputs = [torch.from_numpy(a) for a in (means2d, conics, depths, cov2d, visible)]
         ctx.mark_non_differentiable(outputs[3], outputs[4])
         return tuple(outputs)
@@ -83,7 +85,7 @@ class _NumbaProject(torch.autograd.Function):
     def backward(ctx, grad_means2d, grad_conics, grad_depths, _grad_cov2d, _grad_visible):
         from . import numba_projection
 
-        means, covars, viewmats, Ks = ctx.inputs
+        means, covars, viewmats, Ks = _projection_arrays(*ctx.saved_tensors)
         num_cams, num_gauss = viewmats.shape[0], means.shape[0]
 
         def as_array(grad, shape):  # autograd passes None for an output nothing used
@@ -108,6 +110,13 @@ class _NumbaProject(torch.autograd.Function):
         grads = (torch.from_numpy(grad_means.astype(np.float32)),
                  torch.from_numpy(grad_covars.astype(np.float32).reshape(-1, 3, 3)), grad_viewmats)
         return tuple(g if wanted else None for g, wanted in zip(grads, ctx.needs_input_grad[:3])) + (None,) * 5
+
+
+def _projection_arrays(means, covars, viewmats, Ks):
+    """The projection kernels' inputs: means (N, 3), covariances (N, 9), viewmats, Ks."""
+    num_gauss = means.shape[0]
+    return [t.detach().reshape(num_gauss, size).contiguous().numpy() for t, size in ((means, 3), (covars, 9))] + \
+        [t.detach().contiguous().numpy() for t in (viewmats, Ks)]
 
 
 def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, depths: Tensor,
@@ -158,8 +167,8 @@ class _Tiles:
 
 class _NumbaComposite(torch.autograd.Function):
     """means2d (C,N,2), conics (C,N,3), opacities (N,), features (C,N,F) -> (P, F+1) weighted
-    feature sums (last column: alpha). Backward computes only the feature gradients asked
-    for: none for features that need no gradient."""
+    feature sums and, last, alpha (1 - T: their weights' sum up to rounding). Backward
+    computes feature gradients only for features that need them."""
 
     @staticmethod
     def forward(ctx, tiles: _Tiles, keep_for_backward: bool, means2d: Tensor, conics: Tensor, opacities: Tensor,

@@ -26,8 +26,8 @@ def rasterize_torch(means: Tensor, covars: Tensor, opacities: Tensor, colors: Te
     proj = projector(means, covars, viewmats, Ks, width, height, near_plane, far_plane)
     if sh_degree is None:
         rgb = colors if colors.dim() == 3 else colors[None].expand(viewmats.shape[0], -1, -1)
-    elif sh_degree == 0:  # no direction needed: one colour per Gaussian, shared by the cameras
-        rgb = evaluate_sh(colors, means, 0)[None].expand(viewmats.shape[0], -1, -1)
+    elif sh_degree == 0:  # one colour per Gaussian, shared by the cameras: no view directions
+        rgb = evaluate_sh(colors, means, 0)[None].expand(viewmats.shape[0], -1, -1)  # means: only their shape
     else:
         view_dirs = means[None] - proj.cam_centres[:, None, :]
         rgb = evaluate_sh(colors[None], view_dirs, sh_degree)
