@@ -4,7 +4,8 @@
 2 context views (frames 0 and 10) and 4 targets between them; the bundled default model;
 `yonosplat eval` with pose alignment (100 steps) and post-optimisation (200 steps), the
 paper's protocol. Also `yonosplat reconstruct` of the packaged sample views with
-`--refine 200`. Both are real subprocesses; the times include start-up and model loading.
+`--refine 200`, three times (the machine's noise is reported, not hidden). Both are real
+subprocesses; the times include start-up and model loading.
 
 Run:  .venv/bin/python benchmarks/bench_eval_protocol.py [--scenes 3] [--skip-refine]
 Writes benchmarks/results/eval_protocol.{json,md}.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -60,14 +62,21 @@ def bench_eval(folder: Path, scenes: int, align_steps: int, post_opt_steps: int)
             "auc@20": mean["auc@20"]}
 
 
-def bench_refine(folder: Path, steps: int) -> dict:
+def bench_refine(folder: Path, steps: int, runs: int) -> dict:
+    """`reconstruct` once without refinement, then ``runs`` times with it: on a shared machine
+    one run can be 10 % slower than the next, so every run is reported, with the minimum
+    and the median."""
     images = sorted(str(p) for p in SAMPLES.glob("view_*.jpg"))
     plain, _ = yonosplat("reconstruct", *images, "--out", str(folder / "plain"))
-    refined, _ = yonosplat("reconstruct", *images, "--refine", str(steps), "--out", str(folder / "refined"))
-    report = json.loads((folder / "refined" / "report.json").read_text())
-    refine = report.get("refine")
-    return {"views": len(images), "steps": steps, "reconstruct_s": plain, "reconstruct_and_refine_s": refined,
-            "refine_s": refined - plain, "refine_report": refine}
+    rows = []
+    for run in range(runs):
+        out = folder / f"refined_{run}"
+        refined, _ = yonosplat("reconstruct", *images, "--refine", str(steps), "--out", str(out))
+        report = json.loads((out / "report.json").read_text()).get("refine")
+        rows.append({"reconstruct_and_refine_s": refined, "refine_s": refined - plain, "refine_report": report})
+    seconds = [row["refine_s"] for row in rows]
+    return {"views": len(images), "steps": steps, "reconstruct_s": plain, "runs": rows,
+            "refine_s_min": min(seconds), "refine_s_median": float(statistics.median(seconds))}
 
 
 def main() -> None:
@@ -76,13 +85,14 @@ def main() -> None:
     parser.add_argument("--align-steps", type=int, default=100)
     parser.add_argument("--post-opt-steps", type=int, default=200)
     parser.add_argument("--refine-steps", type=int, default=200)
+    parser.add_argument("--refine-runs", type=int, default=3, help="refined reconstructions to time")
     parser.add_argument("--skip-refine", action="store_true")
     args = parser.parse_args()
     result = {"cpu": cpu_name(), "cpus": os.cpu_count(), "load_average_before": os.getloadavg()}
     with tempfile.TemporaryDirectory() as tmp:
         result["eval"] = bench_eval(Path(tmp), args.scenes, args.align_steps, args.post_opt_steps)
         if not args.skip_refine:
-            result["refine"] = bench_refine(Path(tmp), args.refine_steps)
+            result["refine"] = bench_refine(Path(tmp), args.refine_steps, args.refine_runs)
     result["load_average_after"] = os.getloadavg()
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "eval_protocol.json").write_text(json.dumps(result, indent=1))
@@ -101,14 +111,18 @@ def main() -> None:
     if "refine" in result:
         r = result["refine"]
         lines += ["", f"`yonosplat reconstruct` of the {r['views']} sample views with `--refine {r['steps']}` "
-                  "(issue 17's target: refinement under 120 s).", "", "| measure | value |", "|---|---|",
-                  f"| reconstruct alone | {r['reconstruct_s']:.1f} s |",
-                  f"| reconstruct + refine | {r['reconstruct_and_refine_s']:.1f} s |",
-                  f"| refinement (the difference) | {r['refine_s']:.1f} s |"]
-        if r["refine_report"]:
-            lines.append(f"| refinement as report.json times it | {r['refine_report']['seconds']:.1f} s, context PSNR "
-                         f"{r['refine_report']['context_psnr_before']:.2f} -> "
-                         f"{r['refine_report']['context_psnr_after']:.2f} dB |")
+                  f"(issue 17's target: refinement under 120 s): {len(r['runs'])} runs one after another, and "
+                  f"`reconstruct` alone once, {r['reconstruct_s']:.1f} s. Refinement is a run's time less that.", "",
+                  "| run | reconstruct + refine | refinement | as report.json times it | context PSNR |",
+                  "|---|---|---|---|---|"]
+        for number, run in enumerate(r["runs"], 1):
+            report = run["refine_report"] or {}
+            psnr = (f"{report['context_psnr_before']:.2f} -> {report['context_psnr_after']:.2f} dB"
+                    if report else "-")
+            timed = f"{report['seconds']:.1f} s" if report else "-"
+            lines.append(f"| {number} | {run['reconstruct_and_refine_s']:.1f} s | {run['refine_s']:.1f} s | "
+                         f"{timed} | {psnr} |")
+        lines += ["", f"Refinement: minimum {r['refine_s_min']:.1f} s, median {r['refine_s_median']:.1f} s."]
     (RESULTS / "eval_protocol.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
