@@ -3,7 +3,7 @@
 Measures, in bpy (module mode) on this machine:
 - installing the extension zip and registering it (and that torch is not imported);
 - yonosplat.reconstruct on the bundled sample scene, split into the backend
-  (runner.run: reading images + network) and building the Blender data
+  (runner.run_reconstruction: reading images + network) and building the Blender data
   (scene_builder.build_result: cameras + splat object), and the operator end to end;
 - yonosplat.export_ply and yonosplat.import_ply on that result, beside Blender's own
   PLY importer (bpy.ops.wm.ply_import) on the same file;
@@ -46,6 +46,7 @@ def controlled_fidelity(bpy, runner, scene_builder, package, samples: int) -> di
     import numpy as np
     import torch
     from PIL import Image
+    from yonosplat.core import Cameras, GaussianScene
     from yonosplat.reconstruction import Reconstruction
     from yonosplat.render import rasterize
 
@@ -64,10 +65,9 @@ def controlled_fidelity(bpy, runner, scene_builder, package, samples: int) -> di
     opacities = rng.uniform(0.3, 1.0, count).astype(np.float32)
     sh = (rng.normal(size=(count, 1, 3)) * 0.8).astype(np.float32)
     recon = Reconstruction(
-        means=means, scales=scales, rotations=quats,
-        opacities=opacities, sh=sh, view_index=np.zeros(count, np.int32), c2w=c2w[None], intrinsics=K[None],
-        image_sizes=np.array([[width, height]], np.int32), predicted_focal=K[None, [0, 1], [0, 1]],
-        model_intrinsics=K[None], model_size=(width, height))
+        scene=GaussianScene(means, scales, quats, opacities, sh),
+        cameras=Cameras.of_size(c2w[None], K[None], width, height), view_index=np.zeros(count, np.int32),
+        predicted_focal=K[None, [0, 1], [0, 1]], model_intrinsics=K[None], model_size=(width, height))
     outcome = runner.ReconstructionOutcome(recon, ["probe.png"], [None], [])
     collection = scene_builder.build_result(scene, outcome, "fidelity", z_up=True, preview_density=1.0)
     scene.camera = next(o for o in collection.objects if o.type == "CAMERA")
@@ -122,7 +122,7 @@ def main() -> int:
     request = runner.ReconstructionRequest(inputs=[str(samples)], known_cameras=known, use_known_intrinsics=True,
                                            preset=preset, checkpoint=args.checkpoint, device="cpu")
     _, figures["model_load_s"] = timed(lambda: runner.load_model_cached(args.checkpoint, preset, "cpu"))
-    outcome, figures["backend_run_s"] = timed(lambda: runner.run(request))
+    outcome, figures["backend_run_s"] = timed(lambda: runner.run_reconstruction(request))
     recon = outcome.reconstruction
     figures["gaussians"], figures["views"] = recon.num_gaussians, recon.num_views
     collection, figures["build_blender_data_s"] = timed(

@@ -1,6 +1,6 @@
 """The compiled CPU rasterizer (backend="numba") against the PyTorch one, side by side.
 
-    .venv/bin/yonosplat demo --out /tmp/bench_demo --no-blender     # once: the reconstruction
+    .venv/bin/yonosplat demo --out /tmp/bench_demo                  # once: the reconstruction
     flock /tmp/yonosplat-bench.lock .venv/bin/python benchmarks/bench_cpu_rasterizer.py
 
 (flock: another benchmark on the machine at the same time would skew both.) Writes
@@ -123,7 +123,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs per timing")
     args = parser.parse_args()
     if not (args.demo / "gaussians.ply").is_file():
-        print(f"no {args.demo / 'gaussians.ply'}: run `yonosplat demo --out {args.demo} --no-blender` first")
+        print(f"no {args.demo / 'gaussians.ply'}: run `yonosplat demo --out {args.demo}` first")
         return 2
     import numba
 

@@ -84,7 +84,8 @@ def bench_lpips(results: dict, folder: Path) -> None:
 
 def bench_refinement(results: dict, steps: int) -> None:
     from yonosplat import load_model, reconstruct
-    from yonosplat.evaluation.refine import align_target_poses, post_optimize
+    from yonosplat.evaluation.align import align_target_poses
+    from yonosplat.refine import post_optimize
 
     model = load_model(preset="tiny", device="cpu")
     rng = np.random.default_rng(1)
@@ -93,17 +94,17 @@ def bench_refinement(results: dict, steps: int) -> None:
     c2w = np.tile(np.eye(4), (2, 1, 1))
     c2w[1, 0, 3] = 0.3
     start = time.perf_counter()
-    scene = reconstruct(model, images, intrinsics=[K, K], c2w=c2w)
+    recon = reconstruct(model, images, intrinsics=[K, K], c2w=c2w)
     network_s = time.perf_counter() - start
-    target = torch.from_numpy(scene.images[:1])
-    Km = torch.from_numpy(scene.model_intrinsics[:1]).float()
-    pose = torch.from_numpy(scene.c2w[:1]).float()
-    align_target_poses(scene, pose, Km, target, steps=1)  # warm-up: loads the compiled rasterizer
-    aligned = align_target_poses(scene, pose, Km, target, steps=steps)
-    optimised = post_optimize(scene, torch.from_numpy(scene.c2w).float(), torch.from_numpy(scene.model_intrinsics).float(),
-                              scene.images, steps=steps)
+    target = torch.from_numpy(recon.images[:1])
+    Km = torch.from_numpy(recon.model_intrinsics[:1]).float()
+    pose = torch.tensor(recon.c2w[:1], dtype=torch.float32)
+    align_target_poses(recon.scene, pose, Km, target, steps=1)  # warm-up: loads the compiled rasterizer
+    aligned = align_target_poses(recon.scene, pose, Km, target, steps=steps)
+    optimised = post_optimize(recon.scene, torch.tensor(recon.c2w, dtype=torch.float32),
+                              torch.from_numpy(recon.model_intrinsics).float(), recon.images, steps=steps)
     results["refinement"] = {
-        "gaussians": scene.num_gaussians, "size": "224x224", "reconstruct_s": network_s,
+        "gaussians": recon.num_gaussians, "size": "224x224", "reconstruct_s": network_s,
         "align_s_per_step": aligned.seconds / (steps + 1),  # steps + the final loss evaluation
         "align_100_steps_estimate_s": 101 * aligned.seconds / (steps + 1),
         "post_opt_s_per_step_2_views": optimised.seconds / (steps + 1),
@@ -115,7 +116,7 @@ def bench_refinement(results: dict, steps: int) -> None:
 def bench_scene(results: dict, folder: Path, steps: int) -> None:
     from yonosplat import load_model
     from yonosplat.data import re10k
-    from yonosplat.evaluation.runner import EvalSettings, run_evaluation
+    from yonosplat.evaluation.novel_views import EvalSettings, run_evaluation
 
     rng = np.random.default_rng(2)
     frames = [(rng.random((180, 320, 3)) * 255).astype(np.uint8) for _ in range(3)]

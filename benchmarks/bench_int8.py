@@ -276,9 +276,9 @@ def compare_trained(config: dict) -> list[dict]:
         images = (bench_images(views, 224, 224).transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)
         saved = {}
         for dtype in ("fp32", "int8"):
-            scene = reconstruct(load_model(DEFAULT_MODEL, device="cpu", dtype=dtype), list(images), prune_threshold=0)
-            saved[dtype] = {**scene.arrays(), "c2w": scene.c2w.astype(np.float64),
-                            "focal": scene.predicted_focal.astype(np.float64) / 224}
+            recon = reconstruct(load_model(DEFAULT_MODEL, device="cpu", dtype=dtype), list(images), prune_threshold=0)
+            saved[dtype] = {**recon.scene.arrays(), "c2w": recon.c2w.astype(np.float64),
+                            "focal": recon.predicted_focal.astype(np.float64) / 224}
         rows.append({"views": views, "model": "bundled default (trained, compact)",
                      **compare(saved["fp32"], saved["int8"])})
     return rows
@@ -446,7 +446,7 @@ def markdown(results: dict) -> str:
 
     chosen, why = auto_dtype("cpu")
     lines += [f"`--dtype auto` on this CPU (precision.auto_dtype): {chosen} ({why}). It never picks int8: "
-              "see the README's precision paragraph.", ""]
+              "see docs/performance.md, 'int8'.", ""]
     return "\n".join(lines)
 
 

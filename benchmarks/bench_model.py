@@ -94,7 +94,8 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 def bench_images(views: int, width: int, height: int) -> np.ndarray:
     """(V, 3, H, W) float32: the bundled sample photos cropped to the model size, cycled."""
-    from yonosplat.io.images import collect_inputs, load_images, prepare_views
+    from yonosplat.io.images import collect_inputs, load_images
+    from yonosplat.model.inputs import prepare_views
 
     if SAMPLES.is_dir():
         arrays, _ = load_images(collect_inputs([SAMPLES]))

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from splat_scene import demo_reconstruction, import_addon_package, place_camera, psnr_against, rasterized
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -32,18 +33,10 @@ SIZE = (160, 120)
 
 def blender_side(work: Path, count: int) -> None:
     """Runs in the Blender 5.3 Python: timings and Cycles renders, written to work/blender.json."""
-    import types
-
-    sys.path.insert(0, str(REPO / "backend"))
-    package = types.ModuleType("yonosplat_addon")
-    package.__path__ = [str(REPO / "yonosplat_addon")]
-    sys.modules.setdefault("yonosplat_addon", package)
+    import_addon_package()
     import bpy
-    from mathutils import Matrix
 
     from yonosplat.io.ply import read_ply
-    from yonosplat_addon import camera_convert
-    from yonosplat_addon.scene_builder import apply_camera_settings
     from yonosplat_addon.splats import apply_splat_render_settings, build_splats
 
     def clear():
@@ -72,14 +65,8 @@ def blender_side(work: Path, count: int) -> None:
         scene = bpy.context.scene
         cloud = read_ply(work / "demo.ply")
         build_splats("splats", scene.collection, cloud, style=style, preview_density=1.0)
-        data = bpy.data.cameras.new("camera")
-        apply_camera_settings(data, camera_convert.intrinsics_to_blender(np.array(frame["K"]), *SIZE))
-        camera = bpy.data.objects.new("camera", data)
-        camera.matrix_world = Matrix(camera_convert.opencv_c2w_to_blender_matrix(np.array(frame["c2w"])).tolist())
-        scene.collection.objects.link(camera)
-        scene.camera = camera
+        place_camera(scene, frame)
         scene.render.engine = "CYCLES"
-        scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = *SIZE, 100
         apply_splat_render_settings(scene, samples=samples, native=native)
         scene.render.filepath = str(work / f"{label}.png")
         start = time.perf_counter()
@@ -88,42 +75,6 @@ def blender_side(work: Path, count: int) -> None:
                           "view_transform": scene.view_settings.view_transform}
     results["renders"] = renders
     (work / "blender.json").write_text(json.dumps(results))
-
-
-def _demo_reconstruction(work: Path) -> tuple[Path, dict]:
-    """The demo's reconstruction (reconstructed here if out/demo has none) and its first camera at SIZE."""
-    folder = REPO / "out" / "demo"
-    if not (folder / "gaussians.ply").is_file():
-        folder = work / "demo"
-        subprocess.run([str(REPO / ".venv" / "bin" / "yonosplat"), "reconstruct",
-                        str(REPO / "backend" / "yonosplat" / "assets" / "samples" / "scene"), "--out", str(folder)],
-                       check=True)
-    from yonosplat.io.cameras import read_transforms
-
-    view = read_transforms(folder / "transforms.json")[0]
-    K = np.asarray(view.K, dtype=np.float64).copy()
-    K[0] *= SIZE[0] / view.width
-    K[1] *= SIZE[1] / view.height
-    return folder / "gaussians.ply", {"c2w": np.asarray(view.c2w).tolist(), "K": K.tolist()}
-
-
-def _reference(ply: Path, frame: dict) -> np.ndarray:
-    import torch
-
-    from yonosplat.io.ply import read_ply
-    from yonosplat.render import rasterize
-    from yonosplat.core.sh import evaluate_sh
-
-    cloud = read_ply(ply)
-    t = {k: torch.as_tensor(np.asarray(getattr(cloud, k)), dtype=torch.float32)
-         for k in ("means", "rotations", "scales", "opacities", "sh")}
-    c2w = np.asarray(frame["c2w"])
-    directions = t["means"] - torch.as_tensor(c2w[:3, 3], dtype=torch.float32)
-    colours = evaluate_sh(t["sh"], directions / directions.norm(dim=1, keepdim=True), cloud.sh_degree)
-    image, _, _ = rasterize(t["means"], t["rotations"], t["scales"], t["opacities"], colours,
-                            torch.as_tensor(np.linalg.inv(c2w)[None], dtype=torch.float32),
-                            torch.as_tensor(np.asarray(frame["K"])[None], dtype=torch.float32), *SIZE)
-    return np.round(np.clip(image[0].numpy(), 0, 1) * 255) / 255
 
 
 def main() -> None:
@@ -135,8 +86,6 @@ def main() -> None:
     if not python.is_file():
         sys.exit(f"no Blender {args.blender} environment: run 'bash tools/setup_blender.sh {args.blender}'")
     sys.path.insert(0, str(REPO / "backend"))
-    from PIL import Image
-
     from yonosplat.io.ply import write_ply
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -148,16 +97,15 @@ def main() -> None:
                   scales=rng.uniform(0.002, 0.02, (n, 3)).astype(np.float32),
                   rotations=q / np.linalg.norm(q, axis=1, keepdims=True), opacities=rng.uniform(0.05, 0.95, n),
                   sh=(rng.normal(size=(n, 16, 3)) * 0.3).astype(np.float32))
-        demo_ply, frame = _demo_reconstruction(work)
+        demo_ply, frame = demo_reconstruction(work, SIZE)
         (work / "demo.ply").write_bytes(demo_ply.read_bytes())
         (work / "camera.json").write_text(json.dumps(frame))
         subprocess.run([str(python), __file__, "--blender-side", str(work), str(n)], check=True,
                        env=dict(os.environ, BLENDER_USER_RESOURCES=str(work / "user")))
         blender = json.loads((work / "blender.json").read_text())
-        reference = _reference(work / "demo.ply", frame)
+        reference = rasterized(work / "demo.ply", frame)
         for label, record in blender["renders"].items():
-            image = np.asarray(Image.open(work / f"{label}.png").convert("RGB"), dtype=np.float64) / 255
-            record["psnr_db_vs_rasterizer"] = float(10 * np.log10(1 / np.mean((image - reference) ** 2)))
+            record["psnr_db_vs_rasterizer"] = psnr_against(work / f"{label}.png", reference)
         from yonosplat.io.ply import read_ply
 
         blender["demo_gaussians"] = len(read_ply(work / "demo.ply").means)

@@ -117,7 +117,7 @@ def record_K(record):
 
 
 def evaluate_model(model, data: Path, index_path: Path, out: Path, pose_free: bool) -> dict:
-    from yonosplat.evaluation.runner import EvalSettings, run_evaluation
+    from yonosplat.evaluation.novel_views import EvalSettings, run_evaluation
 
     settings = EvalSettings(pose_free=pose_free, given_intrinsics=True, align_steps=0 if pose_free else 100)
     return run_evaluation(model, data, index_path, out, settings)["mean"]

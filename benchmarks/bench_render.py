@@ -101,7 +101,7 @@ def bench_ply(n: int, degree: int, repeats: int, folder: Path) -> dict:
     arrays = dict(means=means, opacities=opacities, sh=sh)
     write_scale_rot = timed(lambda: write_ply(path, scales=scales, rotations=quats, **arrays), repeats)
     write_cov = timed(lambda: write_ply(path, covariances=covs, **arrays), repeats)
-    # A Reconstruction is a GaussianScene: its covariances are derived, not written.
+    # A scene (a Reconstruction's .scene): its covariances are derived, not written.
     scene = GaussianScene(means=means, scales=scales, rotations=quats, opacities=opacities, sh=sh)
     write_rec = timed(lambda: write_ply(path, scene), repeats)
     read = timed(lambda: read_ply(path), repeats)

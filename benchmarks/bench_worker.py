@@ -89,7 +89,7 @@ def bench_overhead(preset: str | None, device: str, repeats: int, paths: list[Pa
         encoded = [(str(p), p.read_bytes()) for p in paths]  # what the add-on sends: the files' bytes
         in_process = lambda: yonosplat.reconstruct(model, [str(p) for p in paths])  # noqa: E731
         through_worker = lambda: client.reconstruct(encoded)  # noqa: E731
-        scene = in_process()  # warm-up both
+        recon = in_process()  # warm-up both
         through_worker()
         # Wall time is at the mercy of other programs on a shared machine; CPU time (this
         # process, plus the worker's for the worker runs) is not, so both are recorded.
@@ -109,8 +109,8 @@ def bench_overhead(preset: str | None, device: str, repeats: int, paths: list[Pa
         "device": info.get("device"),
         "torch": torch.__version__,
         "images": len(paths),
-        "image_size": list(scene.image_sizes[0].tolist()),
-        "gaussians": scene.num_gaussians,
+        "image_size": list(recon.image_sizes[0].tolist()),
+        "gaussians": recon.num_gaussians,
         "repeats": repeats,
         "in_process_s": in_times,
         "worker_s": sub_times,
@@ -131,20 +131,22 @@ def bench_overhead(preset: str | None, device: str, repeats: int, paths: list[Pa
 _TRANSFER_WORKER = """
 import sys
 import numpy as np
+from yonosplat.core import Cameras, GaussianScene
 from yonosplat.reconstruction import Reconstruction
 from yonosplat.worker import protocol as p
 n, k, views = int(sys.argv[1]), int(sys.argv[2]), 6
 rng = np.random.default_rng(0)
-scene = Reconstruction(
-    means=rng.normal(size=(n, 3)).astype(np.float32),
-    scales=np.full((n, 3), 0.01, np.float32),
-    rotations=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
-    opacities=rng.uniform(size=n).astype(np.float32),
-    sh=rng.normal(size=(n, k, 3)).astype(np.float32),
+recon = Reconstruction(
+    scene=GaussianScene(
+        means=rng.normal(size=(n, 3)).astype(np.float32),
+        scales=np.full((n, 3), 0.01, np.float32),
+        rotations=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+        opacities=rng.uniform(size=n).astype(np.float32),
+        sh=rng.normal(size=(n, k, 3)).astype(np.float32),
+    ),
     view_index=(np.arange(n) * views // n).astype(np.int32),
-    c2w=np.tile(np.eye(4, dtype=np.float32), (views, 1, 1)),
-    intrinsics=np.tile(np.eye(3, dtype=np.float32), (views, 1, 1)),
-    image_sizes=np.tile(np.int32([640, 480]), (views, 1)),
+    cameras=Cameras.of_size(np.tile(np.eye(4, dtype=np.float32), (views, 1, 1)),
+                            np.tile(np.eye(3, dtype=np.float32), (views, 1, 1)), 640, 480),
     predicted_focal=np.ones((views, 2), np.float32),
     model_intrinsics=np.tile(np.eye(3, dtype=np.float32), (views, 1, 1)),
     model_size=(224, 224),
@@ -159,7 +161,7 @@ while True:
     if request.type == p.HANDSHAKE:
         p.write_message(out, p.Message(p.INFO, {"id": request.get("id"), "model": "transfer stand-in"}))
     else:
-        p.write_message(out, p.reconstruction_to_message(scene, request.get("id")))
+        p.write_message(out, p.reconstruction_to_message(recon, request.get("id")))
 """
 
 
@@ -170,20 +172,19 @@ def bench_transfer(gaussians: int, sh_coefficients: int, repeats: int) -> dict:
         argv = [sys.executable, str(script), str(gaussians), str(sh_coefficients)]
         with WorkerClient(argv, timeout=60) as client:
             tiny_jpeg = [("x.jpg", b"\xff\xd8\xff")]
-            scene = client.reconstruct(tiny_jpeg)  # warm-up: page in both processes
+            recon = client.reconstruct(tiny_jpeg)  # warm-up: page in both processes
             times, cpu = [], []
             for _ in range(repeats):
                 own, worker = time.process_time(), process_cpu_seconds(client.pid)
                 times += timed(lambda: client.reconstruct(tiny_jpeg), 1)
                 if worker is not None:
                     cpu.append(time.process_time() - own + process_cpu_seconds(client.pid) - worker)
-    payload = sum(
-        getattr(scene, name).nbytes
-        for name in ("means", "covariances", "scales", "rotations", "opacities", "sh", "view_index", "images")
-    )
+    payload = sum(getattr(recon.scene, name).nbytes for name in ("means", "covariances", "scales", "rotations",
+                                                                 "opacities", "sh"))
+    payload += recon.view_index.nbytes + recon.images.nbytes
     median = statistics.median(times)
     return {
-        "gaussians": scene.num_gaussians,
+        "gaussians": recon.num_gaussians,
         "sh_coefficients": sh_coefficients,
         "payload_mb": payload / 1e6,
         "repeats": repeats,

@@ -10,6 +10,8 @@
   is tested on and the Python of each. 5.0.1 is the ``.venv`` itself; the others are
   the bpy-only environments of tools/setup_blender.sh. YONOSPLAT_BLENDER_VERSIONS
   (space-separated) chooses them, e.g. "5.1.2 5.2.3" for the releases CI skips.
+- marker ``cuda``: tests that need a CUDA GPU, skipped where torch sees none (the CI);
+  tools/gpu_run.sh runs them on a GPU machine (docs/gpu_run.md).
 """
 
 from __future__ import annotations
@@ -65,3 +67,19 @@ def run_bpy(tmp_path_factory):
         )
 
     return run
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "cuda: needs a CUDA GPU; skipped without one (tools/gpu_run.sh runs them on one)")
+
+
+def pytest_collection_modifyitems(config, items):
+    marked = [item for item in items if item.get_closest_marker("cuda")]
+    if not marked:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        skip = pytest.mark.skip(reason="needs a CUDA GPU (tools/gpu_run.sh runs the cuda tests on one; docs/gpu_run.md)")
+        for item in marked:
+            item.add_marker(skip)

@@ -44,3 +44,15 @@ def render(cloud, c2w, K, size=(96, 72)) -> np.ndarray:
 
 def psnr(a, b) -> float:
     return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def write_source_splats(path, rng: np.random.Generator, count: int = 400) -> None:
+    """A 3DGS PLY of ``count`` random overlapping splats with SH degree 3, drawn from ``rng``:
+    the scene the Blender release tests import, move and export."""
+    from yonosplat.io.ply import write_ply
+
+    q = rng.normal(size=(count, 4))
+    sh = rng.normal(size=(count, 16, 3)) * 0.3
+    sh[:, 0] *= 2.5
+    write_ply(path, means=rng.uniform(-1, 1, (count, 3)), scales=rng.uniform(0.02, 0.12, (count, 3)),
+              rotations=q / np.linalg.norm(q, axis=1, keepdims=True), opacities=rng.uniform(0.1, 0.95, count), sh=sh)

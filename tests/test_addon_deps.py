@@ -14,14 +14,40 @@ from yonosplat.errors import Cancelled
 from yonosplat_addon import backend_path, deps_install, runner
 
 
-def test_pip_command_pins_cpu_torch_and_blenders_numpy(tmp_path):
+def test_pip_command_pins_cpu_torch_and_blenders_numpy(tmp_path, repo_root):
     argv = deps_install.pip_command(str(tmp_path / "site"))
     assert argv[:4] == [sys.executable, "-m", "pip", "install"]
     assert argv[argv.index("--target") + 1] == str(tmp_path / "site")
     assert argv[argv.index("--extra-index-url") + 1] == "https://download.pytorch.org/whl/cpu"
-    for requirement in ("torch==2.13.0", "safetensors", "tqdm", "opencv-python-headless<4.12", "pillow",
-                        "scikit-image", f"numpy=={numpy.__version__}"):
+    # The pin is the one in tools/requirements.txt, the project's only list of exact versions.
+    torch_pin = next(line for line in (repo_root / "tools" / "requirements.txt").read_text().splitlines()
+                     if line.startswith("torch=="))
+    # The other packages as the backend's pyproject.toml states them (its dependencies list).
+    import tomllib
+
+    stated = tomllib.loads((repo_root / "backend" / "pyproject.toml").read_text())["project"]["dependencies"]
+    needed = [r for r in stated if r.split(">")[0].split("<")[0].split("=")[0] in
+              ("safetensors", "tqdm", "opencv-python-headless", "pillow", "scikit-image")]
+    assert len(needed) == 5
+    for requirement in (torch_pin, *needed, "huggingface_hub", f"numpy=={numpy.__version__}"):
         assert requirement in argv
+
+
+def test_a_project_file_without_the_package_names_the_file(tmp_path):
+    project = tmp_path / "pyproject.toml"
+    project.write_text('[project]\ndependencies = ["pillow>=10", "scikit-image"]\n')
+    assert backend_path.backend_requirement("Pillow", str(project)) == "pillow>=10"
+    assert backend_path.backend_requirement("scikit-image", str(project)) == "scikit-image"
+    with pytest.raises(LookupError, match="names no tqdm"):
+        backend_path.backend_requirement("tqdm", str(project))
+
+
+def test_a_pins_file_without_the_package_names_the_file(tmp_path):
+    pins = tmp_path / "requirements.txt"
+    pins.write_text("# comment\nnumpy==1.26.4  # why\ntorchvision==0.1\n")
+    assert backend_path.pinned("NumPy", str(pins)) == "numpy==1.26.4"
+    with pytest.raises(LookupError, match=f"{pins} pins no torch"):
+        backend_path.pinned("torch", str(pins))
 
 
 def test_pip_install_runs_in_a_subprocess_with_progress_and_outcome(tmp_path):
@@ -83,7 +109,7 @@ def test_without_torch_a_run_says_what_is_missing_and_how_to_install_it(repo_roo
         "from yonosplat_addon import backend_path, runner\n"
         "print(backend_path.missing_modules())\n"
         f"req = runner.ReconstructionRequest(inputs=[{str(tmp_path)!r}])\n"
-        "try:\n    runner.run(req)\nexcept RuntimeError as exc:\n    print(exc)\n"
+        "try:\n    runner.run_reconstruction(req)\nexcept RuntimeError as exc:\n    print(exc)\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(repo_root))
     lines = result.stdout.strip().splitlines()

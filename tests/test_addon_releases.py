@@ -9,17 +9,15 @@ reader and rasterizer.
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from addon_release_session import placement_matrix
+from addon_release_session import moved_camera, placement_matrix
 from conftest import BLENDER_VERSIONS, blender_python
-from scenario_log import checked, load_results
-from splat_render import look_at_origin, psnr, render
+from scenario_log import release_scenario, run_session
+from splat_render import look_at_origin, psnr, render, write_source_splats
 
 SESSION = Path(__file__).with_name("addon_release_session.py")
 
@@ -27,19 +25,12 @@ SESSION = Path(__file__).with_name("addon_release_session.py")
 def _write_inputs(folder: Path) -> None:
     from PIL import Image
 
-    from yonosplat.io.ply import write_ply
-
     rng = np.random.default_rng(11)
     (folder / "images").mkdir(parents=True)
     for i in range(2):
         tile = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
         Image.fromarray(tile).resize((80, 60), Image.NEAREST).save(folder / "images" / f"view_{i}.png")
-    count = 400
-    q = rng.normal(size=(count, 4))
-    sh = rng.normal(size=(count, 16, 3)) * 0.3
-    sh[:, 0] *= 2.5
-    write_ply(folder / "source.ply", means=rng.uniform(-1, 1, (count, 3)), scales=rng.uniform(0.02, 0.12, (count, 3)),
-              rotations=q / np.linalg.norm(q, axis=1, keepdims=True), opacities=rng.uniform(0.1, 0.95, count), sh=sh)
+    write_source_splats(folder / "source.ply", rng)
 
 
 @pytest.fixture(scope="module", params=BLENDER_VERSIONS)
@@ -47,18 +38,10 @@ def release(request, tmp_path_factory, extension_zip):
     version = request.param
     out = tmp_path_factory.mktemp(f"blender_{version}")
     _write_inputs(out)
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(out / "user"), PYTHONUNBUFFERED="1")
-    env.pop("PYTHONPATH", None)
-    proc = subprocess.run([blender_python(version), str(SESSION), str(out), str(extension_zip), sys.executable],
-                          capture_output=True, text=True, timeout=900, env=env)
-    results = load_results(out / "results.json", proc)
-    results["_out"] = out
-    results["_version"] = version
-    return results
+    return run_session(blender_python(version), SESSION, out, version, 900, extension_zip, sys.executable)
 
 
-def scenario(results, name):
-    return checked(results, name, label=f"Blender {results['_version']}: ")
+scenario = release_scenario
 
 
 def _native(results) -> bool:
@@ -120,9 +103,7 @@ def test_moved_object_exports_what_the_moved_camera_sees(release, exported):
     out = release["_out"]
     source = _read(out / "source.ply")
     c2w, K = look_at_origin()
-    placement = placement_matrix()
-    moved_c2w = placement @ c2w
-    moved_c2w[:3, :3] /= np.cbrt(np.linalg.det(placement[:3, :3]))  # a camera keeps unit axes
+    moved_c2w = moved_camera(c2w)
     original = render(source, c2w, K)
     assert original.mean() > 0.05
     moved = render(_read(out / f"{exported}.ply"), moved_c2w, K)
@@ -239,3 +220,34 @@ def test_blenders_spz_importer_reads_our_spz_as_its_ply_importer_reads_the_sourc
     assert np.abs(back["sh"][:, 1:] - source["sh"][:, 1:])[representable].max() <= 8.5 / 128 + 1e-5
     scale = np.abs(_covariances(source)).max()
     assert np.abs(_covariances(back) - _covariances(source)).max() < 0.07 * scale  # 1/16 log-scale steps
+
+
+def test_sog_and_gltf_export_world_space_in_every_splat_style(release, tmp_path):
+    """The moved object, exported through the add-on as SOG and glTF in each splat style,
+    renders through the moved camera like the source through the original camera (glTF is
+    lossless; SOG as well as the backend's SOG of the moved source, within 0.5 dB); each
+    file imports again as a splat object. SOG needs Pillow: without it, one line says so and
+    nothing is written."""
+    from yonosplat.core import GaussianScene
+    from yonosplat.io.formats import write_splats
+
+    r = scenario(release, "web_formats")
+    out = release["_out"]
+    source = _read(out / "source.ply")
+    c2w, K = look_at_origin()
+    placement = placement_matrix()
+    moved_c2w = moved_camera(c2w)
+    original = render(source, c2w, K)
+    # The backend's own SOG of the moved source: what the add-on's export should match.
+    write_splats(tmp_path / "moved.sog", GaussianScene(**source).transformed(placement))
+    floors = {"sog": psnr(render(_read(tmp_path / "moved.sog"), moved_c2w, K), original) - 0.5, "gltf": 60.0}
+    styles = ("GEOMETRY_NODES", "NATIVE") if _native(release) else ("GEOMETRY_NODES",)
+    for style in styles:
+        for key, extension in (("sog", ".sog"), ("gltf", ".glb")):
+            entry = r[f"{key}_{style}"]
+            if key == "sog" and not r["pillow"]:
+                assert "Pillow" in entry["message"] and not entry["written"], entry
+                continue
+            assert entry["message"] is None and entry["type"] == ("POINTCLOUD" if style == "NATIVE" else "MESH"), entry
+            moved = render(_read(out / f"web_{style}{extension}"), moved_c2w, K)
+            assert psnr(moved, original) >= floors[key], (style, key, psnr(moved, original), floors[key])

@@ -61,15 +61,15 @@ def test_untrained_preset_says_so(model):
 
 
 def test_pose_free_result_lives_in_the_first_camera(images):
-    scene = yonosplat.reconstruct(_small(), images, prune_threshold=0)
-    assert scene.num_views == 3
-    assert np.allclose(scene.c2w[0], np.eye(4), atol=1e-5)
-    assert scene.num_gaussians == 3 * 56 * 56  # nothing pruned: one per pixel, network order
-    assert np.array_equal(scene.view_index, np.repeat(np.arange(3), 56 * 56))
-    assert scene.intrinsics.shape == (3, 3, 3) and scene.predicted_focal.shape == (3, 2)
-    assert scene.images.shape == (3, 56, 56, 3)
+    recon = yonosplat.reconstruct(_small(), images, prune_threshold=0)
+    assert recon.num_views == 3
+    assert np.allclose(recon.c2w[0], np.eye(4), atol=1e-5)
+    assert recon.num_gaussians == 3 * 56 * 56  # nothing pruned: one per pixel, network order
+    assert np.array_equal(recon.view_index, np.repeat(np.arange(3), 56 * 56))
+    assert recon.intrinsics.shape == (3, 3, 3) and recon.predicted_focal.shape == (3, 2)
+    assert recon.images.shape == (3, 56, 56, 3)
     # The predicted intrinsics have their principal point at the centre of the crop.
-    assert np.allclose(scene.model_intrinsics[:, :2, 2], 28.0)
+    assert np.allclose(recon.model_intrinsics[:, :2, 2], 28.0)
 
 
 def test_posed_result_follows_a_similarity_of_the_input_frame(images):
@@ -86,18 +86,29 @@ def test_posed_result_follows_a_similarity_of_the_input_frame(images):
     moved[:, :3, 3] = s * poses[:, :3, 3] @ R.T + t
     b = yonosplat.reconstruct(model, images, intrinsics=[K] * 3, c2w=moved, prune_threshold=0)
     assert np.allclose(b.c2w, moved, atol=1e-5)
-    assert np.allclose(b.means, s * a.means @ R.T + t, atol=1e-3 * s)
-    assert np.allclose(b.covariances, s * s * R @ a.covariances @ R.T, atol=1e-6)
+    assert np.allclose(b.scene.means, s * a.scene.means @ R.T + t, atol=1e-3 * s)
+    assert np.allclose(b.scene.covariances, s * s * R @ a.scene.covariances @ R.T, atol=1e-6)
     assert np.allclose(a.intrinsics, K, atol=1e-3)  # the given intrinsics are reported back
+    # Moving the first result by the same similarity moves its Gaussians and its cameras together.
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = s * R, t
+    c = a.transformed(M)
+    assert np.allclose(c.c2w, b.c2w, atol=1e-5) and np.allclose(c.scene.means, b.scene.means, atol=1e-3 * s)
+    assert np.array_equal(c.cameras.K, a.cameras.K) and c.cameras.names == a.cameras.names
+    assert np.array_equal(c.view_index, a.view_index) and np.array_equal(a.c2w, poses.astype(np.float32))
+    shear = np.eye(4)
+    shear[0, 1] = 0.5
+    with pytest.raises(InputError, match="scene.transformed"):  # cameras cannot shear: one line says how
+        a.transformed(shear)
 
 
 def test_pruning_drops_transparent_gaussians(images):
     model = _small()
     full = yonosplat.reconstruct(model, images, prune_threshold=0)
-    threshold = float(np.median(full.opacities))
+    threshold = float(np.median(full.scene.opacities))
     pruned = yonosplat.reconstruct(model, images, prune_threshold=threshold)
-    assert pruned.num_gaussians == int((full.opacities >= threshold).sum())
-    assert bool((pruned.opacities >= threshold).all())
+    assert pruned.num_gaussians == int((full.scene.opacities >= threshold).sum())
+    assert bool((pruned.scene.opacities >= threshold).all())
 
 
 @pytest.mark.parametrize(
@@ -141,7 +152,7 @@ def test_checkpoint_round_trip(tmp_path, images):
     assert loaded.info["name"] == "unit" and loaded.cfg == model.cfg
     a = yonosplat.reconstruct(model, images, prune_threshold=0)
     b = yonosplat.reconstruct(loaded, images, prune_threshold=0)
-    assert np.array_equal(a.means, b.means)
+    assert np.array_equal(a.scene.means, b.scene.means)
     # The folder layout works too.
     save_checkpoint(model, tmp_path / "folder")
     assert load_checkpoint(tmp_path / "folder")[0].cfg == model.cfg
@@ -155,7 +166,12 @@ def test_corrupt_and_mismatched_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="cut.safetensors"):
         load_checkpoint(tmp_path / "cut.safetensors")
     config = json.loads((tmp_path / "m.json").read_text())
-    config["config"]["embed_dim"] = 96  # another architecture
+    config["config"]["embed_dim"] = 96  # another architecture: found from the tensors before anything is built
+    (tmp_path / "m.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match="embed_dim 96 .* does not belong to these tensors"):
+        load_checkpoint(path)
+    config["config"]["embed_dim"] = _small().cfg.embed_dim
+    config["config"]["camera_dim"] = 96  # a width the pre-build check does not see: the tensors' shapes do
     (tmp_path / "m.json").write_text(json.dumps(config))
     with pytest.raises(CheckpointError, match="mis-shaped"):
         load_checkpoint(path)
@@ -196,6 +212,6 @@ def test_bf16_loaded_model_runs_in_bf16_and_refuses_fp32(images):
     assert model.matmul_dtype == torch.bfloat16
     result = yonosplat.reconstruct(model, images[:2], prune_threshold=0)
     assert result.info["dtype"] == "bfloat16"
-    assert np.isfinite(result.means).all()
+    assert np.isfinite(result.scene.means).all()
     with pytest.raises(InputError, match="load it again with dtype=.fp32."):
         yonosplat.reconstruct(model, images[:2], dtype="fp32")

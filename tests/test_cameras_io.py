@@ -11,7 +11,7 @@ from yonosplat.errors import InputError
 from yonosplat.io.cameras import (CameraFrame, match_frames, read_colmap_text, read_transforms, write_camera_files,
                                   write_colmap_text, write_transforms)
 from yonosplat.core.geometry import quat_to_matrix
-from yonosplat.reconstruction import Reconstruction
+from yonosplat.core import Cameras, GaussianScene
 
 
 def random_cameras(v, seed=0):
@@ -149,18 +149,16 @@ def test_colmap_rejects_distorted_models(tmp_path):
         read_colmap_text(tmp_path)
 
 
-def test_write_camera_files_for_a_reconstruction(tmp_path):
+def test_write_camera_files_for_cameras_and_their_scene(tmp_path):
     c2w, Ks, sizes = random_cameras(2, seed=5)
     n = 30
     rng = np.random.default_rng(2)
-    rec = Reconstruction(
-        means=rng.normal(size=(n, 3)).astype(np.float32),
-        scales=np.ones((n, 3), np.float32), rotations=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
-        opacities=np.full(n, 0.5, np.float32), sh=rng.normal(size=(n, 1, 3)).astype(np.float32),
-        view_index=np.zeros(n, np.int32), c2w=c2w.astype(np.float32), intrinsics=Ks.astype(np.float32),
-        image_sizes=sizes.astype(np.int32), predicted_focal=np.ones((2, 2), np.float32),
-        model_intrinsics=Ks.astype(np.float32), model_size=(224, 224))
-    paths = write_camera_files(tmp_path, rec, ["images/one.jpg", "images/two.jpg"])
+    scene = GaussianScene(rng.normal(size=(n, 3)).astype(np.float32), np.ones((n, 3), np.float32),
+                          np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)), np.full(n, 0.5, np.float32),
+                          rng.normal(size=(n, 1, 3)).astype(np.float32))
+    cameras = Cameras(c2w.astype(np.float32), Ks.astype(np.float32), sizes.astype(np.int32),
+                      ["images/one.jpg", "images/two.jpg"])
+    paths = write_camera_files(tmp_path, cameras, scene)
     assert paths["transforms"] == tmp_path / "transforms.json"
     frames = read_transforms(paths["transforms"])
     np.testing.assert_allclose(frames[1].c2w, c2w[1], atol=1e-6)

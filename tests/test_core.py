@@ -168,6 +168,24 @@ def test_cameras_resize_subset_and_axes():
         Cameras(cameras.c2w, cameras.K[:2], cameras.sizes)
 
 
+def test_cameras_moved_with_their_scene_see_the_same_picture():
+    scene, cameras = random_scene(300), square_cameras(2)
+    c, d = np.cos(0.4), np.sin(0.4)
+    move = np.eye(4)
+    move[:3, :3] = 2.5 * np.array([[c, 0, d], [0, 1, 0], [-d, 0, c]])
+    move[:3, 3] = [1.0, -2.0, 0.5]
+    moved = cameras.transformed(move)
+    assert moved.names == cameras.names and moved.c2w.dtype == cameras.c2w.dtype
+    np.testing.assert_array_equal(moved.K, cameras.K)
+    geometry.check_rigid(moved.c2w)  # still rigid: the scale went into the positions only
+    before = render(scene, cameras).colors
+    after = render(scene.transformed(move), moved).colors
+    assert float(before.max()) > 0.1 and float((after - before).abs().max()) < 1e-4
+    for bad in (np.diag([1.0, 2.0, 1.0, 1.0]), np.diag([-1.0, 1.0, 1.0, 1.0])):  # uneven scale, mirror
+        with pytest.raises(InputError, match="scene.transformed"):
+            cameras.transformed(bad)
+
+
 def test_render_is_rasterize_of_the_scene_and_cameras():
     scene, cameras = random_scene(300), square_cameras(2)
     colors, alphas, depths = render(scene, cameras, background=(0.2, 0.3, 0.4))

@@ -120,13 +120,13 @@ def test_only_the_gradients_asked_for_as_in_alignment_and_post_optimisation(trai
 def test_tile_lists_too_long_for_float32_counts_go_to_the_pytorch_compositor(monkeypatch):
     """Forward counts a tile's list entries in float32 (exact below 2^24): a render with a
     longer list must composite in PyTorch instead, with the reference's result."""
-    from yonosplat.render import numba_rasterizer
+    from yonosplat.render import numba_kernels, numba_rasterizer
 
     means, quats, scales, opacities, sh = random_scene(300, 0, seed=4)
     viewmats, Ks, width, height = cameras([[0.3, -0.2, 0.0]])
     args = (means, quats, scales, opacities, sh, viewmats, Ks, width, height)
     reference = rasterize(*args, sh_degree=0, backend="torch")
-    monkeypatch.setattr(numba_rasterizer, "MAX_TILE_LIST", 8)  # lists here are longer
+    monkeypatch.setattr(numba_kernels, "MAX_TILE_LIST", 8)  # lists here are longer
 
     def refuse(*_):
         raise AssertionError("the compiled compositor ran on a list it cannot count")

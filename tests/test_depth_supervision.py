@@ -10,7 +10,7 @@ import torch
 
 from yonosplat.data import re10k
 from yonosplat.data.dataset import SamplingConfig, ViewDataset
-from yonosplat.data.procedural import camera_path, random_intrinsics, random_scene, render, write_procedural_dataset
+from yonosplat.data.procedural import camera_path, random_intrinsics, random_scene, raycast, write_procedural_dataset
 from yonosplat.errors import InputError
 from yonosplat.train.losses import pixel_plane_coords, pointmap_loss
 
@@ -22,7 +22,7 @@ def test_ray_cast_depth_is_the_camera_z_of_the_hit_points():
     scene = random_scene(rng)
     pose = camera_path(scene, rng, 4)[1]
     K = random_intrinsics(rng)
-    _, hits, depth = render(scene, pose, K, 16, 12, return_hits=True, return_depth=True)
+    _, hits, depth = raycast(scene, pose, K, 16, 12, return_hits=True, return_depth=True)
     w2c = np.linalg.inv(pose)
     camera_z = (hits @ w2c[:3, :3].T + w2c[:3, 3])[:, 2].reshape(12, 16)
     assert depth.shape == (12, 16) and depth.min() > 0

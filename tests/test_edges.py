@@ -168,7 +168,7 @@ def test_non_finite_colmap_intrinsics_name_the_line(tmp_path):
 
     (tmp_path / "cameras.txt").write_text("1 PINHOLE 64 48 nan 50 32 24\n")
     (tmp_path / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.png\n\n")
-    with pytest.raises(InputError, match=r"cameras.txt line 1: 1 NaN or infinite"):
+    with pytest.raises(InputError, match=r"cameras.txt line 1 \(camera 1\): fx=nan is not a finite number"):
         read_colmap_text(tmp_path)
 
 
@@ -200,9 +200,10 @@ def test_small_images_are_a_warning(tmp_path):
 
 
 def test_everything_pruned_is_a_warning_naming_the_threshold(tmp_path):
-    done = yonosplat("reconstruct", *IMAGES, "--preset", "tiny", "--prune", "1.0", "--out", str(tmp_path / "out"))
+    # The threshold's range is [0, 1) (1 would drop every Gaussian by definition); just below it is allowed.
+    done = yonosplat("reconstruct", *IMAGES, "--preset", "tiny", "--prune", "0.99999", "--out", str(tmp_path / "out"))
     assert done.returncode == 0, done.stderr
-    assert "warning: no Gaussian is left" in done.stdout and "prune threshold 1" in done.stdout
+    assert "warning: no Gaussian is left" in done.stdout and "prune threshold 0.99999" in done.stdout
     assert "0 Gaussians from 2 views" in done.stdout
 
 

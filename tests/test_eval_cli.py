@@ -19,7 +19,7 @@ from PIL import Image
 from yonosplat.checkpoint import save_checkpoint
 from yonosplat.data import re10k
 from yonosplat.core import GaussianScene
-from yonosplat.evaluation.refine import render_at
+from yonosplat.refine import render_at
 from yonosplat.evaluation.table import metrics_table
 from yonosplat.model import YoNoSplat, get_preset
 from yonosplat.core.sh import SH_C0
@@ -168,7 +168,7 @@ def test_bad_index_is_reported_with_the_scene(dataset, tmp_path, capsys, monkeyp
 def test_target_start_poses_follow_the_predicted_frame_and_scale():
     from scipy.spatial.transform import Rotation
 
-    from yonosplat.evaluation.runner import _target_start_poses
+    from yonosplat.evaluation.novel_views import _target_start_poses
 
     rng = np.random.default_rng(3)
     poses = np.tile(np.eye(4), (4, 1, 1))

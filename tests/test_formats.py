@@ -10,11 +10,14 @@ turned 180 degrees about x relative to ours, and the comparisons apply that turn
 
 from __future__ import annotations
 
+import atexit
 import gzip
 import os
+import shutil
 import struct
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -136,14 +139,14 @@ def test_row_blocks_cover_every_row_once_and_raise_the_first_error():
     def mark(lo, hi):
         seen[lo:hi] += 1
 
-    for_row_blocks(len(seen), mark, rows=999, workers=4)
+    for_row_blocks(len(seen), mark, rows=999, threads=4)
     assert (seen == 1).all()
 
     def fail(lo, hi):
         raise InputError(f"block {lo}")
 
     with pytest.raises(InputError, match="block"):
-        for_row_blocks(5000, fail, rows=1000, workers=2)
+        for_row_blocks(5000, fail, rows=1000, threads=2)
 
 
 def test_splat_drops_sh_and_says_so(tmp_path):
@@ -261,7 +264,7 @@ def test_spz_count_larger_than_the_data_is_named(tmp_path):
 def test_compressed_ply_with_wrong_chunk_count_is_named(tmp_path):
     raw = _good(tmp_path, ".compressed.ply").read_bytes().replace(b"element chunk 3", b"element chunk 2", 1)
     (tmp_path / "chunks.compressed.ply").write_bytes(raw)
-    with pytest.raises(InputError, match=r"chunks.compressed.ply: 2 chunks for 600 splats"):
+    with pytest.raises(InputError, match=r"chunks.compressed.ply: the header promises 2 chunk, 600 vertex"):
         read_splats(tmp_path / "chunks.compressed.ply")
 
 
@@ -295,11 +298,33 @@ def test_convert_command_reports_what_it_quantised(tmp_path):
 
 # ------------------------------------------------------------------ PlayCanvas splat-transform
 
+_RUNTIME_DIR: list[str] = []
+
+
+def splat_transform_env() -> dict:
+    """The environment splat-transform runs in: our Node.js first on PATH, and a private
+    XDG_RUNTIME_DIR (mode 0700, made once per process, removed at exit), without which its
+    WebGPU (Dawn) refuses the Vulkan device that the floater, cluster and decimation filters
+    need. Where no Vulkan driver is named and tools/setup_lavapipe.sh has unpacked Mesa's
+    software one into .node/lavapipe, that one is named."""
+    if not _RUNTIME_DIR:
+        _RUNTIME_DIR.append(tempfile.mkdtemp(prefix="splat-transform-runtime-"))  # mkdtemp: mode 0700
+        atexit.register(shutil.rmtree, _RUNTIME_DIR[0], True)
+    env = dict(os.environ, PATH=f"{NODE_BIN}{os.pathsep}{os.environ.get('PATH', '')}",
+               XDG_RUNTIME_DIR=_RUNTIME_DIR[0])
+    lavapipe = REPO / ".node" / "lavapipe"
+    if "VK_ICD_FILENAMES" not in env and (lavapipe / "lvp.json").is_file():
+        env["VK_ICD_FILENAMES"] = str(lavapipe / "lvp.json")
+        library = (lavapipe / "library_path").read_text().strip()
+        env["LD_LIBRARY_PATH"] = os.pathsep.join(filter(None, [library, env.get("LD_LIBRARY_PATH")]))
+    return env
+
+
 def splat_transform(*args: str) -> None:
     if not SPLAT_TRANSFORM.is_file():
         pytest.fail(f"PlayCanvas splat-transform is not installed in {SPLAT_TRANSFORM.parent}: run "
                     f"'bash tools/setup_node.sh' (tools/test.sh does it)")
-    env = dict(os.environ, PATH=f"{NODE_BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    env = splat_transform_env()
     done = subprocess.run([str(SPLAT_TRANSFORM), "-q", "-w", *args], capture_output=True, text=True, timeout=300,
                           env=env)
     assert done.returncode == 0, done.stdout + done.stderr

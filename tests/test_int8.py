@@ -53,11 +53,11 @@ def test_int8_quantises_the_transformer_block_linears_and_nothing_else():
         assert type(kept[head]) in (nn.Linear, nn.LayerNorm), head
 
 
-def _cameras(scene) -> Cameras:
+def _cameras(recon) -> Cameras:
     """The result's own predicted cameras at the network's input size."""
-    views = len(scene.c2w)
-    return Cameras(scene.c2w.astype(np.float64), scene.model_intrinsics.astype(np.float64),
-                   np.tile(np.array(scene.model_size), (views, 1)))
+    views = len(recon.c2w)
+    return Cameras(recon.c2w.astype(np.float64), recon.model_intrinsics.astype(np.float64),
+                   np.tile(np.array(recon.model_size), (views, 1)))
 
 
 def _rotation_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -78,7 +78,7 @@ def test_an_int8_reconstruction_agrees_with_fp32():
     # level on the full network, benchmarks/results/model.md). This model measures 43 dB, so
     # kernel noise cannot flake it, while quantising the heads' output layers too measured
     # 30 dB and 4-bit weights less: both fail here.
-    drawn = {dtype: render(scene, _cameras(scene)).colors.permute(0, 3, 1, 2) for dtype, scene in scenes.items()}
+    drawn = {dtype: render(recon.scene, _cameras(recon)).colors.permute(0, 3, 1, 2) for dtype, recon in scenes.items()}
     assert psnr(drawn["int8"], drawn["fp32"]).min().item() >= 35.0
     assert psnr(drawn["fp32"], torch.zeros_like(drawn["fp32"])).max().item() < 20  # something is drawn
 

@@ -237,7 +237,7 @@ def test_intrinsics_match_field_of_view():
 
 
 def test_a_render_folder_with_wrong_depth_maps_is_named(tmp_path):
-    from yonosplat.commands.make_data import _depth_maps
+    from yonosplat.data.packing import read_depth_maps
     from yonosplat.errors import InputError
 
     meta = {"frames": ["frame_0000.png", "frame_0001.png"], "depths": ["depth_0000.npy", "depth_0001.npy"],
@@ -245,13 +245,13 @@ def test_a_render_folder_with_wrong_depth_maps_is_named(tmp_path):
     np.save(tmp_path / "depth_0000.npy", np.ones((6, 8), np.float32))
     np.save(tmp_path / "depth_0001.npy", np.ones((8, 6), np.float32))  # transposed
     with pytest.raises(InputError, match=f"render folder {tmp_path}.*delete the folder"):
-        _depth_maps(tmp_path, meta)
+        read_depth_maps(tmp_path, meta)
     np.save(tmp_path / "depth_0001.npy", np.full((6, 8), 2.0, np.float32))
-    assert _depth_maps(tmp_path, meta).shape == (2, 6, 8)
-    assert _depth_maps(tmp_path, {**meta, "depths": []}) is None  # Blender before 5.0: no depth
+    assert read_depth_maps(tmp_path, meta).shape == (2, 6, 8)
+    assert read_depth_maps(tmp_path, {**meta, "depths": []}) is None  # Blender before 5.0: no depth
     (tmp_path / "depth_0001.npy").write_bytes(b"truncated")
     with pytest.raises(InputError, match="cannot be read"):
-        _depth_maps(tmp_path, meta)
+        read_depth_maps(tmp_path, meta)
 
 
 def test_scene_names_match_the_generator():

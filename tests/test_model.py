@@ -96,6 +96,24 @@ def test_tiny_forward_shapes_and_gaussian_order(tiny):
     assert torch.allclose(g.means[0, : 56 * 84], out.local_means[0, 0], atol=1e-5)
 
 
+def test_a_float16_checkpoint_loads_as_float32_and_agrees(tiny, tmp_path):
+    """tools/gpu_run.py returns its trained model in float16 (half the bytes); loading
+    turns every tensor back into float32, so the layers never mix types."""
+    import copy
+
+    from yonosplat.checkpoint import load_checkpoint, save_checkpoint
+
+    path = save_checkpoint(copy.deepcopy(tiny).half(), tmp_path / "half.safetensors", meta={"trained": True})
+    assert path.stat().st_size < 0.6 * sum(p.numel() * 4 for p in tiny.state_dict().values())
+    loaded, _ = load_checkpoint(path)
+    assert {t.dtype for t in loaded.state_dict().values() if t.is_floating_point()} == {torch.float32}
+    images = torch.rand(1, 2, 3, 56, 56, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ours, full = loaded.eval()(images), tiny(images)
+    rel = (ours.local_means - full.local_means).norm() / full.local_means.norm()
+    assert 0 < float(rel) < 1e-2  # float16 rounding of the weights, nothing more
+
+
 def test_head_chunking_and_bf16_agree_with_fp32(tiny):
     images = torch.rand(1, 3, 3, 56, 56, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():

@@ -50,10 +50,11 @@ def _relative(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
 
 
-@pytest.fixture(scope="module")
-def official_model():
+def seeded_model(preset: str = "official") -> YoNoSplat:
+    """The network with `seeded_weights`, in eval mode (also tests/test_cuda.py's and
+    benchmarks/bench_official_speed.py --weights seeded)."""
     with torch.device("meta"):
-        model = YoNoSplat(get_preset("official"))
+        model = YoNoSplat(get_preset(preset))
     params = dict(model.named_parameters())
     weights = seeded_weights(sorted((n, tuple(p.shape)) for n, p in params.items()))
     state = {k: weights.get(k) for k in model.state_dict()}
@@ -61,6 +62,11 @@ def official_model():
     state["backbone.image_std"] = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     model.load_state_dict(state, strict=True, assign=True)
     return model.eval()
+
+
+@pytest.fixture(scope="module")
+def official_model():
+    return seeded_model()
 
 
 @pytest.mark.parametrize("mode", ["calibrated", "uncalibrated"])

@@ -104,21 +104,19 @@ def test_make_data_says_what_the_blender_engine_needs_and_raycast_works(installe
     assert re10k.record_from_example(re10k.read_chunk(chunk)[0]).num_frames == 4
 
 
-def test_demo_reconstructs_and_skips_the_blender_scene(installed, tmp_path):
+def test_demo_reconstructs_the_samples_and_leaves_blender_to_the_addon(installed, tmp_path):
     bin_dir, _, run = installed
     out = tmp_path / "demo"
     done = run(bin_dir / "yonosplat", "demo", "--out", out, "--device", "cpu")
     assert done.returncode == 0, done.stderr[-3000:]
     assert (out / "gaussians.ply").is_file() and not (out / "scene.blend").exists()
-    skipped = [line for line in done.stdout.splitlines() if line.startswith("skipped the Blender scene")]
-    assert len(skipped) == 1 and "yonosplat_addon not importable" in skipped[0], done.stdout
-    assert "tools/setup.sh" in skipped[0]
+    hint = [line for line in done.stdout.splitlines() if "tools/blender_demo.py" in line]
+    assert len(hint) == 1 and "tools/setup.sh" in hint[0], done.stdout
 
 
-# A lookup of the add-on by module name (importlib.util.find_spec) is allowed; importing it
-# in an import statement, or building a path to it, is not.
+# The backend neither imports the add-on, nor names its module, nor builds a path to it.
 FORBIDDEN = {
-    "an import of the add-on": re.compile(r"\b(import|from)\s+yonosplat_addon\b"),
+    "the add-on's module name": re.compile(r"\byonosplat_addon\b"),
     "a path to the add-on": re.compile(r"yonosplat_addon\s*[/\\]|[/\\]\s*[\"']?yonosplat_addon"),
     "a path up from the package": re.compile(r"\.parents\["),
     "a change to sys.path": re.compile(r"\bsys\.path\b"),
@@ -135,8 +133,9 @@ def test_backend_sources_never_reach_into_the_addon():
     assert not problems, "\n".join(problems)
 
 
-def test_the_data_generator_needs_only_bpy_numpy_and_the_standard_library():
-    allowed = {"bpy", "mathutils", "numpy", "yonosplat_datagen"} | set(sys.stdlib_module_names)  # mathutils: bpy's
+def test_the_data_generator_needs_only_bpy_numpy_the_backend_and_the_standard_library():
+    # mathutils: bpy's; yonosplat: only its numpy-only core (tests/test_architecture.py checks which part)
+    allowed = {"bpy", "mathutils", "numpy", "yonosplat", "yonosplat_datagen"} | set(sys.stdlib_module_names)
     imported = set()
     for path in (REPO_ROOT / "datagen" / "yonosplat_datagen").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):

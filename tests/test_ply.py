@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from yonosplat.errors import InputError
-from yonosplat.core import GaussianScene
+from yonosplat.core import Cameras, GaussianScene
 from yonosplat.io.ply import read_ply, write_ply
 from yonosplat.core.geometry import covariance_to_scale_rotation, matrix_to_quat, quat_to_matrix
 from yonosplat.reconstruction import Reconstruction
@@ -70,17 +70,18 @@ def test_reconstruction_round_trips_with_its_derived_covariances(tmp_path):
     g = random_gaussians(200, 1, seed=4)
     n = 200
     rec = Reconstruction(
-        means=g["means"], scales=g["scales"], rotations=g["rotations"], opacities=g["opacities"], sh=g["sh"],
-        view_index=np.zeros(n, np.int32), c2w=np.eye(4, dtype=np.float32)[None],
-        intrinsics=np.eye(3, dtype=np.float32)[None], image_sizes=np.array([[8, 8]], np.int32),
-        predicted_focal=np.ones((1, 2), np.float32), model_intrinsics=np.eye(3, dtype=np.float32)[None],
-        model_size=(8, 8))
+        scene=GaussianScene(g["means"], g["scales"], g["rotations"], g["opacities"], g["sh"]),
+        cameras=Cameras(np.eye(4, dtype=np.float32)[None], np.eye(3, dtype=np.float32)[None],
+                        np.array([[8, 8]], np.int32)),
+        view_index=np.zeros(n, np.int32), predicted_focal=np.ones((1, 2), np.float32),
+        model_intrinsics=np.eye(3, dtype=np.float32)[None], model_size=(8, 8))
     cov = covariances_of(g["scales"], g["rotations"])
-    np.testing.assert_allclose(rec.covariances, cov, rtol=1e-5, atol=1e-7 * float(np.abs(cov).max()))
-    cloud = read_ply(write_ply(tmp_path / "rec.ply", rec))
-    np.testing.assert_allclose(cloud.rotations, rec.rotations, atol=1e-7)
-    np.testing.assert_allclose(cloud.scales, rec.scales, rtol=1e-6)
-    np.testing.assert_allclose(cloud.covariances, rec.covariances, rtol=1e-4, atol=1e-7 * float(np.abs(cov).max()))
+    np.testing.assert_allclose(rec.scene.covariances, cov, rtol=1e-5, atol=1e-7 * float(np.abs(cov).max()))
+    cloud = read_ply(write_ply(tmp_path / "rec.ply", rec.scene))
+    np.testing.assert_allclose(cloud.rotations, rec.scene.rotations, atol=1e-7)
+    np.testing.assert_allclose(cloud.scales, rec.scene.scales, rtol=1e-6)
+    np.testing.assert_allclose(cloud.covariances, rec.scene.covariances, rtol=1e-4,
+                               atol=1e-7 * float(np.abs(cov).max()))
 
 
 def test_covariances_alone_are_decomposed(tmp_path):
@@ -161,7 +162,7 @@ def _foreign_file(tmp_path, fmt, degree=3, n=4, seed=7):
         table = np.empty(n, dtype=dtype)
         for p in names:
             table[p] = values[p]
-        path.write_bytes(header.encode() + table.tobytes() + b"element face trailing junk is ignored")
+        path.write_bytes(header.encode() + table.tobytes() + b"\n")  # a stray newline at the end is harmless
     return path, g
 
 

@@ -142,11 +142,11 @@ def test_other_dtypes_are_input_errors_listing_the_choices(spelling):
 
 def test_training_and_loading_read_dtype_the_same_way():
     from yonosplat import api
-    from yonosplat.train.loop import autocast_dtype
+    from yonosplat.train.loop import training_dtype
 
-    assert autocast_dtype("bfloat16") == torch.bfloat16 and autocast_dtype("float32") is None
+    assert training_dtype("bfloat16") == torch.bfloat16 and training_dtype("float32") is None
     with pytest.raises(InputError, match="int8 is for inference only"):
-        autocast_dtype("int8")
-    for call in (lambda: autocast_dtype("fp16"), lambda: api.load_model(preset="tiny", dtype="fp16")):
+        training_dtype("int8")
+    for call in (lambda: training_dtype("fp16"), lambda: api.load_model(preset="tiny", dtype="fp16")):
         with pytest.raises(InputError, match=r"--dtype 'fp16' is not a supported precision; choose auto, fp32, bf16 or int8"):
             call()

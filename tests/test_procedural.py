@@ -7,8 +7,9 @@ import dataclasses
 import numpy as np
 
 from yonosplat.data import re10k
-from yonosplat.data.procedural import (camera_path, look_at, make_scene_example, random_intrinsics, random_scene,
-                                       render, write_procedural_dataset)
+from yonosplat.core.geometry import look_at
+from yonosplat.data.procedural import (Y_UP, camera_path, make_scene_example, random_intrinsics, random_scene,
+                                       raycast, write_procedural_dataset)
 
 
 def _empty_room(rng):
@@ -21,9 +22,9 @@ def _empty_room(rng):
 def test_rays_hit_the_room_walls_where_the_camera_model_says():
     rng = np.random.default_rng(0)
     scene = _empty_room(rng)
-    c2w = look_at(np.zeros(3), np.array([0.0, 0.0, 1.0]))  # at the centre, looking along +z
+    c2w = look_at(np.zeros(3), np.array([0.0, 0.0, 1.0]), Y_UP)  # at the centre, looking along +z
     K = np.array([[0.6, 0, 0.5], [0, 0.6, 0.5], [0, 0, 1.0]])
-    image, hits = render(scene, c2w, K, 16, 12, return_hits=True)
+    image, hits = raycast(scene, c2w, K, 16, 12, return_hits=True)
     assert image.shape == (12, 16, 3) and image.std() > 0
     # Every hit lies on the room box ...
     assert np.allclose(np.max(np.abs(hits) / scene.room, axis=1), 1.0, atol=1e-4)
@@ -42,9 +43,9 @@ def test_rays_parallel_to_walls_still_hit_the_room():
     """The centre ray of an odd-sized image along +z has x = y = 0 exactly: it must exit
     through the far wall (it used to hit nothing and leave a NaN pixel)."""
     scene = _empty_room(np.random.default_rng(1))
-    c2w = look_at(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    c2w = look_at(np.zeros(3), np.array([0.0, 0.0, 1.0]), Y_UP)
     K = np.array([[0.6, 0, 0.5], [0, 0.6, 0.5], [0, 0, 1.0]])
-    image, hits = render(scene, c2w, K, 5, 5, return_hits=True)
+    image, hits = raycast(scene, c2w, K, 5, 5, return_hits=True)
     assert np.isfinite(hits).all()
     centre = hits.reshape(5, 5, 3)[2, 2]
     assert np.allclose(centre[:2], 0, atol=1e-5) and np.isclose(abs(centre[2]), scene.room[2], atol=1e-4)
@@ -85,3 +86,24 @@ def test_make_data_raycast_engine_writes_a_training_dataset(tmp_path):
     assert done.returncode == 0, done.stderr
     assert len(list(re10k.iter_scenes(tmp_path / "re10k", "train"))) == 2
     assert detect_layout(tmp_path)[0] == "re10k"
+
+
+def test_scenes_rendered_by_several_processes_are_the_same(tmp_path):
+    settings = dict(scenes=3, frames=2, size=(16, 12), seed=4, test_fraction=0.34, chunk_size=2)
+    assert write_procedural_dataset(tmp_path / "one", **settings) == {"test": 1, "train": 2}
+    assert write_procedural_dataset(tmp_path / "two", **settings, workers=2) == {"test": 1, "train": 2}
+    for split in ("test", "train"):
+        one, two = (list(re10k.iter_scenes(tmp_path / name, split)) for name in ("one", "two"))
+        assert [r.key for r in one] == [r.key for r in two] and one
+        for a, b in zip(one, two):
+            assert np.array_equal(np.stack(a.images(range(2))), np.stack(b.images(range(2))))
+            assert np.array_equal(a.c2w, b.c2w) and np.array_equal(a.intrinsics, b.intrinsics)
+
+
+def test_make_data_workers_out_of_range_is_one_line(tmp_path, capsys):
+    from yonosplat.cli import main
+
+    assert main(["make-data", "--engine", "raycast", "--out", str(tmp_path), "--scenes", "2", "--workers", "0"]) == 2
+    assert "--workers must be at least 1 (got 0)" in capsys.readouterr().err
+    assert main(["make-data", "--out", str(tmp_path), "--scenes", "2", "--workers", "3"]) == 2
+    assert "--workers applies to --engine raycast only" in capsys.readouterr().err

@@ -424,18 +424,15 @@ def test_render_command_reports_bad_input(tmp_path):
 def test_render_preview_shows_each_input_view(tmp_path):
     from PIL import Image
 
-    from yonosplat.reconstruction import Reconstruction
+    from yonosplat.core import Cameras, GaussianScene
     from yonosplat.render import render_preview
 
     means, quats, scales, opacities, sh = random_scene(300, 1, 8, spread=0.4, size=(0.02, 0.1))
     c2w = np.stack([np.linalg.inv(look_at_viewmat(e, [0, 0, 4.0]).double().numpy()) for e in ([0, 0, 0], [1, 0, 0.5])])
     Ks = np.array([[[400.0, 0, 240.0], [0, 400.0, 160.0], [0, 0, 1]]] * 2, np.float32)
-    rec = Reconstruction(
-        means=means.numpy(), scales=scales.numpy(),
-        rotations=quats.numpy(), opacities=opacities.numpy(), sh=sh.numpy(), view_index=np.zeros(300, np.int32),
-        c2w=c2w.astype(np.float32), intrinsics=Ks, image_sizes=np.array([[480, 320]] * 2, np.int32),
-        predicted_focal=np.ones((2, 2), np.float32), model_intrinsics=Ks, model_size=(224, 224))
-    path = render_preview(rec, tmp_path / "preview.png", tile_size=96)
+    scene = GaussianScene(means.numpy(), scales.numpy(), quats.numpy(), opacities.numpy(), sh.numpy())
+    cameras = Cameras.of_size(c2w.astype(np.float32), Ks, 480, 320)
+    path = render_preview(scene, cameras, tmp_path / "preview.png", tile_size=96)
     image = np.asarray(Image.open(path))
     assert image.shape == (64, 192, 3)  # two 96x64 tiles side by side (480x320 scaled to 96 wide)
     left, right = image[:, :96].astype(float), image[:, 96:].astype(float)

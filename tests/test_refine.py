@@ -10,10 +10,9 @@ import pytest
 import torch
 
 from yonosplat.errors import Cancelled, InputError
-from yonosplat.evaluation.refine import (
-    align_target_poses, pose_delta, post_optimize, refine_reconstruction, render_at,
-)
-from yonosplat.core import GaussianScene
+from yonosplat.evaluation.align import align_target_poses
+from yonosplat.refine import pose_delta, post_optimize, refine_reconstruction, render_at
+from yonosplat.core import Cameras, GaussianScene
 from yonosplat.core.geometry import rotation_angle_deg
 from yonosplat.core.sh import SH_C0
 from yonosplat.reconstruction import Reconstruction
@@ -103,10 +102,8 @@ def _reconstruction(splats: GaussianScene, c2w: torch.Tensor, images: np.ndarray
     views = c2w.shape[0]
     K = _intrinsics(views).numpy()
     return Reconstruction(
-        means=splats.means.numpy(),
-        scales=splats.scales.numpy(), rotations=splats.rotations.numpy(), opacities=splats.opacities.numpy(),
-        sh=splats.sh.numpy(), view_index=np.zeros(n, np.int32), c2w=c2w.numpy(), intrinsics=K,
-        image_sizes=np.tile([WIDTH, HEIGHT], (views, 1)).astype(np.int32), predicted_focal=K[:, [0, 1], [0, 1]],
+        scene=splats.to_numpy(), cameras=Cameras.of_size(c2w.numpy(), K, WIDTH, HEIGHT),
+        view_index=np.zeros(n, np.int32), predicted_focal=K[:, [0, 1], [0, 1]],
         model_intrinsics=K, model_size=(WIDTH, HEIGHT), images=images,
     )
 
@@ -118,21 +115,21 @@ def test_refine_reconstruction_improves_its_own_views_and_cancels():
         rendered = render_at(truth, c2w, _intrinsics(1), WIDTH, HEIGHT)
     images = (rendered.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
     off = GaussianScene(truth.means, truth.scales, truth.rotations, truth.opacities, truth.sh * 0.6)
-    scene = _reconstruction(off, c2w, images)
+    recon = _reconstruction(off, c2w, images)
 
     stages = []
-    refined = refine_reconstruction(scene, steps=15, progress=lambda s, f: stages.append(s))
+    refined = refine_reconstruction(recon, steps=15, progress=lambda s, f: stages.append(s))
     report = refined.info["refine"]
     assert report["context_psnr_after"] > report["context_psnr_before"]
-    assert refined.sh.shape == scene.sh.shape and not np.array_equal(refined.sh, scene.sh)
-    assert stages and scene.info == {}  # the input is left untouched
+    assert refined.scene.sh.shape == recon.scene.sh.shape and not np.array_equal(refined.scene.sh, recon.scene.sh)
+    assert stages and recon.info == {}  # the input is left untouched
 
     cancel = threading.Event()
     cancel.set()
     with pytest.raises(Cancelled):
-        refine_reconstruction(scene, steps=5, cancel=cancel)
+        refine_reconstruction(recon, steps=5, cancel=cancel)
     with pytest.raises(InputError, match="expected 1 images"):
-        refine_reconstruction(scene, images=np.zeros((2, HEIGHT, WIDTH, 3), np.uint8), steps=5)
+        refine_reconstruction(recon, images=np.zeros((2, HEIGHT, WIDTH, 3), np.uint8), steps=5)
 
 
 def test_alignment_with_an_lpips_term(tmp_path):
@@ -173,9 +170,9 @@ def test_refine_a_real_reconstruction_from_the_network():
     # Caller units ten times larger than the renders': the rates must follow the scale.
     poses = c2w.double().numpy()
     poses[:, :3, 3] *= 10
-    scene = reconstruct(model, list(images), intrinsics=K.double().numpy(), c2w=poses)
-    refined = refine_reconstruction(scene, steps=5)
+    recon = reconstruct(model, list(images), intrinsics=K.double().numpy(), c2w=poses)
+    refined = refine_reconstruction(recon, steps=5)
     report = refined.info["refine"]
     assert report["context_psnr_after"] > report["context_psnr_before"]
-    assert refined.num_gaussians == scene.num_gaussians
-    np.testing.assert_allclose(refined.c2w[0], scene.c2w[0])  # view 0 anchors the frame
+    assert refined.num_gaussians == recon.num_gaussians
+    np.testing.assert_allclose(refined.c2w[0], recon.c2w[0])  # view 0 anchors the frame

@@ -422,3 +422,13 @@ def test_init_loads_our_checkpoints_and_lightning_style_ckpt_files_and_reports_m
     with pytest.raises(CheckpointError, match="no tensor fits"):
         train(settings(dataset_dir, tmp_path / "wrong", 1, init=str(ours), preset="small"), progress=False,
               log=lambda m: None)
+
+
+def test_training_saves_without_matplotlib(tmp_path, monkeypatch):
+    """matplotlib is optional (the 'plot' extra; a GPU machine's Python may lack it): the loss
+    plot is left out, and saving a run does not fail."""
+    from yonosplat.train.run_files import plot_losses
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    plot_losses([{"step": 1, "loss": 0.5}, {"step": 2, "loss": 0.4}], tmp_path / "loss.png")
+    assert not (tmp_path / "loss.png").exists()

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from yonosplat.errors import Cancelled, InputError, YoNoSplatError
+from yonosplat.core import Cameras, GaussianScene
 from yonosplat.reconstruction import Reconstruction
 from yonosplat.worker import protocol
 from yonosplat.worker.client import (
@@ -164,24 +165,32 @@ def test_other_protocol_version_names_both_versions():
 
 def _small_reconstruction(n: int = 50, views: int = 2) -> Reconstruction:
     rng = np.random.default_rng(1)
-    return Reconstruction(
+    scene = GaussianScene(
         means=rng.normal(size=(n, 3)).astype(np.float32),
         scales=rng.uniform(0.01, 0.1, (n, 3)).astype(np.float32),
         rotations=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
         opacities=rng.uniform(size=n).astype(np.float32),
         sh=rng.normal(size=(n, 4, 3)).astype(np.float32),
+    )
+    cameras = Cameras(np.tile(np.eye(4, dtype=np.float32), (views, 1, 1)),
+                      np.tile(np.float32([[100, 0, 48], [0, 100, 36], [0, 0, 1]]), (views, 1, 1)),
+                      np.tile(np.int32([96, 72]), (views, 1)), ["a.png", "b.png"])
+    return Reconstruction(
+        scene=scene,
+        cameras=cameras,
         view_index=np.repeat(np.arange(views, dtype=np.int32), n // views),
-        c2w=np.tile(np.eye(4, dtype=np.float32), (views, 1, 1)),
-        intrinsics=np.tile(np.float32([[100, 0, 48], [0, 100, 36], [0, 0, 1]]), (views, 1, 1)),
-        image_sizes=np.tile(np.int32([96, 72]), (views, 1)),
         predicted_focal=np.full((views, 2), 100, np.float32),
         model_intrinsics=np.tile(np.eye(3, dtype=np.float32), (views, 1, 1)),
         model_size=(224, 224),
         images=rng.integers(0, 255, (views, 8, 8, 3), dtype=np.uint8),
-        sources=["a.png", "b.png"],
         poses_given=True,
         info={"model": "tiny", "timings": {"network": np.float64(0.25)}},
     )
+
+
+def _field(recon: Reconstruction, name: str):
+    """A Reconstruction's array by name: the scene's Gaussians or its own fields."""
+    return getattr(recon.scene if hasattr(recon.scene, name) else recon, name)
 
 
 def test_reconstruction_survives_the_protocol():
@@ -192,10 +201,10 @@ def test_reconstruction_survives_the_protocol():
     copy = protocol.message_to_reconstruction(protocol.read_message(stream))
     for name in ("means", "covariances", "scales", "rotations", "opacities", "sh", "view_index", "c2w",
                  "intrinsics", "image_sizes", "predicted_focal", "model_intrinsics", "images"):
-        np.testing.assert_array_equal(getattr(copy, name), getattr(original, name), err_msg=name)
-        assert getattr(copy, name).dtype == getattr(original, name).dtype, name
+        np.testing.assert_array_equal(_field(copy, name), _field(original, name), err_msg=name)
+        assert _field(copy, name).dtype == _field(original, name).dtype, name
     assert copy.model_size == (224, 224) and copy.sources == ["a.png", "b.png"] and copy.poses_given
-    assert copy.sh_degree == 1 and copy.info["timings"]["network"] == 0.25
+    assert copy.scene.sh_degree == 1 and copy.info["timings"]["network"] == 0.25
 
 
 def test_client_module_imports_without_torch_pillow_or_opencv():
@@ -231,7 +240,7 @@ def test_same_reconstruction_as_in_process(worker, tiny_model):
     got = worker.reconstruct(_encoded(images), progress=lambda stage, fraction: stages.append(stage))
     assert got.num_gaussians == expected.num_gaussians > 0
     for name in ("means", "covariances", "scales", "rotations", "opacities", "sh", "c2w", "predicted_focal"):
-        np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-4, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(_field(got, name), _field(expected, name), rtol=1e-4, atol=1e-5, err_msg=name)
     np.testing.assert_array_equal(got.view_index, expected.view_index)
     np.testing.assert_array_equal(got.images, expected.images)
     assert got.sources == ["view0.png", "view1.png"]
@@ -499,8 +508,8 @@ def test_through_a_wrapper_command_like_ssh(tmp_path):
     remote = [sys.executable, "-m", "yonosplat.worker", "--preset", "tiny"]  # the entry without the CLI
     with WorkerClient(fake_ssh + ["gpu-box"] + remote, timeout=20) as client:
         assert client.info["architecture"] == "tiny"
-        scene = client.reconstruct(_encoded(_test_images(1)))
-        assert scene.num_views == 1 and scene.num_gaussians > 0
+        recon = client.reconstruct(_encoded(_test_images(1)))
+        assert recon.num_views == 1 and recon.num_gaussians > 0
         pid = client.pid
     with pytest.raises(ProcessLookupError):  # close() ended the worker
         for _ in range(50):

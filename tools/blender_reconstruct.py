@@ -14,7 +14,7 @@ import os
 import sys
 
 
-def _addon_package():
+def addon_package():
     for name in list(sys.modules):
         if name.endswith(".yonosplat.yonosplat_addon"):  # the enabled extension
             return sys.modules[name]
@@ -26,7 +26,7 @@ def _addon_package():
 
 def main() -> int:
     argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
-    cli = importlib.import_module(_addon_package().__name__ + ".cli_command")
+    cli = importlib.import_module(addon_package().__name__ + ".cli_command")
     return cli.main(["reconstruct", *argv])
 
 

@@ -1,9 +1,12 @@
 """Copy a training run's weights into the package as the default model, with provenance.
 
-    .venv/bin/python tools/bundle_default_model.py RUN_DIR [--image-size HxW]
+    .venv/bin/python tools/bundle_default_model.py RUN_DIR [--image-size HxW] [--target PATH] [--fp16]
 
 --image-size sets the input resolution the bundled config asks for (default: the
 resolution the run trained at); the network itself is resolution-independent.
+--target writes the pair elsewhere than the package (tools/gpu_run.py returns its model
+so); --fp16 stores the tensors in float16 (half the size; loading turns them back into
+float32).
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ import json
 from pathlib import Path
 
 from yonosplat.checkpoint import load_checkpoint, save_checkpoint
-from yonosplat.commands.train import _image_size  # the parser of `yonosplat train --image-size`
 
 TARGET = Path(__file__).resolve().parents[1] / "backend" / "yonosplat" / "weights" / "default.safetensors"
 
@@ -56,7 +58,7 @@ def _stages(run: Path) -> list[dict]:
     return stages[::-1]
 
 
-def main(run: Path, image_size: tuple[int, int] | None) -> None:
+def main(run: Path, image_size: tuple[int, int] | None, target: Path = TARGET, fp16: bool = False) -> Path:
     model, _meta = load_checkpoint(run)
     settings = json.loads((run / "settings.json").read_text()) if (run / "settings.json").is_file() else {}
     if image_size or settings.get("image_size"):  # runs before the loop recorded it kept the preset's size
@@ -73,13 +75,21 @@ def main(run: Path, image_size: tuple[int, int] | None) -> None:
         "input_size": list(model.cfg.image_size),
         "license": "MIT (trained by the YoNoSplat-for-Blender developers; no third-party weights)",
     }
-    save_checkpoint(model, TARGET, meta=provenance)
-    print(f"{TARGET} ({TARGET.stat().st_size / 1e6:.1f} MB): {provenance['name']}")
+    if fp16:
+        model = model.half()
+        provenance["stored_as"] = "float16"
+    save_checkpoint(model, target, meta=provenance)
+    print(f"{target} ({target.stat().st_size / 1e6:.1f} MB): {provenance['name']}")
+    return target
 
 
 if __name__ == "__main__":
+    from yonosplat.commands.train import _height_width  # the parser of `yonosplat train --image-size`
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
-    parser.add_argument("--image-size", type=_image_size, default=None, metavar="HxW")
+    parser.add_argument("--image-size", type=_height_width, default=None, metavar="HxW")
+    parser.add_argument("--target", type=Path, default=TARGET, help="NAME.safetensors to write (default: the package's)")
+    parser.add_argument("--fp16", action="store_true", help="store the tensors in float16")
     args = parser.parse_args()
-    main(args.run, args.image_size)
+    main(args.run, args.image_size, args.target, args.fp16)

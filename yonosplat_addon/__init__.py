@@ -18,9 +18,9 @@ _cli_handle = None
 
 
 def _modules():
-    from . import ops_io, ops_reconstruct, panel, preferences, properties
+    from . import ops_camera_path, ops_cleanup, ops_io, ops_reconstruct, ops_render, panel, preferences, properties
 
-    return (properties, preferences, ops_reconstruct, ops_io, panel)
+    return (properties, preferences, ops_reconstruct, ops_io, ops_cleanup, ops_camera_path, ops_render, panel)
 
 
 def register():
@@ -35,10 +35,11 @@ def register():
 
 def unregister():
     global _cli_handle
-    from . import cli_command, jobs, runner
+    from . import cli_command, jobs, redo_cache, runner
 
     jobs.cancel_all()  # a reconstruction, pip, a connection test: each is asked to stop
     runner.close_workers()
+    redo_cache.clear()  # the kept result holds the last reconstruction's arrays
     cli_command.unregister(_cli_handle)
     _cli_handle = None
     for module in reversed(_modules()):

@@ -19,14 +19,45 @@ ADDON_PACKAGE = __package__.rpartition(".")[0] or __package__
 EXTENSION_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BUNDLED_BACKEND_DIR = os.path.join(EXTENSION_DIR, "backend")
 
+# The project's one list of exact pins; tools/build_extension.py ships it in the zip.
+PINS_FILE = os.path.join(EXTENSION_DIR, "tools", "requirements.txt")
+
+
+def pinned(name: str, pins_file: str = PINS_FILE) -> str:
+    """The exact requirement (``name==version``) that ``pins_file`` gives for the package ``name``."""
+    with open(pins_file, encoding="utf-8") as handle:
+        for line in handle:
+            requirement = line.split("#", 1)[0].strip()
+            if requirement.partition("==")[0].strip().lower() == name.lower():
+                return requirement
+    raise LookupError(f"{pins_file} pins no {name}; the extension is incomplete, install its zip again")
+
+
+BACKEND_PROJECT = os.path.join(BUNDLED_BACKEND_DIR, "pyproject.toml")
+
+
+def backend_requirement(distribution: str, project_file: str = BACKEND_PROJECT) -> str:
+    """The backend's own requirement for ``distribution`` (e.g. "pillow>=10"), as its
+    pyproject.toml states it: one place says what the code needs."""
+    import re
+    import tomllib
+
+    with open(project_file, "rb") as handle:
+        dependencies = tomllib.load(handle)["project"]["dependencies"]
+    for requirement in dependencies:
+        if re.split(r"[<>=!~ \[;]", requirement, maxsplit=1)[0].strip().lower() == distribution.lower():
+            return requirement
+    raise LookupError(f"{project_file} names no {distribution}; the extension is incomplete, install its zip again")
+
+
 # Import name -> the pip requirement that provides it (what the backend needs at run time).
 RUNTIME_REQUIREMENTS = {
-    "torch": "torch==2.13.0",
-    "safetensors": "safetensors",
-    "tqdm": "tqdm",
-    "cv2": "opencv-python-headless<4.12",
-    "PIL": "pillow",
-    "skimage": "scikit-image",
+    "torch": pinned("torch"),  # the CPU wheel's exact version: a looser spec would pull a CUDA build
+    "safetensors": backend_requirement("safetensors"),
+    "tqdm": backend_requirement("tqdm"),
+    "cv2": backend_requirement("opencv-python-headless"),
+    "PIL": backend_requirement("pillow"),
+    "skimage": backend_requirement("scikit-image"),
 }
 
 

@@ -23,7 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from yonosplat.core.geometry import opencv_to_opengl  # flips y and z: OpenCV camera <-> Blender camera
+from yonosplat.core.geometry import (  # opencv_to_opengl flips y and z: OpenCV camera <-> Blender camera
+    BLENDER_SENSOR_WIDTH_MM, opencv_to_opengl, pinhole_to_blender_lens)
 from yonosplat.errors import InputError
 
 # The Z-up option: maps the OpenCV world (x right, y down, z forward of camera 0) to
@@ -38,9 +39,6 @@ ZUP_FROM_OPENCV = np.array(
     ]
 )
 ZUP_ROTATION_X_RADIANS = -np.pi / 2
-
-DEFAULT_SENSOR_WIDTH_MM = 36.0
-
 
 @dataclass
 class BlenderCameraSettings:
@@ -71,7 +69,7 @@ def blender_matrix_to_opencv_c2w(matrix_world) -> np.ndarray:
 
 
 def intrinsics_to_blender(
-    K: np.ndarray, width: int, height: int, sensor_width: float = DEFAULT_SENSOR_WIDTH_MM
+    K: np.ndarray, width: int, height: int, sensor_width: float = BLENDER_SENSOR_WIDTH_MM
 ) -> BlenderCameraSettings:
     """Pixel K of a W x H image -> Blender lens/shift with a horizontal sensor fit."""
     K = np.asarray(K, dtype=np.float64)
@@ -79,20 +77,12 @@ def intrinsics_to_blender(
         raise ValueError(f"intrinsics must be a 3x3 matrix, got shape {K.shape}")
     if width <= 0 or height <= 0:
         raise InputError(f"image size must be positive, got {width}x{height}")
-    fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
-    if not fx > 0:
-        raise InputError(f"focal length fx must be positive, got {fx}")
-    # With a horizontal fit both shifts are in units of the image width (checked with
-    # world_to_camera_view on portrait and landscape images).
-    return BlenderCameraSettings(
-        lens=float(fx * sensor_width / width),
-        sensor_width=float(sensor_width),
-        sensor_fit="HORIZONTAL",
-        shift_x=float((width / 2.0 - cx) / width),
-        shift_y=float((cy - height / 2.0) / width),
-        width=int(width),
-        height=int(height),
-    )
+    if not K[0, 0] > 0:
+        raise InputError(f"focal length fx must be positive, got {K[0, 0]}")
+    # The shifts' unit was checked with world_to_camera_view on portrait and landscape images.
+    lens, shift_x, shift_y = pinhole_to_blender_lens(K, width, height, sensor_width)
+    return BlenderCameraSettings(lens=lens, sensor_width=float(sensor_width), sensor_fit="HORIZONTAL",
+                                 shift_x=shift_x, shift_y=shift_y, width=int(width), height=int(height))
 
 
 def intrinsics_from_blender(

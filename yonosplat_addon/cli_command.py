@@ -14,6 +14,7 @@ import sys
 import tempfile
 
 from yonosplat.errors import Cancelled, InputError
+from yonosplat.options import RANGES
 
 from . import reporting, runner, scene_builder
 
@@ -32,15 +33,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what to take from --cameras (default: both)")
     rec.add_argument("--checkpoint", help="model checkpoint (default: the bundled model)")
     rec.add_argument("--preset", help=argparse.SUPPRESS)  # e.g. "tiny": an untrained network for tests
-    rec.add_argument("--views", type=int, help="sample this many views evenly from the inputs")
+    rec.add_argument("--views", type=RANGES["views"].argparse_type, help="sample this many views evenly from the inputs")
     rec.add_argument("--zup", action="store_true", help="turn the OpenCV world (y down) into Blender's Z-up")
     rec.add_argument("--device", default="auto", help="auto, cpu, cuda or mps (default: auto)")
-    rec.add_argument("--prune-threshold", type=float, default=0.005, help="drop Gaussians below this opacity")
-    rec.add_argument("--preview-density", type=float, default=0.2, help="fraction of splats shown in the viewport")
+    rec.add_argument("--prune-threshold", type=RANGES["prune_threshold"].argparse_type, default=0.005,
+                     help="drop Gaussians below this opacity, in [0, 1)")
+    rec.add_argument("--preview-density", type=RANGES["preview_density"].argparse_type, default=0.2,
+                     help="fraction of splats shown in the viewport")
     return parser
 
 
-class _Progress:
+class _ConsoleProgress:
     """tqdm when Blender's Python has it, else plain lines."""
 
     def __init__(self):
@@ -66,7 +69,7 @@ class _Progress:
             self._bar.close()
 
 
-def _check_writable(path: str) -> str:
+def _blend_path(path: str) -> str:
     path = os.path.abspath(path)
     if not path.lower().endswith(".blend"):
         raise InputError(f"--out {path} must end in .blend")
@@ -96,12 +99,12 @@ def save_blend(path: str) -> None:
             os.unlink(tmp)
 
 
-def reconstruct(args) -> int:
+def run_reconstruct(args) -> int:
     import bpy
 
     from . import jobs
 
-    out = _check_writable(args.out)
+    out = _blend_path(args.out)
     known = []
     if args.cameras:
         from . import camera_files
@@ -116,7 +119,7 @@ def reconstruct(args) -> int:
         checkpoint=args.checkpoint, preset=args.preset, device=args.device,
         prune_threshold=args.prune_threshold,
     )
-    bar = _Progress()
+    bar = _ConsoleProgress()
     listener = lambda job, stage, fraction: bar(stage, fraction)  # noqa: E731
     jobs.progress_listeners.append(listener)
     try:
@@ -143,12 +146,12 @@ def main(argv: list[str]) -> int:
     except SystemExit as exc:  # argparse exits on --help and on bad arguments
         return int(exc.code or 0)
     try:
-        return reconstruct(args)
+        return run_reconstruct(args)
     except Cancelled:
         print(f"{PROG} {args.command}: cancelled", file=sys.stderr)
         return 130
     except Exception as exc:
-        _level, message = reporting.failure(exc)  # prints a bug's traceback
+        _level, message = reporting.failure(exc, in_panel_words=False)  # prints a bug's traceback
         print(f"{PROG} {args.command}: error: {message}", file=sys.stderr)
         return 2 if isinstance(exc, reporting.USER_ERRORS) else 1
 

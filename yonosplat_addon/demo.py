@@ -4,12 +4,12 @@
     write_demo("out/demo")        # -> out/demo/scene.blend, out/demo/render.png, out/demo/demo.json
 
 Runs in bpy (module or ``blender -b``) without the add-on being registered. The render
-is Cycles on the CPU from the first input camera, small and with few samples, under
-the splat render settings (view transform 'Raw', box filter; see splats.render_settings).
-Defaults are small (64 px wide, 16 samples): on 2 CPU cores a 128 px, 32-sample render
-of the 300k splats of an untrained model took over 5 minutes.
-When the backend's rasterizer is available, the same view is rasterized too and the
-PSNR between the two is written to demo.json.
+is Cycles on the CPU from the first input camera, 320 px wide, under the splat render
+settings (view transform 'Raw', box filter, one sample at each pixel centre, which is
+the rasterizer's own sampling; see splats.render_settings). benchmarks/results/
+splat_render.md gives its time and fidelity. When the backend's rasterizer is
+available, the same view is rasterized too and the PSNR between the two is written to
+demo.json.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def samples_dir() -> Path:
 
 
 def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None = None, preset: str | None = None,
-               device: str = "auto", render_width: int = 64, samples: int = 16, views: int | None = None) -> dict:
+               device: str = "auto", render_width: int = 320, samples: int = 1, views: int | None = None) -> dict:
     """Reconstruct the samples into a fresh scene; returns the paths written and a few figures."""
     import bpy
 
@@ -65,8 +65,7 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
     camera = next(o for o in collection.objects if o.type == "CAMERA")
     scene.camera = camera
 
-    apply_splat_render_settings(scene, samples=samples)
-    scene.render.engine = "CYCLES"
+    apply_splat_render_settings(scene, samples=samples, engine="CYCLES")
     scene.cycles.device = "CPU"
     recon = outcome.reconstruction
     width, height = (int(v) for v in recon.image_sizes[0])
@@ -96,7 +95,7 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
         "reconstruct_s": round(reconstruct_s, 2),
         "render_s": round(render_s, 2),
     }
-    summary.update(_fidelity(render_path, recon, summary["render_size"]))
+    summary.update(_fidelity(render_path, recon))
     from yonosplat.io.atomic import atomic_write
 
     with atomic_write(out / "demo.json", "w") as handle:
@@ -104,22 +103,15 @@ def write_demo(out_dir: str | os.PathLike = "out/demo", checkpoint: str | None =
     return summary
 
 
-def _fidelity(render_path: Path, recon, size) -> dict:
+def _fidelity(render_path: Path, recon) -> dict:
     """PSNR of the Cycles render against the backend's rasterizer from the same camera."""
+    from . import runner
+
     try:
-        import torch
         from PIL import Image
-        from yonosplat.core.arrays import to_uint8
-        from yonosplat.evaluation.metrics import psnr
-        from yonosplat.render import render
+        value, reference = runner.compare_with_rasterizer(recon, 0, np.asarray(Image.open(render_path).convert("RGB")))
     except ImportError as exc:
         return {"psnr_cycles_vs_rasterizer": None, "psnr_note": f"rasterizer unavailable: {exc}"}
-    with torch.no_grad():
-        colors = render(recon, recon.cameras[0].resized(*size)).colors
-    reference = to_uint8(colors[0])
-    cycles = np.asarray(Image.open(render_path).convert("RGB"))
-    as_batch = [torch.from_numpy(image).permute(2, 0, 1)[None].double() / 255.0 for image in (cycles, reference)]
-    value = float(psnr(*as_batch)[0])
     from yonosplat.io.atomic import atomic_write
 
     with atomic_write(render_path.with_name("rasterizer.png"), "wb") as handle:

@@ -16,19 +16,12 @@ import sys
 
 from yonosplat.errors import Cancelled
 
+from .backend_path import RUNTIME_REQUIREMENTS
 from .jobs import BackgroundJob
 from .runner import SetupError
 
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
-REQUIREMENTS = [
-    "torch==2.13.0",
-    "safetensors",
-    "tqdm",
-    "opencv-python-headless<4.12",
-    "pillow",
-    "scikit-image",
-    "huggingface_hub",  # for Download Official Weights
-]
+REQUIREMENTS = [*RUNTIME_REQUIREMENTS.values(), "huggingface_hub"]  # huggingface_hub: Download Official Weights
 
 
 def pip_command(target: str, requirements: list[str] | None = None, python: str | None = None) -> list[str]:

@@ -1,14 +1,16 @@
-"""Background jobs: slow work on a worker thread, talking to Blender through a queue.
+"""Background jobs: slow work on a background thread, talking to Blender through a queue.
 
-Blender's data may only be touched from the main thread, so the worker thread only
+Blender's data may only be touched from the main thread, so the background thread only
 computes; it posts ("progress", stage, fraction), then ("done", outcome) or
 ("error", exception) to a queue that the main thread drains with ``poll``.
 ``run_here`` / ``run_sync`` run the same code on the calling thread (scripts, background mode).
 
 Every background operator (Reconstruct, Test Connection, Install Dependencies, Download
 Official Weights) runs its job through ``JobOperator``: modal with a UI, where a timer
-polls the job, the status bar shows its progress and Esc cancels it; to the end on the
-calling thread otherwise.
+polls the job, the status bar shows its progress and Esc over the area that started it
+cancels it (Esc elsewhere stays with the editor under the mouse); to the end on the
+calling thread otherwise. Cancelling only asks: the main thread never waits for the
+background thread longer than CANCEL_WAIT_S.
 
 At most one reconstruction runs at a time; ``active_job`` is what the Cancel operator
 and the panel look at. ``cancel_all`` stops every job still running (the add-on calls it
@@ -27,9 +29,10 @@ from yonosplat.errors import YoNoSplatError
 from . import runner
 
 active_job: "ReconstructionJob | None" = None
-_running: set["BackgroundJob"] = set()  # jobs started on a worker thread and not yet ended
+_running: set["BackgroundJob"] = set()  # jobs started on a background thread and not yet ended
 _running_lock = threading.Lock()
 
+CANCEL_WAIT_S = 0.1  # the longest the main thread waits for a cancelled job
 # Called as listener(job, stage, fraction) on every progress message, on the thread
 # that reports it. Lets scripts and tests follow (and cancel) a run.
 progress_listeners: list[Callable] = []
@@ -40,7 +43,7 @@ class JobBusyError(YoNoSplatError, RuntimeError):
 
 
 class BackgroundJob:
-    """``compute(progress, cancel)`` on a worker thread; its result or error reaches the main
+    """``compute(progress, cancel)`` on a background thread; its result or error reaches the main
     thread through ``poll``. Subclasses say what to compute."""
 
     thread_name = "yonosplat-job"
@@ -76,7 +79,7 @@ class BackgroundJob:
                 _running.discard(self)
 
     def start(self) -> "BackgroundJob":
-        """Start on a worker thread (UI mode)."""
+        """Start on a background thread (UI mode)."""
         self._thread = threading.Thread(target=self._work, name=self.thread_name, daemon=True)
         with _running_lock:
             _running.add(self)
@@ -116,8 +119,14 @@ class BackgroundJob:
                 self.error, self.finished = message[1], True
         return self.finished
 
+    def still_running(self) -> bool:
+        """Whether the job has not ended yet (main thread: drains its messages). Unlike
+        ``finished`` alone, this also sees the end of a job whose operator stopped polling
+        it, e.g. one Blender cancelled when a file was opened."""
+        return not self.poll()
+
     def wait(self, timeout: float | None = None) -> bool:
-        """Block until the worker thread ends (used when Blender quits mid-run)."""
+        """Block until the background thread ends (used when Blender quits mid-run)."""
         if self._thread is not None:
             self._thread.join(timeout)
         return self.poll()
@@ -148,7 +157,7 @@ class ReconstructionJob(BackgroundJob):
 
     def _claim(self) -> None:
         global active_job
-        if active_job is not None and not active_job.finished:
+        if active_job is not None and active_job.still_running():
             raise JobBusyError("a reconstruction is already running; wait for it or cancel it first")
         active_job = self
 
@@ -158,7 +167,7 @@ class ReconstructionJob(BackgroundJob):
             listener(self, stage, fraction)
 
     def compute(self, progress, cancel):
-        return runner.run(self.request, progress=progress, cancel=cancel)
+        return runner.run_reconstruction(self.request, progress=progress, cancel=cancel)
 
     def start(self) -> "ReconstructionJob":
         self._claim()
@@ -204,14 +213,14 @@ class DownloadJob(BackgroundJob):
 
 def cancel_active() -> bool:
     """Ask the running reconstruction to stop; False when none runs."""
-    if active_job is None or active_job.finished:
+    if active_job is None or not active_job.still_running():
         return False
     active_job.cancel()
     return True
 
 
 def cancel_all() -> list["BackgroundJob"]:
-    """Ask every job still running on a worker thread to stop (a reconstruction, pip, a
+    """Ask every job still running on a background thread to stop (a reconstruction, pip, a
     connection test); returns them. A download cannot be interrupted: it runs to its end
     on its daemon thread, and nothing reads its result."""
     with _running_lock:
@@ -233,6 +242,7 @@ class JobOperator:
     redraw_areas: tuple[str, ...] = ()  # area types that show the job's progress (redrawn on each poll)
     _job: BackgroundJob | None = None
     _timer = None
+    _esc_area: tuple[int, int, int, int] | None = None  # (x, y, width, height) in window pixels, where Esc cancels
 
     def job_finished(self, context, job: BackgroundJob) -> set:
         raise NotImplementedError
@@ -240,23 +250,36 @@ class JobOperator:
     def job_progress(self, context, job: BackgroundJob) -> None:
         """Called on each poll of a modal run, e.g. to copy the progress into the panel."""
 
-    def run_job(self, context, job: BackgroundJob, wait: bool = False) -> set:
+    def can_run_modal(self, context) -> bool:
+        """Whether a window's event loop will drive the modal handler (not in background mode)."""
         import bpy
 
-        if wait or bpy.app.background or context.window is None:
+        return not bpy.app.background and context.window is not None
+
+    def run_job(self, context, job: BackgroundJob, wait: bool = False) -> set:
+        if wait or not self.can_run_modal(context):
             job.run_here()
             return self.job_finished(context, job)
         job.start()
         self._job = job
+        area = context.area
+        self._esc_area = None if area is None else (area.x, area.y, area.width, area.height)
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0.0, 1.0)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
+    def escape_cancels(self, event) -> bool:
+        """Esc is meant for this job when pressed with the mouse over the area that started it."""
+        if event.type != "ESC" or event.value != "PRESS" or not self._job.cancellable or self._esc_area is None:
+            return False
+        x, y, width, height = self._esc_area
+        return x <= event.mouse_x < x + width and y <= event.mouse_y < y + height
+
     def modal(self, context, event):
         job = self._job
-        if event.type == "ESC" and event.value == "PRESS" and job.cancellable:
+        if self.escape_cancels(event):
             job.cancel()
             return {"RUNNING_MODAL"}
         if event.type != "TIMER":
@@ -265,7 +288,8 @@ class JobOperator:
         context.window_manager.progress_update(job.fraction)
         if context.workspace is not None:
             context.workspace.status_text_set(
-                f"YoNoSplat: {job.status_text()}" + ("  (Esc to cancel)" if job.cancellable else ""))
+                f"YoNoSplat: {job.status_text()}"
+                + ("  (Esc over the area that started it cancels)" if job.cancellable and self._esc_area else ""))
         self.job_progress(context, job)
         for window in context.window_manager.windows:
             for area in window.screen.areas:
@@ -277,10 +301,11 @@ class JobOperator:
         return self.job_finished(context, job)
 
     def cancel(self, context):
-        # Blender is closing the window or file: stop the worker and wait for it.
+        # Blender is closing the window or file: ask the worker to stop, and do not keep the
+        # UI waiting for it; the daemon thread ends by itself and nothing reads its result.
         if self._job is not None:
             self._job.cancel()
-            self._job.wait(timeout=10)
+            self._job.wait(timeout=CANCEL_WAIT_S)
         self._end_modal(context)
 
     def _end_modal(self, context) -> None:

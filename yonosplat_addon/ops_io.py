@@ -1,8 +1,9 @@
-"""Import/export operators: Gaussian splat files (PLY, compressed PLY, SPZ, .splat) and camera
-files (transforms.json, COLMAP text).
+"""Import/export operators: Gaussian splat files (one pair per format of the backend's
+registry, ``yonosplat.io.formats.REGISTRY``) and camera files (transforms.json, COLMAP text).
 
-Splat files go through the backend's numpy-only ``yonosplat.io.formats`` and the splat
-object's ``splats.build_splats`` / ``splats.splat_object_to_scene``; cameras through
+Splat files go through the backend's numpy-only ``yonosplat.io.formats`` (importing it loads
+no format module and no torch) and the splat object's ``splats.build_splats`` /
+``splats.splat_object_to_scene``; cameras through
 ``camera_files`` (which wraps ``yonosplat.io.cameras``). Every import creates its data
 inside ``scene_builder.scene_transaction``, so a bad file leaves the scene unchanged.
 """
@@ -16,6 +17,8 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
+
+from yonosplat.io.formats import REGISTRY
 
 from . import camera_convert, camera_files, reporting, scene_builder
 from .splats import SPLAT_STYLES
@@ -38,7 +41,7 @@ class _ImportSplats:
                               description="Blender's native splats (5.3+) or a geometry-nodes splat mesh")
 
     def execute(self, context):
-        from yonosplat.io.formats import read_splats
+        from yonosplat.io.formats import read_splats, stem_of
 
         from .splats import build_splats
 
@@ -47,8 +50,7 @@ class _ImportSplats:
             splats = read_splats(path)
         except Exception as exc:
             return _report_error(self, "cannot import", path, exc)
-        name = os.path.basename(path)
-        name = name[: -len(self.filename_ext)] if name.lower().endswith(self.filename_ext) else os.path.splitext(name)[0]
+        name = stem_of(path)
         try:
             with scene_builder.scene_transaction(context.scene):
                 obj = build_splats(name, context.collection, splats, style=self.splat_style,
@@ -80,12 +82,15 @@ class _ExportSplats:
     def execute(self, context):
         from yonosplat.io.formats import write_splats
 
+        from yonosplat.io.checks import require_writable_scene
+
         from .splats import splat_object_to_scene
 
         path = bpy.path.abspath(self.filepath)
         obj = context.active_object
         try:
             splats = splat_object_to_scene(obj)
+            require_writable_scene(splats, f"object {obj.name!r}")  # named by the object, before any file is made
             written = write_splats(path, splats)
         except Exception as exc:
             return _report_error(self, f"cannot export {obj.name!r} to", path, exc)
@@ -94,24 +99,24 @@ class _ExportSplats:
         return {"FINISHED"}
 
 
-def _splat_operators(key: str, extension: str, label: str):
-    """The import and export operator classes of one splat format."""
-    glob = StringProperty(default=f"*{extension}", options={"HIDDEN"})
+def _splat_operators(entry):
+    """The import and export operator classes of one registered splat format."""
+    key, label = entry.operator_key, entry.label
+    # An ending with a dot is a file extension; "meta.json" (a SOG folder) is a whole name.
+    glob = StringProperty(default=";".join(f"*{e}" if e.startswith(".") else e for e in entry.extensions),
+                          options={"HIDDEN"})
     importer = type(f"YONOSPLAT_OT_import_{key}", (_ImportSplats, bpy.types.Operator, ImportHelper), {
         "__doc__": f"Import a {label} file as a Gaussian splat object",
         "bl_idname": f"yonosplat.import_{key}", "bl_label": f"Import {label}",
-        "filename_ext": extension, "__annotations__": {"filter_glob": glob}})
+        "filename_ext": entry.extension, "__annotations__": {"filter_glob": glob}})
     exporter = type(f"YONOSPLAT_OT_export_{key}", (_ExportSplats, bpy.types.Operator, ExportHelper), {
         "__doc__": f"Export the active Gaussian splat object as {label}, in world space",
         "bl_idname": f"yonosplat.export_{key}", "bl_label": f"Export {label}",
-        "filename_ext": extension, "__annotations__": {"filter_glob": glob}})
+        "filename_ext": entry.extension, "__annotations__": {"filter_glob": glob}})
     return importer, exporter
 
 
-# (operator key, extension, menu label); ply keeps the operator names it always had.
-SPLAT_FORMATS = (("ply", ".ply", "Gaussian PLY"), ("compressed_ply", ".compressed.ply", "Compressed PLY"),
-                 ("spz", ".spz", "SPZ"), ("splat", ".splat", ".splat"))
-SPLAT_OPERATORS = [cls for key, extension, label in SPLAT_FORMATS for cls in _splat_operators(key, extension, label)]
+SPLAT_OPERATORS = [cls for entry in REGISTRY for cls in _splat_operators(entry)]
 
 
 CAMERA_FORMATS = [
@@ -178,15 +183,19 @@ class YONOSPLAT_OT_export_cameras(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
+def _menu_text(entry) -> str:
+    return f"Gaussian Splats, {entry.label} ({', '.join(entry.extensions)})"
+
+
 def _menu_import(self, context):
-    for (key, extension, label) in SPLAT_FORMATS:
-        self.layout.operator(f"yonosplat.import_{key}", text=f"Gaussian Splats, {label} ({extension})")
+    for entry in REGISTRY:
+        self.layout.operator(f"yonosplat.import_{entry.operator_key}", text=_menu_text(entry))
     self.layout.operator(YONOSPLAT_OT_import_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
 
 
 def _menu_export(self, context):
-    for (key, extension, label) in SPLAT_FORMATS:
-        self.layout.operator(f"yonosplat.export_{key}", text=f"Gaussian Splats, {label} ({extension})")
+    for entry in REGISTRY:
+        self.layout.operator(f"yonosplat.export_{entry.operator_key}", text=_menu_text(entry))
     self.layout.operator(YONOSPLAT_OT_export_cameras.bl_idname, text="Cameras (transforms.json, COLMAP)")
 
 

@@ -1,22 +1,28 @@
 """yonosplat.reconstruct and yonosplat.cancel.
 
 With a UI (invoke) the run is modal (jobs.JobOperator): the backend works on a thread,
-a timer polls it, progress shows in the status bar and the panel, and Esc or the Cancel
-button stops it. Called from a script or in background mode (execute) it runs to the
-end on the calling thread; errors are reported as ERROR (reporting.py), which makes
-``bpy.ops.yonosplat.reconstruct(...)`` raise RuntimeError. Blender data is only created
-after the backend succeeded, inside a transaction, so failures change nothing.
+a timer polls it, progress shows in the status bar and the panel, and Esc (over the 3D
+view that started it) or the Cancel button stops it. Called from a script or in
+background mode (execute) it runs to the end on the calling thread; errors are
+reported as ERROR (reporting.py), which makes ``bpy.ops.yonosplat.reconstruct(...)``
+raise RuntimeError. Blender data is only created after the backend succeeded, inside a
+transaction, so failures change nothing.
+
+Redo (*Adjust Last Operation*) offers only the options that change how the result is
+built; the network's result is kept (redo_cache.py), so a redo rebuilds the scene from
+it and never runs the network on the main thread.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 from yonosplat.errors import Cancelled, InputError
 
-from . import jobs, preferences, properties, reporting, runner, scene_builder, scene_cameras
+from . import jobs, preferences, properties, redo_cache, reporting, runner, scene_builder, scene_cameras
 from .splats import SPLAT_STYLES
 
 
@@ -35,26 +41,39 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
     )
     video: StringProperty(name="Video", subtype="FILE_PATH", options={"SKIP_SAVE"})
 
-    # Options: when not given, the panel's value (scene.yonosplat) is used.
-    views: IntProperty(name="Views", min=0, default=0)
-    use_scene_poses: BoolProperty(name="Known Poses")
-    use_scene_intrinsics: BoolProperty(name="Known Intrinsics")
-    checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Empty: the default model")
-    device: EnumProperty(name="Device", items=properties.DEVICES, default="auto")
-    prune_threshold: FloatProperty(name="Prune Below", min=0.0, max=1.0, default=0.005, precision=4)
-    preview_density: FloatProperty(name="Preview Density", min=0.001, max=1.0, default=0.2)
-    z_up: BoolProperty(name="Z-Up", default=True)
-    splat_style: EnumProperty(name="Splat Style", items=SPLAT_STYLES, default="AUTO")
+    # Options: when not given, the panel's value (scene.yonosplat) is used. A run records the
+    # values it used here, so that a redo repeats them; SKIP_SAVE keeps them from becoming
+    # the next run's values in place of the panel's.
+    views: IntProperty(name="Views", min=0, default=0, options={"SKIP_SAVE"})
+    use_scene_poses: BoolProperty(name="Known Poses", options={"SKIP_SAVE"})
+    use_scene_intrinsics: BoolProperty(name="Known Intrinsics", options={"SKIP_SAVE"})
+    checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Empty: the default model",
+                               options={"SKIP_SAVE"})
+    device: EnumProperty(name="Device", items=properties.DEVICES, default="auto", options={"SKIP_SAVE"})
+    prune_threshold: FloatProperty(name="Prune Below", min=0.0, max=1.0, default=0.005, precision=4,
+                                   options={"SKIP_SAVE"})
+    preview_density: FloatProperty(name="Preview Density", min=0.001, max=1.0, default=0.2, options={"SKIP_SAVE"})
+    z_up: BoolProperty(name="Z-Up", default=True, options={"SKIP_SAVE"})
+    splat_style: EnumProperty(name="Splat Style", items=SPLAT_STYLES, default="AUTO", options={"SKIP_SAVE"})
     model_preset: StringProperty(name="Model Preset", options={"HIDDEN", "SKIP_SAVE"})
+    # Set by a run once its result is built: the kept result (redo_cache.py) a redo rebuilds.
+    kept_result: StringProperty(name="Kept Result", options={"HIDDEN", "SKIP_SAVE"})
+
+    # What the redo panel may change: how the kept result is built, never the network's inputs.
+    REBUILD_OPTIONS = ("splat_style", "preview_density", "z_up", "prune_threshold")
 
     redraw_areas = ("VIEW_3D",)  # the sidebar panel shows the progress
     _name = ""
+    _request_made: runner.ReconstructionRequest | None = None  # what the running job was asked, before pruning
 
     # ------------------------------------------------------------------ options
     def _option(self, context, name: str):
+        """The operator's value when set, else the panel's; recorded on the operator for a redo."""
         if self.properties.is_property_set(name):
             return getattr(self, name)
-        return getattr(properties.settings(context), name)
+        value = getattr(properties.settings(context), name)
+        setattr(self, name, value)
+        return value
 
     def _inputs(self, context) -> list[str]:
         if len(self.files) and any(f.name for f in self.files):
@@ -80,11 +99,13 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
         if self.properties.is_property_set("checkpoint"):
             return bpy.path.abspath(self.checkpoint) if self.checkpoint else None
         s = properties.settings(context)
+        path = None
         if s.model_source == "CHECKPOINT":
             if not s.checkpoint:
                 raise InputError("model is set to 'Checkpoint' but no checkpoint path is given; choose one or use Default")
-            return bpy.path.abspath(s.checkpoint)
-        return None
+            path = bpy.path.abspath(s.checkpoint)
+        self.checkpoint = path or ""
+        return path
 
     def _request(self, context) -> runner.ReconstructionRequest:
         prefs = preferences.get_preferences(context)
@@ -98,6 +119,8 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
                                  "select one camera per image or turn the option off")
         views = self._option(context, "views")
         inputs = self._inputs(context)
+        if not self.properties.is_property_set("filepaths") and not len(self.files):
+            self.filepaths = "\n".join(inputs)  # a redo reads the same inputs, whatever the panel says then
         self._name = scene_builder.collection_name_for(inputs)
         return runner.ReconstructionRequest(
             inputs=inputs,
@@ -114,6 +137,14 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
         )
 
     # ------------------------------------------------------------------ running
+    def draw(self, context):
+        """The redo panel: only what rebuilds from the kept result (see redo_cache.py)."""
+        layout = self.layout
+        layout.use_property_split = True
+        for name in self.REBUILD_OPTIONS:
+            layout.prop(self, name)
+        layout.label(text="Inputs and model: change them in the sidebar and run again", icon="INFO")
+
     def execute(self, context):
         return self._run(context, wait=True)
 
@@ -123,12 +154,29 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
     def _run(self, context, wait: bool) -> set:
         s = properties.settings(context)
         try:
-            job = jobs.ReconstructionJob(self._request(context))
+            if self.kept_result:  # a redo: rebuild the kept result; never the network on this thread
+                return self._rebuild(context)
+            request = self._request(context)
+            kept = redo_cache.recall(request)
+            if kept is not None:  # the same run again: rebuild, no network
+                self.kept_result = kept[0]
+                return self._build(context, kept[1], elapsed=None)
+            # The network's result is kept unpruned, so a redo can prune it differently.
+            job = jobs.ReconstructionJob(dataclasses.replace(request, prune_threshold=0.0))
+            self._request_made = request
             s.running, s.progress, s.stage = True, 0.0, "starting"
             return self.run_job(context, job, wait)
         except Exception as exc:  # the run did not start: bad settings, or another run is going on
             s.running = False
             return reporting.report_failure(self, exc)
+
+    def _rebuild(self, context) -> set:
+        outcome = redo_cache.kept(self.kept_result)
+        if outcome is None:
+            raise InputError("the result to adjust is no longer kept (another reconstruction ran since, or the "
+                             "add-on was reloaded); run Reconstruct again")
+        self._name = scene_builder.collection_name_for(self._inputs(context))
+        return self._build(context, outcome, elapsed=None)
 
     def job_progress(self, context, job):
         s = properties.settings(context)
@@ -147,13 +195,21 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
                 s.last_summary = f"Failed: {message}"[:500]
             self.report({level}, f"YoNoSplat: {message}")
             return {"CANCELLED"}
-        outcome = job.outcome
+        result = self._build(context, job.outcome, elapsed=job.elapsed)
+        if result == {"FINISHED"}:  # kept only once built: a redo adjusts what the scene shows
+            self.kept_result = redo_cache.remember(self._request_made, job.outcome)
+        return result
+
+    def _build(self, context, outcome: runner.ReconstructionOutcome, elapsed: float | None) -> set:
+        """Prune the network's result, build it into the scene and report; ``elapsed`` None: from the kept result."""
+        s = properties.settings(context)
+        outcome = _pruned(outcome, self._option(context, "prune_threshold"))
         try:
             collection = scene_builder.build_result(
                 context.scene, outcome, self._name,
                 z_up=self._option(context, "z_up"),
                 preview_density=self._option(context, "preview_density"),
-                poses_from_scene=job.request.use_known_poses,
+                poses_from_scene=self._option(context, "use_scene_poses"),
                 splat_style=self._option(context, "splat_style"),
             )
         except Exception as exc:
@@ -164,14 +220,23 @@ class YONOSPLAT_OT_reconstruct(jobs.JobOperator, bpy.types.Operator):
         recon = outcome.reconstruction
         s.progress = 1.0
         untrained = recon.info.get("model_trained") is False
+        took = "rebuilt from the last run" if elapsed is None else f"in {elapsed:.1f} s"
         s.last_summary = (
-            f"{recon.num_gaussians:,} Gaussians from {recon.num_views} views in {job.elapsed:.1f} s "
+            f"{recon.num_gaussians:,} Gaussians from {recon.num_views} views {took} "
             f"-> collection '{collection.name}'; model: {recon.info.get('model', 'unknown')}"
             + (" - UNTRAINED, the result is meaningless: download the official weights or choose a checkpoint"
                if untrained else "")
         )
         self.report({"WARNING" if untrained else "INFO"}, f"YoNoSplat: {s.last_summary}")
         return {"FINISHED"}
+
+
+def _pruned(outcome: runner.ReconstructionOutcome, threshold: float) -> runner.ReconstructionOutcome:
+    """The outcome without the Gaussians below ``threshold`` opacity (the backend's own rule)."""
+    recon = outcome.reconstruction.subset(outcome.reconstruction.scene.opacities >= threshold)  # a copy: the kept result stays
+    recon.info = {**recon.info, "prune_threshold": threshold, "gaussians": recon.num_gaussians,
+                  "gaussians_before_pruning": outcome.reconstruction.num_gaussians}
+    return dataclasses.replace(outcome, reconstruction=recon)
 
 
 class YONOSPLAT_OT_cancel(bpy.types.Operator):

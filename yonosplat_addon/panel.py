@@ -57,7 +57,7 @@ class YONOSPLAT_PT_main(bpy.types.Panel):
             col.prop(s, "preview_density", slider=True)
         col.prop(s, "z_up")
 
-        running = jobs.active_job is not None and not jobs.active_job.finished
+        running = jobs.active_job is not None and jobs.active_job.still_running()
         row = layout.row(align=True)
         row.scale_y = 1.4
         if running:
@@ -66,6 +66,9 @@ class YONOSPLAT_PT_main(bpy.types.Panel):
         else:
             row.operator_context = "INVOKE_DEFAULT"
             row.operator("yonosplat.reconstruct", icon="PLAY")
+        row = layout.row(align=True)
+        row.operator("yonosplat.camera_path", icon="CAMERA_DATA")
+        row.operator("yonosplat.render_settings", text="Render Settings", icon="SCENE")
         if s.last_summary:
             box = layout.box()
             for line in _wrap(s.last_summary, 40):
@@ -83,6 +86,30 @@ def _wrap(text: str, width: int) -> list[str]:
     return lines + ([line] if line else [])
 
 
-classes = (YONOSPLAT_PT_main,)
+class YONOSPLAT_PT_cleanup(bpy.types.Panel):
+    """Clean-up tools for the active splat object (ops_cleanup.py); each opens its settings in the redo panel."""
+
+    bl_label = "Clean Up"
+    bl_idname = "YONOSPLAT_PT_cleanup"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "YoNoSplat"
+    bl_parent_id = "YONOSPLAT_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        col = self.layout.column(align=True)
+        col.operator("yonosplat.remove_by_opacity", icon="GHOST_ENABLED")
+        col.operator("yonosplat.remove_by_size", icon="FULLSCREEN_ENTER")
+        col.operator("yonosplat.remove_outside", icon="CUBE")
+        col.operator("yonosplat.remove_floaters", icon="PARTICLES")
+        col.operator("yonosplat.keep_largest_cluster", icon="STICKY_UVS_LOC")
+        col.operator("yonosplat.decimate", icon="MOD_DECIM")
+        col.operator("yonosplat.reduce_sh", icon="SHADING_RENDERED")
+        col.separator()
+        col.operator("yonosplat.apply_splat_transform", icon="OBJECT_ORIGIN")
+
+
+classes = (YONOSPLAT_PT_main, YONOSPLAT_PT_cleanup)
 
 register, unregister = bpy.utils.register_classes_factory(classes)

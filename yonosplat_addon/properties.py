@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from yonosplat.options import RANGES
 
 from .splats import SPLAT_STYLES
+
+# The panel's numeric fields take the ranges the command line and the worker check.
+_PRUNE_MIN, _PRUNE_MAX = RANGES["prune_threshold"].blender_limits
+_DENSITY_MIN, _DENSITY_MAX = RANGES["preview_density"].blender_limits
 
 INPUT_MODES = [
     ("FOLDER", "Folder", "Every image in a folder"),
@@ -32,7 +37,7 @@ class YONOSPLAT_PG_settings(bpy.types.PropertyGroup):
     )
     video_path: StringProperty(name="Video", subtype="FILE_PATH", description="Input video file")
     views: IntProperty(
-        name="Views", default=0, min=0, soft_max=32,
+        name="Views", default=0, min=0, max=int(RANGES["views"].high), soft_max=32,
         description="How many views to sample evenly from the input (0: all images, 8 frames of a video)",
     )
     use_scene_poses: BoolProperty(
@@ -47,11 +52,11 @@ class YONOSPLAT_PG_settings(bpy.types.PropertyGroup):
     checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Model checkpoint (.safetensors or folder)")
     device: EnumProperty(name="Device", items=DEVICES, default="auto")
     prune_threshold: FloatProperty(
-        name="Prune Below", default=0.005, min=0.0, max=1.0, precision=4, step=0.1,
+        name="Prune Below", default=0.005, min=_PRUNE_MIN, max=_PRUNE_MAX, precision=4, step=0.1,
         description="Drop Gaussians whose opacity is below this value",
     )
     preview_density: FloatProperty(
-        name="Preview Density", default=0.2, min=0.001, max=1.0, subtype="FACTOR",
+        name="Preview Density", default=0.2, min=_DENSITY_MIN, max=_DENSITY_MAX, subtype="FACTOR",
         description="Fraction of splats drawn in the viewport; renders always use all of them",
     )
     splat_style: EnumProperty(

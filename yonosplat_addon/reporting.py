@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import traceback
 
-from yonosplat.errors import Cancelled, YoNoSplatError
+from yonosplat.errors import Cancelled, YoNoSplatError, one_line
+from yonosplat.options import in_addon_words
 
 USER_ERRORS = (YoNoSplatError, OSError)
 
@@ -23,14 +24,18 @@ def error_text(exc: BaseException) -> str:
     return str(exc) or type(exc).__name__
 
 
-def failure(exc: BaseException) -> tuple[str, str]:
-    """(report level, one-line message) for a failed run; a bug's traceback goes to the console."""
+def failure(exc: BaseException, in_panel_words: bool = True) -> tuple[str, str]:
+    """(report level, one-line message) for a failed run; a bug's traceback goes to the console.
+
+    The backend's messages quote command-line flags ("--views"); in the panel they name its
+    fields instead ("Views"), unless ``in_panel_words`` is off (the batch command has flags)."""
+    words = (lambda text: in_addon_words(one_line(text))) if in_panel_words else one_line
     if isinstance(exc, Cancelled):
-        return "WARNING", error_text(exc)
+        return "WARNING", words(error_text(exc))
     if isinstance(exc, USER_ERRORS):
-        return "ERROR", error_text(exc)
-    traceback.print_exception(exc)  # the exception may come from a worker thread: print its own traceback
-    return "ERROR", (f"internal error (a bug, please report it): {type(exc).__name__}: {str(exc)[:200]}; "
+        return "ERROR", words(error_text(exc))
+    traceback.print_exception(exc)  # the exception may come from a background thread: print its own traceback
+    return "ERROR", (f"internal error (a bug, please report it): {type(exc).__name__}: {one_line(exc)[:200]}; "
                      "the traceback is in the system console")
 
 

@@ -1,12 +1,13 @@
 """Run one reconstruction, in Blender's own Python or in a worker process, the same way.
 
-``run(request, progress, cancel)`` is the only entry point the operators use. It reads
+``run_reconstruction(request, progress, cancel)`` is the only entry point the operators use. It reads
 the inputs, matches known cameras, runs the model and returns plain numpy results. It
-never touches bpy, so it can run on a worker thread. torch is imported here, lazily,
+never touches bpy, so it can run on a background thread. torch is imported here, lazily,
 only in the in-process mode and only when a run starts.
 
 - IN_PROCESS: ``yonosplat.load_model`` + ``yonosplat.reconstruct``; the loaded model is
-  cached per (checkpoint, preset, device) so the second run skips loading.
+  cached per (checkpoint, or the default model file it stands for, preset, device) so the
+  second run skips loading.
 - SUBPROCESS: ``yonosplat.worker.client.WorkerClient(argv)`` started from the
   preferences' worker command (split with shlex, run without a shell).
 """
@@ -17,15 +18,15 @@ import os
 import shlex
 import threading
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from yonosplat.errors import InputError, YoNoSplatError
 from yonosplat.io.sequence import evenly_spaced, images_in_folder, is_image_name
+from yonosplat.weights import default_checkpoint
+from yonosplat.worker.client import ProgressCallback  # torch-free: the worker's client
 
 from . import backend_path, scene_cameras
-
-ProgressCallback = Callable[[str, float], None]
 
 
 class SetupError(YoNoSplatError, RuntimeError):
@@ -63,10 +64,11 @@ _model_cache: dict[tuple, Any] = {}
 _model_cache_lock = threading.Lock()
 
 
-def run(request: ReconstructionRequest, progress: ProgressCallback | None = None,
-        cancel: threading.Event | None = None) -> ReconstructionOutcome:
+def run_reconstruction(request: ReconstructionRequest, progress: ProgressCallback | None = None,
+                       cancel: threading.Event | None = None) -> ReconstructionOutcome:
     """Reconstruct; raises the backend's errors (yonosplat.errors) or SetupError for what the user can fix."""
     backend_path.ensure_backend_importable()
+    _check_options(request)
     progress = progress or (lambda stage, fraction: None)
     cancel = cancel or threading.Event()
     if request.backend_mode == "SUBPROCESS":
@@ -75,6 +77,16 @@ def run(request: ReconstructionRequest, progress: ProgressCallback | None = None
         outcome = _run_in_process(request, progress, cancel)
     _raise_if_cancelled(cancel)  # a cancel that arrived as the backend finished still counts
     return outcome
+
+
+def _check_options(request: ReconstructionRequest) -> None:
+    """The request's numbers against the ranges the command line and the worker use, named
+    as the panel's fields, before any image is read."""
+    from yonosplat.options import RANGES
+
+    RANGES["prune_threshold"].check(request.prune_threshold, "Prune Below")
+    if request.views is not None:
+        RANGES["views"].check(request.views, "Views")
 
 
 def _raise_if_cancelled(cancel: threading.Event) -> None:
@@ -108,7 +120,10 @@ def load_model_cached(checkpoint: str | None, preset: str | None, device: str):
     """The loaded model for these settings; loads at most one model at a time."""
     import yonosplat
 
-    key = (checkpoint or None, preset or None, device)
+    # No checkpoint: the official weights once downloaded, else the bundled model; keyed by
+    # that file, so that a download takes effect on the next run.
+    default = None if checkpoint or preset else default_checkpoint()
+    key = (checkpoint or None, preset or None, device, str(default), default and default.stat().st_mtime_ns)
     with _model_cache_lock:
         if key not in _model_cache:
             _model_cache.clear()  # one model in memory at a time
@@ -135,7 +150,6 @@ def _run_in_process(request, progress, cancel) -> ReconstructionOutcome:
         model, arrays, intrinsics=K, c2w=c2w, prune_threshold=request.prune_threshold,
         progress=progress, cancel=cancel, names=names,
     )
-    recon.sources = list(names)
     return ReconstructionOutcome(recon, names, paths, arrays)
 
 
@@ -181,7 +195,6 @@ def _run_in_worker(request, progress, cancel) -> ReconstructionOutcome:
     recon = client.reconstruct(images=images, intrinsics=K, c2w=c2w,
                                options={"prune_threshold": request.prune_threshold},
                                progress=progress, cancel=cancel)
-    recon.sources = list(names)
     return ReconstructionOutcome(recon, names, paths, arrays)
 
 
@@ -240,3 +253,20 @@ def test_connection(backend_mode: str, worker_command: str, checkpoint: str | No
         "model": checkpoint or preset or "default",
         "dtype": f"{model.info.get('dtype')} ({model.info.get('dtype_reason')})",
     }
+
+
+def compare_with_rasterizer(recon, camera_index: int, image: np.ndarray) -> tuple[float, np.ndarray]:
+    """PSNR (dB) of ``image`` (H x W x 3 uint8, e.g. a Blender render) against the backend
+    rasterizer's picture of ``recon`` through its camera ``camera_index`` at that size, and
+    that picture. Needs the in-process backend (torch)."""
+    import torch
+    from yonosplat.core.arrays import to_uint8
+    from yonosplat.evaluation.metrics import psnr
+    from yonosplat.render import render
+
+    height, width = image.shape[:2]
+    with torch.no_grad():
+        reference = to_uint8(render(recon.scene, recon.cameras[camera_index].resized(width, height)).colors[0])
+    as_batch = [torch.from_numpy(np.array(x)).permute(2, 0, 1)[None].double() / 255.0
+                for x in (image, reference)]
+    return float(psnr(*as_batch)[0]), reference

@@ -85,7 +85,7 @@ def build_result(
             scene.render.resolution_percentage = 100
             if cameras and scene.camera is None:
                 scene.camera = cameras[0]
-        splat = build_splats(f"{name} splats", collection, recon, style=splat_style,
+        splat = build_splats(f"{name} splats", collection, recon.scene, style=splat_style,
                              preview_density=preview_density)
         splat.matrix_world = Matrix(world.tolist())
         splat["yonosplat_views"] = recon.num_views
@@ -102,12 +102,13 @@ def _add_camera(collection, recon, view: int, outcome, world: np.ndarray) -> bpy
         settings = camera_convert.intrinsics_to_blender(recon.intrinsics[view], width, height)
     except ValueError as exc:
         raise InputError(f"the model returned unusable intrinsics for {view_name} ({exc}); "
-                         "give known intrinsics (selected cameras or --cameras) or use a trained model") from exc
+                         "give known intrinsics (selected cameras, or a camera file) or use a trained model") from exc
     cam = bpy.data.cameras.new(view_name)
     apply_camera_settings(cam, settings)
     obj = bpy.data.objects.new(view_name, cam)
     obj.matrix_world = Matrix((world @ camera_convert.opencv_c2w_to_blender_matrix(recon.c2w[view])).tolist())
     obj["yonosplat_image"] = view_name
+    obj["yonosplat_view"] = view  # the input order, which a camera path follows
     collection.objects.link(obj)
     image = _view_image(outcome, view, view_name)
     if image is not None:

@@ -2,8 +2,8 @@
 
     import yonosplat
     model = yonosplat.load_model()                 # bundled default model, or a checkpoint path
-    scene = yonosplat.reconstruct(model, ["a.jpg", "b.jpg"])
-    yonosplat.io.ply.write_ply("scene.ply", scene)
+    recon = yonosplat.reconstruct(model, ["a.jpg", "b.jpg"])   # recon.scene: the Gaussians, recon.cameras
+    yonosplat.io.ply.write_ply("scene.ply", recon.scene)
 
 The package imports lazily: ``yonosplat.io`` and ``yonosplat.reconstruction`` need only
 numpy, so Blender can use them without torch; the network loads on first use.

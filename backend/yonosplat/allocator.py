@@ -3,8 +3,7 @@
 Every render allocates a few hundred MB of short-lived arrays (tile lists, gathered rows,
 gradient rows). glibc serves each block above 32 MB with a fresh mmap and unmaps it when
 freed, so the next step pays a page fault and the kernel's zeroing for every 4 KiB page of
-it again: on the demo's refine step that was about 45,000 faults and a fifth of the wall
-time. Raising the mmap and trim thresholds makes those blocks come from the heap and stay
+it again, on every step of a refinement. Raising the mmap and trim thresholds makes those blocks come from the heap and stay
 there once freed, so later steps reuse them.
 
 This is process-wide, which is why only the command line (and so the worker, which it

@@ -2,9 +2,9 @@
 
     model = load_model()                                  # bundled default model
     model = load_model("re10k_224x224_ctx2to32.ckpt")     # the authors' weights
-    scene = reconstruct(model, ["a.jpg", "b.jpg", "c.jpg"])                 # pose-free, uncalibrated
-    scene = reconstruct(model, images, intrinsics=K)                         # calibrated
-    scene = reconstruct(model, images, intrinsics=K, c2w=poses)              # posed
+    recon = reconstruct(model, ["a.jpg", "b.jpg", "c.jpg"])                 # pose-free, uncalibrated
+    recon = reconstruct(model, images, intrinsics=K)                         # calibrated
+    recon = reconstruct(model, images, intrinsics=K, c2w=poses)              # posed
 """
 
 from __future__ import annotations
@@ -12,22 +12,24 @@ from __future__ import annotations
 import time
 import warnings
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Callable, NamedTuple, Protocol, Sequence
 
 import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
-from .errors import Cancelled, InputError
+from .core import Cameras
+from .errors import InputError, stop_if_cancelled
 from .core.geometry import check_rigid, normalize_poses
-from .io.images import load_images, prepare_views
+from .io.images import load_images
 from .model import YoNoSplat, get_preset, to_world
+from .model.inputs import PreparedViews, prepare_views
 from .model.quantize import is_quantized, quantize_int8
+from .options import RANGES
 from .precision import auto_dtype, dtype_name, parse_dtype, resolve_device
 from .reconstruction import Reconstruction
-from .weights import find_official
+from .weights import DEFAULT_MODEL, find_official
 
-DEFAULT_MODEL = Path(__file__).parent / "weights" / "default.safetensors"
 
 ProgressFn = Callable[[str, float], None]
 
@@ -111,8 +113,7 @@ def _progress_hooks(model: YoNoSplat, progress: ProgressFn | None, cancel: Cance
 
     def make_hook(index: int):
         def hook(module, args):
-            if cancel is not None and cancel.is_set():
-                raise Cancelled("reconstruction cancelled")
+            stop_if_cancelled(cancel, "reconstruction")
             if progress is not None:
                 progress("running the network", start + span * index / len(blocks))
         return hook
@@ -120,11 +121,6 @@ def _progress_hooks(model: YoNoSplat, progress: ProgressFn | None, cancel: Cance
     for i, block in enumerate(blocks):
         handles.append(block.register_forward_pre_hook(make_hook(i)))
     return handles
-
-
-def _check_cancel(cancel: CancelFlag | None) -> None:
-    if cancel is not None and cancel.is_set():
-        raise Cancelled("reconstruction cancelled")
 
 
 def reconstruct(
@@ -139,7 +135,7 @@ def reconstruct(
     names: Sequence[str] | None = None,
     head_chunk: int = 8,
 ) -> Reconstruction:
-    """Images -> a Gaussian scene with cameras.
+    """Images -> a `Reconstruction`: a Gaussian scene with its cameras.
 
     images: file paths or uint8 HxWx3 arrays, any size (resized and centre-cropped to the
         network's input size; intrinsics are mapped accordingly).
@@ -150,31 +146,68 @@ def reconstruct(
         predicted poses are used and the scene lives in the first camera's frame.
     prune_threshold: drop Gaussians with opacity below it (0 keeps all, in network order).
     """
+    prune_threshold = RANGES["prune_threshold"].check(prune_threshold, "prune_threshold")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     report = progress or (lambda stage, fraction: None)
     report("loading images", 0.0)
+    inputs = _network_inputs(model, images, intrinsics, c2w, names)
+    timings["load_s"] = time.perf_counter() - t0
+    stop_if_cancelled(cancel, "reconstruction")
+
+    if dtype is not None and dtype_name(dtype) == "auto":
+        dtype = None  # load_model chose for this machine: its weights' dtype decides
+    autocast = _autocast_dtype(model, dtype)
+    device = next(model.parameters()).device
+    out, timings["network_s"] = _run_network(model, device, inputs.prepared, autocast, head_chunk, progress, cancel)
+    stop_if_cancelled(cancel, "reconstruction")
+    report("building the scene", 0.92)
+
+    gaussians, to_caller, view_c2w = _world_gaussians(out, inputs, device)
+    result = _to_reconstruction(gaussians, to_caller, out, inputs.prepared, view_c2w, inputs.names)
+    result.poses_given = inputs.poses is not None
+    result.intrinsics_given = intrinsics is not None
+    if prune_threshold > 0:
+        result = result.subset(result.scene.opacities >= prune_threshold)
+    timings["total_s"] = time.perf_counter() - t0
+    result.info = _reconstruction_info(model, device, autocast, inputs, result, int(out.opacities.numel()),
+                                       prune_threshold, timings)
+    report("done", 1.0)
+    return result
+
+
+class _ReconstructInputs(NamedTuple):
+    """What `reconstruct` hands the network, checked: the views at its input size and the caller's poses."""
+
+    names: list[str]
+    prepared: PreparedViews
+    size_warnings: list[str]
+    poses: np.ndarray | None  # the caller's c2w (float64), or None (pose-free)
+    normalized: torch.Tensor | None  # those poses normalised as in training
+    pose_scale: float  # the scale that normalisation divided by
+
+
+def _network_inputs(model: YoNoSplat, images, intrinsics, c2w, names: Sequence[str] | None) -> _ReconstructInputs:
+    """Load and check the images, their intrinsics and poses: every input error before the network runs."""
     arrays, loaded_names = _load(images)
     names = list(names) if names is not None else loaded_names
-    views = len(arrays)
-    if views == 0:
+    if len(arrays) == 0:
         raise InputError("no images given")
     height, width = model.cfg.image_size
     size_warnings = check_image_sizes(arrays, names, model.cfg.patch_size, (height, width))
     prepared = prepare_views(arrays, size=(width, height), intrinsics=intrinsics, names=names)
-    poses, normalized, pose_scale = _validate_poses(c2w, views)
-    timings["load_s"] = time.perf_counter() - t0
-    _check_cancel(cancel)
+    poses, normalized, pose_scale = _validate_poses(c2w, len(arrays))
+    return _ReconstructInputs(names, prepared, size_warnings, poses, normalized, pose_scale)
 
-    device = next(model.parameters()).device
-    if dtype is not None and dtype_name(dtype) == "auto":
-        dtype = None  # load_model chose for this machine: its weights' dtype decides
-    autocast = _autocast_dtype(model, dtype)
+
+def _run_network(model: YoNoSplat, device: torch.device, prepared: PreparedViews, autocast: torch.dtype,
+                 head_chunk: int, progress: ProgressFn | None, cancel: CancelFlag | None):
+    """One forward pass over all views, reporting progress between decoder blocks: (its output, seconds)."""
     pixels = torch.from_numpy(prepared.pixels)[None].to(device)
     K_norm = prepared.normalized_model_intrinsics()
     K_tensor = None if K_norm is None else torch.from_numpy(K_norm).float()[None].to(device)
 
-    t1 = time.perf_counter()
+    started = time.perf_counter()
     hooks = _progress_hooks(model, progress, cancel, 0.05, 0.85)
     try:
         with torch.no_grad():
@@ -185,44 +218,40 @@ def reconstruct(
             handle.remove()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    timings["network_s"] = time.perf_counter() - t1
-    _check_cancel(cancel)
-    report("building the scene", 0.92)
+    return out, time.perf_counter() - started
 
-    if poses is not None:
-        gaussians = to_world(out, normalized.float()[None].to(device))
-        to_caller = poses[0].astype(np.float64) @ np.diag([pose_scale, pose_scale, pose_scale, 1.0])
-        cameras = poses.astype(np.float32)
-    else:
-        gaussians = to_world(out, out.c2w)
-        to_caller = np.eye(4)
-        cameras = out.c2w[0].double().cpu().numpy().astype(np.float32)
 
-    result = _to_reconstruction(gaussians, to_caller, out, prepared, cameras)
-    result.images = prepared.crops_uint8
-    result.sources = names
-    result.poses_given = poses is not None
-    result.intrinsics_given = intrinsics is not None
-    if prune_threshold > 0:
-        result = result.subset(result.opacities >= prune_threshold)
-    timings["total_s"] = time.perf_counter() - t0
+def _world_gaussians(out, inputs: _ReconstructInputs, device: torch.device):
+    """(Gaussians in the network's world frame, the similarity from it to the caller's frame, the
+    views' c2w in the caller's frame): the caller's poses when given, else the predicted ones."""
+    if inputs.poses is not None:
+        gaussians = to_world(out, inputs.normalized.float()[None].to(device))
+        scale = inputs.pose_scale
+        to_caller = inputs.poses[0].astype(np.float64) @ np.diag([scale, scale, scale, 1.0])
+        return gaussians, to_caller, inputs.poses.astype(np.float32)
+    gaussians = to_world(out, out.c2w)
+    return gaussians, np.eye(4), out.c2w[0].double().cpu().numpy().astype(np.float32)
+
+
+def _reconstruction_info(model: YoNoSplat, device: torch.device, autocast: torch.dtype, inputs: _ReconstructInputs,
+                         result: Reconstruction, before_pruning: int, prune_threshold: float,
+                         timings: dict[str, float]) -> dict:
+    """The report of a reconstruction (its ``info``): model, device, dtype, counts, timings, warnings."""
     info = getattr(model, "info", {})
-    result.info = {
+    return {
         "model": info.get("name", model.cfg.name),
         "model_trained": bool(info.get("trained", False)),
         "preset": model.cfg.name,
         "device": str(device),
         "dtype": "int8" if is_quantized(model) else str(autocast).replace("torch.", ""),
         "dtype_reason": info.get("dtype_reason", "asked for"),
-        "views": views,
+        "views": inputs.prepared.num_views,
         "gaussians": result.num_gaussians,
-        "gaussians_before_pruning": int(out.opacities.numel()),
+        "gaussians_before_pruning": before_pruning,
         "prune_threshold": prune_threshold,
         "timings": timings,
-        "warnings": size_warnings,
+        "warnings": inputs.size_warnings,
     }
-    report("done", 1.0)
-    return result
 
 
 def _autocast_dtype(model: YoNoSplat, dtype: str | torch.dtype | None) -> torch.dtype:
@@ -289,8 +318,10 @@ def _validate_poses(c2w, views: int) -> tuple[np.ndarray | None, torch.Tensor | 
     return poses, normalized, float(scale)
 
 
-def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras: np.ndarray) -> Reconstruction:
-    """Tensors (batch 1) -> numpy, moved by a similarity transform into the caller's frame."""
+def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, c2w: np.ndarray,
+                       names: list[str]) -> Reconstruction:
+    """Tensors (batch 1) -> numpy, moved by a similarity transform into the caller's frame; ``c2w``
+    are the cameras already in that frame, ``names`` one per view."""
     scene = gaussians[0].to_numpy().transformed(to_caller)
     views, pixels = out.local_means.shape[1:3]
     width, height = prepared.model_size
@@ -302,12 +333,11 @@ def _to_reconstruction(gaussians, to_caller: np.ndarray, out, prepared, cameras:
     focal_original = np.stack([[focal_model[i, 0] / c.scale_x, focal_model[i, 1] / c.scale_y]
                                for i, c in enumerate(prepared.crops)])
     return Reconstruction(
-        **scene.arrays(),
+        scene=scene,
+        cameras=Cameras(c2w, original_K.astype(np.float32), prepared.image_sizes.astype(np.int32), list(names)),
         view_index=np.repeat(np.arange(views, dtype=np.int32), pixels),
-        c2w=cameras,
-        intrinsics=original_K.astype(np.float32),
-        image_sizes=prepared.image_sizes.astype(np.int32),
         predicted_focal=focal_original.astype(np.float32),
         model_intrinsics=model_K.astype(np.float32),
         model_size=(width, height),
+        images=prepared.crops_uint8,
     )

@@ -19,8 +19,9 @@ from typing import Any
 
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, InputError
 from .io.atomic import atomic_write
+from .io.checks import read_input_file, system_read_error
 from .model import ModelConfig, YoNoSplat, get_preset
 
 FORMAT_NAME = "yonosplat"
@@ -65,14 +66,23 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
         raise CheckpointError(f"{path}: no config file {config_path.name} beside it; our checkpoints are "
                               "NAME.safetensors + NAME.json (written by yonosplat.checkpoint.save_checkpoint)")
     try:
-        document = json.loads(config_path.read_text())
+        document = json.loads(read_input_file(config_path, "a yonosplat config (.json)").decode("utf-8"))
+        if not isinstance(document, dict):
+            raise ValueError(f"it holds a JSON {type(document).__name__}, not an object")
         if document.get("format") != FORMAT_NAME:
             raise ValueError(f"format is {document.get('format')!r}, expected {FORMAT_NAME!r}")
         if int(document.get("version", 0)) > FORMAT_VERSION:
             raise ValueError(f"written by a newer yonosplat (format version {document['version']})")
-        return ModelConfig.from_dict(document["config"]), dict(document.get("meta", {}))
+        meta = document.get("meta", {})
+        if not isinstance(meta, dict):
+            raise ValueError(f"meta must be an object, got {type(meta).__name__}")
+        return ModelConfig.from_dict(document["config"]), dict(meta)
+    except InputError as exc:  # the file cannot be read at all
+        raise CheckpointError(str(exc)) from None
+    except RecursionError:
+        raise CheckpointError(f"{config_path}: not a valid yonosplat config (JSON nested too deeply)") from None
     except (ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{config_path}: not a valid yonosplat config ({exc})") from exc
+        raise CheckpointError(f"{config_path}: not a valid yonosplat config ({exc})") from None
 
 
 def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
@@ -82,7 +92,10 @@ def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: cannot read tensors ({exc}); the file may be truncated or corrupt") from exc
+        denied = system_read_error(path, exc, "a .safetensors checkpoint")
+        if denied is not None:
+            raise CheckpointError(str(denied)) from None
+        raise CheckpointError(f"{path}: cannot read tensors ({exc}); the file may be truncated or corrupt") from None
 
 
 # -- official Lightning checkpoints ------------------------------------------------------
@@ -137,6 +150,9 @@ def _load_pickle(path: Path, trust: bool) -> Any:
             return torch.load(path, map_location="cpu", weights_only=False)
         return torch.load(path, map_location="cpu", weights_only=False, pickle_module=_RestrictedPickleModule)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError) as exc:
+        denied = system_read_error(path, exc, "a checkpoint")
+        if denied is not None:
+            raise CheckpointError(str(denied)) from None
         raise CheckpointError(f"{path}: cannot read checkpoint ({exc}); the file may be truncated or "
                               "not a PyTorch checkpoint") from exc
 
@@ -155,6 +171,29 @@ def official_state_dict(raw: Any, path: Path) -> dict[str, torch.Tensor]:
 
 # -- loading ---------------------------------------------------------------------------
 
+# Numbered blocks of the tensors -> the config field that says how many there are.
+_BLOCK_COUNTS = (("encoder_depth", "backbone.encoder.blocks."), ("decoder_depth", "backbone.decoder."),
+                 ("head_depth", "point_decoder.blocks."))
+_PATCH_EMBED = "backbone.encoder.patch_embed.proj.weight"
+
+
+def check_config_against_tensors(config: ModelConfig, state: dict[str, torch.Tensor], source: str) -> None:
+    """Before the network is built: the depths, width and patch size the config claims are
+    those of the tensors (a config that lies would otherwise build a network of its size)."""
+    for field, prefix in _BLOCK_COUNTS:
+        numbers = {key[len(prefix):].split(".", 1)[0] for key in state if key.startswith(prefix)}
+        found = len({n for n in numbers if n.isdigit()})
+        if found and found != getattr(config, field):
+            raise CheckpointError(f"{source}: its config says {field} {getattr(config, field)}, but its tensors "
+                                  f"hold {found} such blocks; the config does not belong to these tensors")
+    patch = state.get(_PATCH_EMBED)
+    wanted = (config.embed_dim, 3, config.patch_size, config.patch_size)
+    if patch is not None and tuple(patch.shape) != wanted:
+        raise CheckpointError(f"{source}: its config says embed_dim {config.embed_dim} and patch_size "
+                              f"{config.patch_size}, but {_PATCH_EMBED} is {tuple(patch.shape)}; the config "
+                              f"does not belong to these tensors")
+
+
 def check_state_dict(model: YoNoSplat, state: dict[str, torch.Tensor], source: str) -> None:
     """Raise CheckpointError naming the first missing, unexpected or mis-shaped tensors."""
     expected = model.state_dict()
@@ -162,14 +201,21 @@ def check_state_dict(model: YoNoSplat, state: dict[str, torch.Tensor], source: s
     unexpected = [k for k in state if k not in expected]
     misshaped = [f"{k} {tuple(state[k].shape)} (model: {tuple(v.shape)})"
                  for k, v in expected.items() if k in state and state[k].shape != v.shape]
+    mistyped = [f"{k} {state[k].dtype} (model: {v.dtype})" for k, v in expected.items()
+                if k in state and state[k].dtype.is_floating_point != v.dtype.is_floating_point]
     problems = []
-    for label, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped),
+                         ("of another number type", mistyped)):
         if items:
             more = f" and {len(items) - 5} more" if len(items) > 5 else ""
             problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
     if problems:
         raise CheckpointError(f"{source}: does not match the '{model.cfg.name}' network ({'; '.join(problems)}). "
                               "Is it a checkpoint of another architecture or model size?")
+    non_finite = [k for k, v in state.items() if v.dtype.is_floating_point and not bool(torch.isfinite(v).all())]
+    if non_finite:
+        raise CheckpointError(f"{source}: {len(non_finite)} tensor(s) hold NaN or infinite values, the first "
+                              f"{non_finite[0]}; the checkpoint is corrupt (or its training diverged)")
 
 
 def load_checkpoint(path: str | Path, trust: bool = False, preset: str = "official") -> tuple[YoNoSplat, dict[str, Any]]:
@@ -190,6 +236,7 @@ def load_checkpoint(path: str | Path, trust: bool = False, preset: str = "offici
         tensors_path, _ = _pair_paths(path)
         config, meta = read_config(path)
         state = _load_safetensors(tensors_path)
+        check_config_against_tensors(config, state, str(path))
         meta = {"name": meta.get("name", tensors_path.stem), "trained": meta.get("trained", True), **meta,
                 "source": str(tensors_path)}
     # Built on the meta device: no time or memory spent on a random initialisation that
@@ -197,5 +244,10 @@ def load_checkpoint(path: str | Path, trust: bool = False, preset: str = "offici
     with torch.device("meta"):
         model = YoNoSplat(config)
     check_state_dict(model, state, str(path))
+    # A file stored in another float type (float16 halves the size) loads as the network's
+    # float32: assign=True would keep the file's type, which the layers cannot mix.
+    expected = model.state_dict()
+    state = {k: v.to(expected[k].dtype) if v.is_floating_point() and v.dtype != expected[k].dtype else v
+             for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)
     return model, meta

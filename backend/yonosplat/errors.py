@@ -24,3 +24,15 @@ class CheckpointError(YoNoSplatError):
 
 class Cancelled(YoNoSplatError):
     """The caller asked to stop (cancel event set); nothing was written."""
+
+
+def stop_if_cancelled(cancel, what: str) -> None:
+    """Raise Cancelled("<what> cancelled") once ``cancel`` (a threading.Event or None) is set."""
+    if cancel is not None and cancel.is_set():
+        raise Cancelled(f"{what} cancelled")
+
+
+def one_line(text: str) -> str:
+    """A message as the one line the edges promise: a message of several lines (a log's tail,
+    a list of problems) has its lines joined with " | "."""
+    return " | ".join(line.strip() for line in str(text).splitlines() if line.strip())

@@ -25,6 +25,15 @@ def weights_dir() -> Path:
     return Path(home) / "weights"
 
 
+DEFAULT_MODEL = Path(__file__).parent / "weights" / "default.safetensors"  # the bundled model
+
+
+def default_checkpoint() -> Path | None:
+    """What ``load_model()`` without a checkpoint or preset loads: the official weights once
+    downloaded, else the bundled model (None when neither exists)."""
+    return find_official() or (DEFAULT_MODEL if DEFAULT_MODEL.is_file() else None)
+
+
 def find_official(name: str = "re10k", directory: str | Path | None = None) -> Path | None:
     """The path of an already downloaded official checkpoint, or None."""
     path = Path(directory or weights_dir()) / OFFICIAL_FILES[_check_name(name)]

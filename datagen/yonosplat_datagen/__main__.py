@@ -5,7 +5,10 @@ import os
 import sys
 
 if __package__ in (None, ""):  # run as a script file (Blender --python): import the package by path
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    _DATAGEN = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, _DATAGEN)
+    if os.path.isdir(os.path.join(_DATAGEN, "..", "backend", "yonosplat")):  # a checkout: its backend's core
+        sys.path.insert(1, os.path.join(_DATAGEN, "..", "backend"))
     from yonosplat_datagen.generate import main
 else:
     from .generate import main

@@ -1,4 +1,5 @@
-"""Camera paths for synthetic scenes, in plain numpy (no bpy), so they can be tested alone.
+"""Camera paths for synthetic scenes, in plain numpy (no bpy), so they can be tested alone; the
+look-at pose is the backend's (yonosplat.core.geometry, numpy only).
 
 World axes are Blender's: z up, metres. Every pose is a 4x4 camera-to-world matrix in
 OpenCV camera axes (x right, y down, z forward); the Blender camera's matrix_world is
@@ -13,25 +14,25 @@ Two kinds of path, after the two datasets the paper trains on:
 from __future__ import annotations
 
 import numpy as np
+from yonosplat.core.geometry import look_at
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
-    """OpenCV camera-to-world pose at ``eye`` looking at ``target`` with z up (no roll)."""
-    forward = np.asarray(target, float) - np.asarray(eye, float)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, WORLD_UP)
-    if np.linalg.norm(right) < 1e-6:  # looking straight up or down: any right vector will do
-        right = np.array([1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
+def camera_pose(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
+    """OpenCV camera-to-world pose at ``eye`` looking at ``target`` with z up, turned by
+    ``roll_deg`` about the view direction."""
+    eye = np.asarray(eye, float)
+    forward = np.asarray(target, float) - eye
+    up = WORLD_UP
+    if np.linalg.norm(np.cross(forward, WORLD_UP)) < 1e-6 * np.linalg.norm(forward):
+        up = np.cross([1.0, 0.0, 0.0], forward)  # looking straight up or down: the picture's x is world x
+    c2w = look_at(eye, target, up)
     if roll_deg:
         angle = np.deg2rad(roll_deg)
-        right, down = (np.cos(angle) * right + np.sin(angle) * down,
-                       -np.sin(angle) * right + np.cos(angle) * down)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, eye
+        right, down = c2w[:3, 0].copy(), c2w[:3, 1].copy()
+        c2w[:3, 0] = np.cos(angle) * right + np.sin(angle) * down
+        c2w[:3, 1] = -np.sin(angle) * right + np.cos(angle) * down
     return c2w
 
 
@@ -100,7 +101,7 @@ def walkthrough(
     for i in range(n_frames):
         xy = start + t[i] * (end - start) + sway[i] * sideways
         eye = np.array([xy[0], xy[1], eye_height + bob[i]])
-        poses.append(look_at(eye, eye + _direction(yaw[i], pitch[i]), roll[i]))
+        poses.append(camera_pose(eye, eye + _direction(yaw[i], pitch[i]), roll[i]))
     return np.stack(poses)
 
 
@@ -131,7 +132,7 @@ def orbit(
         if min_height is not None or max_height is not None:
             eye[2] = np.clip(eye[2], min_height if min_height is not None else -np.inf,
                              max_height if max_height is not None else np.inf)
-        poses.append(look_at(eye, centre + wander[i], roll[i]))
+        poses.append(camera_pose(eye, centre + wander[i], roll[i]))
     return np.stack(poses)
 
 

@@ -72,7 +72,7 @@ def render_scene(out_root: str, seed: int, index: int, frames: int, width: int, 
     if device != "CPU":
         cycles_render.enable_gpu()  # clearing the scene reset the preferences that held the device
     cycles_render.configure_cycles(width, height, samples, denoise, device, seed=int(rng.integers(0, 2**31 - 1)))
-    cam = cycles_render.add_camera(spec.K, width, height)
+    cam = cycles_render.add_render_camera(spec.K, width, height)
     with_depth = cycles_render.enable_depth_output(partial)
     built = time.perf_counter()
     names, depth_names = [], []

@@ -26,7 +26,7 @@ def studio_photographs() -> list[str]:
     return sorted(os.path.join(folder, name) for name in os.listdir(folder) if name.endswith(".exr"))
 
 
-def load_image(path: str) -> bpy.types.Image:
+def blender_image(path: str) -> bpy.types.Image:
     """Load an image once per scene (bpy caches by path when check_existing is set)."""
     return bpy.data.images.load(path, check_existing=True)
 
@@ -97,7 +97,7 @@ def _pattern_node(nodes, rng: np.random.Generator, kind: str):
 def _photo_node(nodes, rng: np.random.Generator, photos: list[str]):
     """An image texture from a studio photograph; returns (node, colour output socket)."""
     node = nodes.new("ShaderNodeTexImage")
-    node.image = load_image(str(rng.choice(photos)))
+    node.image = blender_image(str(rng.choice(photos)))
     node.extension = "REPEAT"
     node.projection = "BOX"  # object-space box mapping: no UVs needed
     node.projection_blend = 0.2

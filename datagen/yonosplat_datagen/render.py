@@ -14,10 +14,9 @@ import os
 
 import bpy
 import numpy as np
+from yonosplat.core.geometry import (  # opencv_to_opengl: OpenCV camera axes -> Blender's (y up, looking down -z)
+    BLENDER_SENSOR_WIDTH_MM, opencv_to_opengl, pinhole_to_blender_lens)
 
-# OpenCV camera axes (y down, z forward) -> Blender camera axes (y up, looking down -z).
-OPENCV_TO_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
-SENSOR_WIDTH_MM = 36.0
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
 
 
@@ -89,14 +88,12 @@ def configure_cycles(width: int, height: int, samples: int, denoise: bool, devic
     scene.render.image_settings.compression = 15  # fast to write, PNGs are small anyway
 
 
-def add_camera(K: np.ndarray, width: int, height: int) -> bpy.types.Object:
-    """A camera whose projection equals the pixel intrinsics K (square pixels)."""
+def add_render_camera(K: np.ndarray, width: int, height: int) -> bpy.types.Object:
+    """The scene's camera, whose projection equals the pixel intrinsics K (square pixels)."""
     cam_data = bpy.data.cameras.new("camera")
     cam_data.sensor_fit = "HORIZONTAL"
-    cam_data.sensor_width = SENSOR_WIDTH_MM
-    cam_data.lens = float(K[0, 0]) * SENSOR_WIDTH_MM / width
-    cam_data.shift_x = (width / 2 - float(K[0, 2])) / max(width, height)
-    cam_data.shift_y = (float(K[1, 2]) - height / 2) / max(width, height)
+    cam_data.sensor_width = BLENDER_SENSOR_WIDTH_MM
+    cam_data.lens, cam_data.shift_x, cam_data.shift_y = pinhole_to_blender_lens(K, width, height)
     cam_data.clip_start, cam_data.clip_end = 0.05, 200.0
     cam = bpy.data.objects.new("camera", cam_data)
     bpy.context.scene.collection.objects.link(cam)
@@ -107,7 +104,7 @@ def add_camera(K: np.ndarray, width: int, height: int) -> bpy.types.Object:
 def set_camera_pose(cam: bpy.types.Object, c2w_opencv: np.ndarray) -> None:
     from mathutils import Matrix
 
-    cam.matrix_world = Matrix((c2w_opencv @ OPENCV_TO_BLENDER).tolist())
+    cam.matrix_world = Matrix(opencv_to_opengl(np.asarray(c2w_opencv, dtype=np.float64)).tolist())
 
 
 def render_frame(path: str) -> None:

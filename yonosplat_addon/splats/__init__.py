@@ -34,11 +34,11 @@ def resolve_style(style: str) -> str:
     return style
 
 
-def build_splats(name, collection, scene, style: str = "AUTO", preview_density: float = 0.2):
-    """A splat object of ``style`` (see SPLAT_STYLES) holding a GaussianScene (a Reconstruction is one)."""
+def build_splats(name, collection, gaussians, style: str = "AUTO", preview_density: float = 0.2):
+    """A splat object of ``style`` (see SPLAT_STYLES) holding a GaussianScene (a Reconstruction's ``.scene``)."""
     if resolve_style(style) == "NATIVE":
-        return build_native_splat_object(name, collection, scene)
-    return build_splat_object(name, collection, scene, preview_density=preview_density)
+        return build_native_splat_object(name, collection, gaussians)
+    return build_splat_object(name, collection, gaussians, preview_density=preview_density)
 
 
 __all__ = ["SPLAT_STYLES", "build_splats", "resolve_style", "build_splat_object", "build_native_splat_object",

@@ -18,13 +18,13 @@ from .material import get_or_build_material
 from .nodes import get_or_build_node_group
 
 
-def build_splat_object(name: str, collection: bpy.types.Collection, scene: GaussianScene,
+def build_splat_object(name: str, collection: bpy.types.Collection, gaussians: GaussianScene,
                        preview_density: float = 0.2) -> bpy.types.Object:
     """A new object in ``collection`` holding the scene's Gaussians at their positions, identity matrix.
 
     preview_density: fraction of splats drawn in the viewport (renders draw all of them).
     """
-    arrays = checked_arrays(scene)
+    arrays = checked_arrays(gaussians)
     if not 0.0 <= float(preview_density) <= 1.0:
         raise InputError(f"preview_density must lie in [0, 1], got {preview_density}")
     count = arrays["means"].shape[0]
@@ -106,9 +106,9 @@ def _add_attribute(mesh, name: str, data_type: str, field: str, values: np.ndarr
     attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
 
 
-def checked_arrays(scene: GaussianScene) -> dict:
+def checked_arrays(gaussians: GaussianScene) -> dict:
     """The scene's fields as float32 arrays of consistent shapes, or an InputError that says which is wrong."""
-    flat = scene.to_numpy()
+    flat = gaussians.to_numpy()
     arrays = {name: getattr(flat, name) for name in GaussianScene.PER_GAUSSIAN}
     arrays["opacities"] = arrays["opacities"].reshape(-1)
     count = arrays["means"].shape[0] if arrays["means"].ndim == 2 else -1

@@ -25,12 +25,21 @@ def get_or_build_material() -> bpy.types.Material:
     material = bpy.data.materials.new(names.MATERIAL_NAME)
     material[names.VERSION_PROPERTY] = names.SHADING_VERSION
     material.use_nodes = True
-    # EEVEE: dithered (stochastic) transparency converges to order-independent
-    # alpha compositing, which per-object sorting of "blended" cannot give millions of splats.
-    material.surface_render_method = "DITHERED"
-    material.use_transparency_overlap = True
+    # EEVEE sorts blended surfaces per object, and every splat is an instance of its own, so
+    # "Blended" composites the splats back to front in one sample, as a 3DGS rasterizer does.
+    # ("Dithered" would need many samples to converge and stays noisy.)
+    material.surface_render_method = "BLENDED"
+    material.use_transparency_overlap = False
+    # Cycles: the splats are not light sources. Sampling them as emitters would build a
+    # light tree over every splat for each render and add nothing to the splats themselves.
+    _set_if_present(getattr(material, "cycles", None), "emission_sampling", "NONE")
     _build(material.node_tree)
     return material
+
+
+def _set_if_present(settings, name: str, value) -> None:
+    if settings is not None and hasattr(settings, name):
+        setattr(settings, name, value)
 
 
 def _build(tree: bpy.types.NodeTree) -> None:

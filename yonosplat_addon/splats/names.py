@@ -27,7 +27,7 @@ NODE_GROUP_NAME = "YoNoSplat Splats"
 MATERIAL_NAME = "YoNoSplat Splat"
 # Bumped whenever the node tree or the material changes, so that an old one saved in a
 # .blend file is rebuilt instead of silently reused.
-SHADING_VERSION = 5
+SHADING_VERSION = 6
 VERSION_PROPERTY = "yonosplat_shading_version"
 
 # Real spherical harmonics constants (3DGS sign convention), defined once in the backend.

@@ -16,6 +16,7 @@ import numpy as np
 from yonosplat.core import GaussianScene
 from yonosplat.errors import InputError
 
+from .attributes import read_named, write_named
 from .build import checked_arrays, sh_by_coefficient
 
 SPLAT_TYPE = "GAUSSIAN_SPLAT"
@@ -40,10 +41,10 @@ def is_native_splat_object(obj) -> bool:
             and getattr(obj.data, "type", None) == SPLAT_TYPE)
 
 
-def build_native_splat_object(name: str, collection: bpy.types.Collection, scene: GaussianScene) -> bpy.types.Object:
+def build_native_splat_object(name: str, collection: bpy.types.Collection, gaussians: GaussianScene) -> bpy.types.Object:
     """A new GAUSSIAN_SPLAT point cloud object in ``collection`` holding the scene's Gaussians."""
     require_native_splats()
-    arrays = checked_arrays(scene)
+    arrays = checked_arrays(gaussians)
     count, num_coefficients = arrays["sh"].shape[:2]
     rotations = arrays["rotations"] / np.maximum(np.linalg.norm(arrays["rotations"], axis=1, keepdims=True), 1e-12)
     base = np.concatenate([arrays["sh"][:, 0], arrays["opacities"][:, None]], axis=1)
@@ -51,13 +52,13 @@ def build_native_splat_object(name: str, collection: bpy.types.Collection, scene
     cloud = bpy.data.pointclouds.new(name)
     cloud.type = SPLAT_TYPE
     cloud.resize(count)
-    _write(cloud, "position", "FLOAT_VECTOR", "vector", arrays["means"])
-    _write(cloud, BASE, "FLOAT4", "vector", base)
-    _write(cloud, "scale", "FLOAT_VECTOR", "vector", arrays["scales"])
-    _write(cloud, "rotation", "QUATERNION", "value", rotations)
+    write_named(cloud, "position", "FLOAT_VECTOR", arrays["means"])
+    write_named(cloud, BASE, "FLOAT4", base)
+    write_named(cloud, "scale", "FLOAT_VECTOR", arrays["scales"])
+    write_named(cloud, "rotation", "QUATERNION", rotations)
     by_coefficient = sh_by_coefficient(arrays["sh"])
     for k in range(num_coefficients - 1):
-        _write(cloud, f"{SH_PREFIX}{k}", "FLOAT_VECTOR", "vector", by_coefficient[k + 1])
+        write_named(cloud, f"{SH_PREFIX}{k}", "FLOAT_VECTOR", by_coefficient[k + 1])
     cloud.update_tag()
     obj = bpy.data.objects.new(name, cloud)
     collection.objects.link(obj)
@@ -68,33 +69,17 @@ def native_object_to_local_scene(obj: bpy.types.Object) -> GaussianScene:
     """The Gaussians of a GAUSSIAN_SPLAT object, in object space."""
     cloud = obj.data
     count = len(cloud.points)
-    base = _read(cloud, BASE, "vector", count, 4)
+    base = read_named(cloud, BASE, count, 4)
     bands = [base[:, :3]]
     while f"{SH_PREFIX}{len(bands) - 1}" in cloud.attributes:
-        bands.append(_read(cloud, f"{SH_PREFIX}{len(bands) - 1}", "vector", count, 3))
+        bands.append(read_named(cloud, f"{SH_PREFIX}{len(bands) - 1}", count, 3))
     if len(bands) not in (1, 4, 9, 16):
         raise InputError(f"splat object {obj.name!r} has {len(bands) - 1} '{SH_PREFIX}*' attributes; "
                          f"3, 8 or 15 (SH degree 1-3) or none were expected")
     return GaussianScene(
-        means=_read(cloud, "position", "vector", count, 3),
-        scales=_read(cloud, "scale", "vector", count, 3),
-        rotations=_read(cloud, "rotation", "value", count, 4),
+        means=read_named(cloud, "position", count, 3),
+        scales=read_named(cloud, "scale", count, 3),
+        rotations=read_named(cloud, "rotation", count, 4),
         opacities=base[:, 3].copy(),
         sh=np.stack(bands, axis=1),
     )
-
-
-def _write(cloud, name: str, data_type: str, field: str, values: np.ndarray) -> None:
-    attribute = cloud.attributes.get(name) or cloud.attributes.new(name, data_type, "POINT")
-    attribute.data.foreach_set(field, np.ascontiguousarray(values, dtype=np.float32).ravel())
-
-
-def _read(cloud, name: str, field: str, count: int, width: int) -> np.ndarray:
-    attribute = cloud.attributes.get(name)
-    if attribute is None:
-        raise InputError(f"splat point cloud {cloud.name!r} has no {name!r} attribute; it is not a complete "
-                         f"Gaussian splat object (import its file again)")
-    values = np.empty(count * width, dtype=np.float32)
-    if count:
-        attribute.data.foreach_get(field, values)
-    return values.reshape(count, width)

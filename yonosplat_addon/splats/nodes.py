@@ -24,8 +24,8 @@ Inputs of the modifier:
 
 The work is split into small nested groups (camera quad, oriented quad, one per SH
 band): Blender re-checks a whole node tree after every node or link added from
-Python, so one big tree takes seconds to build where several small ones take a
-fraction of that.
+Python, so the cost of adding a node grows with the tree: several small trees build
+much faster than one big one.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def get_or_build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
     except (KeyError, IndexError, AttributeError, TypeError, RuntimeError) as exc:
         raise InputError(f"Blender {bpy.app.version_string}: the geometry-nodes splat tree cannot be built here "
                          f"({exc}); use the splat style 'Native' where Blender has it (5.3+), or a tested release "
-                         f"(README, 'In Blender')") from exc
+                         f"(README, 'Install in Blender')") from exc
 
 
 def _build_node_group(material: bpy.types.Material) -> bpy.types.NodeTree:
@@ -206,7 +206,7 @@ def _camera_quad_group() -> bpy.types.NodeTree:
 
 def _build_camera_quad(g: NodeGraph, param, out) -> None:
     world_to_camera = g.node("FunctionNodeInvertMatrix", {"Matrix": param["Camera To World"]}).outputs["Matrix"]
-    object_to_camera = _matmul(g, world_to_camera, param["Object To World"])
+    object_to_camera = _matrix_multiply_node(g, world_to_camera, param["Object To World"])
     fx, fy = param["Focal X"], param["Focal Y"]
 
     # The Gaussian's mean in the camera frame (Blender camera: x right, y up, looking down -z).
@@ -220,7 +220,7 @@ def _build_camera_quad(g: NodeGraph, param, out) -> None:
         "Translation": (0.0, 0.0, 0.0), "Rotation": _named_attribute(g, names.ROTATION, "QUATERNION"),
         "Scale": _named_attribute(g, names.SCALE, "FLOAT_VECTOR")}).outputs[0]
     axes_transposed = g.node("FunctionNodeTransposeMatrix",
-                             {"Matrix": _matmul(g, object_to_camera, gaussian_axes)}).outputs[0]
+                             {"Matrix": _matrix_multiply_node(g, object_to_camera, gaussian_axes)}).outputs[0]
 
     # Rows of the projection Jacobian J (pixels per unit): the image x = fx X / D, y = fy Y / D.
     inv_depth = g.div(1.0, depth)
@@ -256,8 +256,8 @@ def _build_camera_quad(g: NodeGraph, param, out) -> None:
     for column, values in enumerate(columns):
         for row, value in enumerate(values):
             g.feed(quad_in_camera.inputs[column * 4 + row], value)
-    quad_in_world = _matmul(g, param["Camera To World"], quad_in_camera.outputs[0])
-    g.links.new(_matmul(g, param["World To Object"], quad_in_world), out["Transform"])
+    quad_in_world = _matrix_multiply_node(g, param["Camera To World"], quad_in_camera.outputs[0])
+    g.links.new(_matrix_multiply_node(g, param["World To Object"], quad_in_world), out["Transform"])
     g.links.new(depth, out["Depth"])
 
 
@@ -363,7 +363,7 @@ def _matrix_from_columns(g: NodeGraph, columns):
     return matrix.outputs[0]
 
 
-def _matmul(g: NodeGraph, left, right):
+def _matrix_multiply_node(g: NodeGraph, left, right):
     node = g.node("FunctionNodeMatrixMultiply")
     g.feed(node.inputs[0], left)
     g.feed(node.inputs[1], right)

@@ -8,12 +8,12 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
-    from ..io.formats import FORMATS
+    from ..io.formats import all_extensions
 
     p = subparsers.add_parser(
         "convert", help="convert a Gaussian splat file between formats",
         description="Convert between Gaussian splat formats; the format comes from each file's extension "
-                    f"({', '.join(FORMATS.values())}; a .ply that holds a compressed PLY is recognised by its "
+                    f"({', '.join(all_extensions())}; a .ply that holds a compressed PLY is recognised by its "
                     "header). Says what the target format quantises or drops.")
     p.add_argument("input", type=Path, help="the splat file to read")
     p.add_argument("output", type=Path, help="the file to write (its extension picks the format)")
@@ -21,14 +21,9 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import InputError
-    from ..io.formats import format_of, read_splats, write_splats
+    from ..io.formats import check_conversion, read_splats, write_splats
 
-    format_of(args.output)  # an unknown target is reported before anything is read
-    if args.output.is_dir():
-        raise InputError(f"{args.output}: is a folder; give the output file's name")
-    if args.output.resolve() == args.input.resolve():
-        raise InputError(f"{args.output}: input and output are the same file; choose another output name")
+    check_conversion(args.input, args.output)
     start = time.perf_counter()
     scene = read_splats(args.input)
     report = write_splats(args.output, scene)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..options import RANGES
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -26,18 +28,20 @@ def register(subparsers) -> None:
     intrinsics.add_argument("--predicted-intrinsics", dest="given_intrinsics", action="store_false",
                             help="let the network predict the context focal length (targets are still rendered "
                                  "with the dataset intrinsics, as in the official test code)")
-    p.add_argument("--align-steps", type=int, default=100, help="Adam steps of target-pose alignment (pose-free; 100)")
-    p.add_argument("--align-lpips", type=float, default=None, metavar="WEIGHT",
+    p.add_argument("--align-steps", type=RANGES["align_steps"].argparse_type, default=100,
+                   help="Adam steps of target-pose alignment (pose-free; 100)")
+    p.add_argument("--align-lpips", type=RANGES["align_lpips"].argparse_type, default=None, metavar="WEIGHT",
                    help="weight of LPIPS beside MSE in the alignment and post-optimisation loss (default: 0.05, the "
                         "training loss, when the LPIPS weights are available, else 0)")
     p.add_argument("--rescale-targets", action="store_true",
                    help="pose-free: scale the normalised target start poses to the predicted context baseline")
-    p.add_argument("--post-opt-steps", type=int, default=0,
+    p.add_argument("--post-opt-steps", type=RANGES["post_opt_steps"].argparse_type, default=0,
                    help="post-optimise context poses, means and colours for this many steps first (paper: 200)")
     p.add_argument("--pose-protocol", default="noposplat", choices=["noposplat", "vggt"],
                    help="pose AUC: each view against view 0 (noposplat) or all pairs (vggt)")
     p.add_argument("--save-images", action="store_true", help="write every rendered target as a PNG")
-    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N scenes")
+    p.add_argument("--limit", type=RANGES["limit"].argparse_type, default=None,
+                   help="evaluate only the first N scenes")
     p.add_argument("--split", default="test", help="sub-folder of --data holding the chunks, if any (default test)")
     p.add_argument("--lpips-weights", default=None,
                    help="torchvision's vgg16-397923af.pth for LPIPS (default: the torch hub cache)")
@@ -52,7 +56,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..api import load_model
     from ..errors import InputError
-    from ..evaluation.runner import EvalSettings, run_evaluation
+    from ..evaluation.novel_views import EvalSettings, run_evaluation
     from ..precision import resolve_device
     from ._progress import progress_bar
 

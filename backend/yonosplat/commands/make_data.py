@@ -15,26 +15,23 @@ Scene i depends only on (--seed, i). Test scenes are spread evenly through the i
 (--test-fraction 0.1: scenes 9, 19, 29, ...). A second run into the same OUT skips scenes that are already there, so an
 interrupted run resumes, and a larger --scenes extends a dataset. Ctrl-C stops the
 child; every file is written atomically and chunks that were not finished are not
-written, so OUT stays consistent.
+written, so OUT stays consistent. The packing itself is yonosplat.data.packing.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import InputError  # a ValueError: the CLI prints it without a traceback
 from ..io.atomic import atomic_write
 
-FORMATS = ("re10k", "nerfstudio")
+DATASET_FORMATS = ("re10k", "nerfstudio")
 STAGING = ".renders"
 
 
@@ -79,6 +76,8 @@ def register(subparsers) -> None:
                    help="blender: Cycles scenes (rich, seconds per frame); raycast: the fast procedural ray caster of "
                         "yonosplat.data.procedural (textured rooms with boxes and spheres, milliseconds per frame; "
                         "RE10K chunks only)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="--engine raycast: processes rendering scenes at once (default 1); the scenes are the same")
     p.set_defaults(func=run)
 
 
@@ -96,12 +95,17 @@ def _validate(args) -> tuple[int, int]:
         problems.append(f"--test-fraction must be between 0 and 1 (got {args.test_fraction})")
     if args.chunk_size < 1:
         problems.append(f"--chunk-size must be at least 1 (got {args.chunk_size})")
+    if args.workers < 1:
+        problems.append(f"--workers must be at least 1 (got {args.workers})")
+    elif args.workers > 1 and args.engine != "raycast":
+        problems.append("--workers applies to --engine raycast only (Blender renders one scene at a time)")
     if problems:
         raise InputError("; ".join(problems))
     return (args.size[0], args.size[0]) if len(args.size) == 1 else (args.size[0], args.size[1])
 
 
 def run(args) -> int:
+    from ..data.packing import ScenePacker
     from ..io.output_set import check_writable
 
     width, height = _validate(args)
@@ -109,7 +113,7 @@ def run(args) -> int:
     if args.engine == "raycast":
         return _run_raycast(args, width, height)
     check_blender_engine()
-    formats = FORMATS if args.format == "both" else (args.format,)
+    formats = DATASET_FORMATS if args.format == "both" else (args.format,)
     out = Path(args.out)
     _check_same_settings(out, args, width, height)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,7 +133,7 @@ def run(args) -> int:
     log_path = staging / "blender.log"
     started = time.perf_counter()
     try:
-        device = _render(command, log_path, len(todo), args.frames, args.seed, split_of, packer)
+        device = _render_in_blender(command, log_path, len(todo), args.frames, args.seed, split_of, packer)
     except BaseException:
         packer.flush()  # scenes rendered before an interruption or failure are kept
         packer.remove_partial()
@@ -145,7 +149,7 @@ def run(args) -> int:
     return 0
 
 
-def _render(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
+def _render_in_blender(command, log_path, n_scenes, frames, seed, split_of, packer) -> str:
     """Run the child, show progress, pack scenes as they finish; returns the render device."""
     from tqdm import tqdm
 
@@ -197,98 +201,6 @@ def _stop(child: subprocess.Popen) -> None:
             child.wait()
 
 
-def _depth_maps(folder: Path, meta: dict) -> np.ndarray | None:
-    """The render folder's depth maps (F, H, W), or None when it has none (Blender before 5.0
-    renders no depth pass, see yonosplat_datagen/render.py)."""
-    names = meta.get("depths") or []
-    if not names:
-        return None
-    try:
-        maps = [np.load(folder / name, allow_pickle=False) for name in names]
-    except (OSError, ValueError) as exc:
-        raise InputError(f"render folder {folder}: a depth map cannot be read ({exc}); delete the folder to "
-                         "render the scene again") from None
-    expected = (meta["height"], meta["width"])
-    if len(maps) != len(meta["frames"]) or any(m.shape != expected for m in maps):
-        raise InputError(f"render folder {folder}: {len(maps)} depth maps of shapes {sorted({m.shape for m in maps})} "
-                         f"for {len(meta['frames'])} frames of {expected[1]}x{expected[0]}; delete the folder to render "
-                         "the scene again")
-    return np.stack(maps)
-
-
-class ScenePacker:
-    """Turns finished render folders into RE10K chunks and nerfstudio scenes."""
-
-    def __init__(self, out: Path, formats, chunk_size: int, image_format: str):
-        from ..data import re10k
-
-        self.out, self.formats, self.chunk_size, self.image_format = out, formats, chunk_size, image_format
-        self.index: dict[str, dict[str, str]] = {}
-        self.pending: dict[str, list[dict]] = {"train": [], "test": []}
-        self.next_chunk: dict[str, int] = {}
-        for split in ("train", "test"):
-            folder = out / "re10k" / split
-            self.index[split] = re10k.read_index(folder) if (folder / re10k.INDEX_FILE).is_file() else {}
-            numbers = [int(p.stem) for p in re10k.chunk_files(folder) if p.stem.isdigit()]
-            self.next_chunk[split] = max(numbers, default=-1) + 1
-
-    def has(self, key: str, split: str) -> bool:
-        present = []
-        if "re10k" in self.formats:
-            present.append(key in self.index[split])
-        if "nerfstudio" in self.formats:
-            present.append((self.out / "nerfstudio" / split / key / "transforms.json").is_file())
-        return all(present)
-
-    def add(self, folder: Path, split: str) -> None:
-        from ..data import nerfstudio, re10k
-        from ..data.scenes import normalized_k
-
-        meta = json.loads((folder / "cameras.json").read_text())
-        key, width, height = meta["key"], meta["width"], meta["height"]
-        k = np.asarray(meta["K"], dtype=np.float64)
-        c2w = np.asarray(meta["c2w_opencv"], dtype=np.float64)
-        encoded = [(folder / name).read_bytes() for name in meta["frames"]]
-        depths = _depth_maps(folder, meta)
-        if "nerfstudio" in self.formats:
-            final = self.out / "nerfstudio" / split / key
-            partial = final.with_name(f".{key}.partial")
-            shutil.rmtree(partial, ignore_errors=True)
-            nerfstudio.write_scene(partial, encoded, c2w, k, image_names=meta["frames"], depths=depths)
-            shutil.rmtree(final, ignore_errors=True)
-            os.replace(partial, final)  # the scene folder appears complete or not at all
-        if "re10k" in self.formats and key not in self.index[split]:
-            if self.image_format == "jpeg":
-                encoded = [re10k.encode_image(re10k.decode_image(data, key), "jpeg") for data in encoded]
-            k_norm = np.repeat(normalized_k(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)[None], len(c2w), 0)
-            self.pending[split].append(re10k.make_example(key, encoded, c2w, k_norm, depths=depths,
-                                                          url=f"synthetic:{meta['kind']}-{meta['path']}"))
-            if len(self.pending[split]) >= self.chunk_size:
-                self._write_chunk(split)
-
-    def remove_partial(self) -> None:
-        """Drop scene folders that an interruption left half-written."""
-        for partial in (self.out / "nerfstudio").glob("*/.*.partial"):
-            shutil.rmtree(partial, ignore_errors=True)
-
-    def flush(self) -> None:
-        for split in ("train", "test"):
-            if self.pending[split]:
-                self._write_chunk(split)
-
-    def _write_chunk(self, split: str) -> None:
-        from ..data import re10k
-
-        folder = self.out / "re10k" / split
-        name = f"{self.next_chunk[split]:06d}{re10k.CHUNK_SUFFIX}"
-        re10k.write_chunk(folder / name, self.pending[split])
-        for example in self.pending[split]:
-            self.index[split][example["key"]] = name
-        re10k.write_index(folder, self.index[split])  # after the chunk: the index never names a missing file
-        self.next_chunk[split] += 1
-        self.pending[split] = []
-
-
 def _check_same_settings(out: Path, args, width: int, height: int) -> None:
     """Extending or resuming a dataset must not mix frame counts, sizes or seeds' meanings."""
     summary_path = out / "make_data.json"
@@ -334,7 +246,7 @@ def _run_raycast(args, width: int, height: int) -> int:
     with tqdm(total=args.scenes, desc="scenes", unit="scene", file=sys.stderr) as bar:
         counts = write_procedural_dataset(out, args.scenes, args.frames, (width, height), args.seed,
                                           args.test_fraction, args.chunk_size,
-                                          progress=lambda stage, fraction: bar.update(1))
+                                          progress=lambda stage, fraction: bar.update(1), workers=args.workers)
     seconds = time.perf_counter() - started
     print(f"make-data: {args.scenes} ray-cast scenes ({counts}) in {seconds:.0f} s -> {out}", file=sys.stderr)
     return 0

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..io.atomic import atomic_write
 from ..io.output_set import OutputSet
+from ..options import RANGES
 
 # What `reconstruct` writes into --out (the folder is replaced by a new set as a whole).
 OUTPUTS = ("gaussians.*", "transforms.json", "colmap", "preview.png", "report.json")
@@ -20,24 +21,28 @@ BYTES_PER_VIEW = 256 * 256 * 62 * 4
 
 
 def register(subparsers) -> None:
+    from ..io.formats import FORMATS
+
     p = subparsers.add_parser(
         "reconstruct", help="images -> 3D Gaussians and cameras",
         description="Reconstruct a Gaussian scene from images, folders of images or a video. Writes "
                     "gaussians.ply, transforms.json (nerfstudio), colmap/ (COLMAP text), preview.png and report.json.")
     p.add_argument("inputs", nargs="+", help="image files, folders of images, or a video")
     p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--views", type=int, default=None, help="use this many evenly spaced images / video frames")
+    p.add_argument("--views", type=RANGES["views"].argparse_type, default=None,
+                   help="use this many evenly spaced images / video frames")
     p.add_argument("--cameras", type=Path, default=None,
                    help="transforms.json (nerfstudio convention) with known poses and intrinsics; frames are matched "
                         "to the inputs by file name")
     p.add_argument("--pose-free", action="store_true", help="ignore the poses in --cameras (predict them)")
     p.add_argument("--no-intrinsics", action="store_true", help="ignore the intrinsics in --cameras (predict focal)")
     add_model_arguments(p)
-    p.add_argument("--prune", type=float, default=0.005, help="drop Gaussians below this opacity (default 0.005)")
-    p.add_argument("--format", default="ply", choices=["ply", "compressed-ply", "spz", "splat"],
-                   help="file format of the Gaussians (default ply: gaussians.ply; compressed-ply, spz and splat "
-                        "quantise, splat also drops the SH bands)")
-    p.add_argument("--refine", type=int, default=0, metavar="STEPS",
+    p.add_argument("--prune", type=RANGES["prune_threshold"].argparse_type, default=0.005,
+                   help="drop Gaussians below this opacity, in [0, 1) (default 0.005)")
+    p.add_argument("--format", default="ply", choices=list(FORMATS),
+                   help="file format of the Gaussians (default ply: gaussians.ply): "
+                        + "; ".join(f"{key} ({entry.extension}) loses {entry.loses}" for key, entry in FORMATS.items()))
+    p.add_argument("--refine", type=RANGES["refine_steps"].argparse_type, default=0, metavar="STEPS",
                    help="post-optimise context poses, means and colours for STEPS Adam steps (paper: 200)")
     p.set_defaults(func=run)
 
@@ -54,7 +59,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                         "and several times slower; int8: the transformer layers quantised, CPU only)")
 
 
-def match_cameras(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+def cameras_from_transforms(transforms_path: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(c2w, K) of each input, its frame in a transforms.json found by name (io.cameras.match_frames)."""
     from ..io.cameras import match_frames, read_transforms
 
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     images, names = load_images(sources)
     intrinsics = c2w = None
     if args.cameras is not None:
-        c2w, intrinsics = match_cameras(args.cameras, names)
+        c2w, intrinsics = cameras_from_transforms(args.cameras, names)
         if args.pose_free:
             c2w = None
         if args.no_intrinsics:
@@ -87,21 +92,21 @@ def run(args: argparse.Namespace) -> int:
     if not model.info.get("trained", False):
         print(f"warning: the model '{model.info['name']}' is untrained; its output is not a real reconstruction")
     with progress_bar("reconstruct") as update:
-        scene = api.reconstruct(model, images, intrinsics=intrinsics, c2w=c2w, prune_threshold=args.prune,
+        recon = api.reconstruct(model, images, intrinsics=intrinsics, c2w=c2w, prune_threshold=args.prune,
                                 dtype=args.dtype, progress=update, names=names)
     if args.refine > 0:
-        from ..evaluation.refine import refine_reconstruction
+        from ..refine import refine_reconstruction
 
         with progress_bar("refine") as update:
-            scene = refine_reconstruction(scene, steps=args.refine, progress=update)
-    for warning in scene.info.get("warnings", []):
+            recon = refine_reconstruction(recon, steps=args.refine, progress=update)
+    for warning in recon.info.get("warnings", []):
         print(f"warning: {warning}")
-    warn_if_empty(scene)
+    warn_if_empty(recon)
     with outputs.staging() as folder:
-        written = write_outputs(scene, folder, load_seconds, splat_format=args.format)
+        written = write_outputs(recon, folder, load_seconds, splat_format=args.format)
     if written["quantised"]:
         print(f"note: {written['quantised']}")
-    print(f"{_count(scene.num_gaussians, 'Gaussian')} from {_count(scene.num_views, 'view')} -> {args.out}")
+    print(f"{_count(recon.num_gaussians, 'Gaussian')} from {_count(recon.num_views, 'view')} -> {args.out}")
     return 0
 
 
@@ -109,14 +114,14 @@ def _count(number: int, noun: str) -> str:
     return f"{number:,} {noun}" + ("" if number == 1 else "s")
 
 
-def warn_if_empty(scene) -> None:
-    if scene.num_gaussians == 0:
-        prune = scene.info.get("prune_threshold")
+def warn_if_empty(recon) -> None:
+    if recon.num_gaussians == 0:
+        prune = recon.info.get("prune_threshold")
         print(f"warning: no Gaussian is left: every one has an opacity below the prune threshold {prune:g} "
               f"(--prune); lower it to keep some")
 
 
-def write_outputs(scene, out: Path, model_load_seconds: float | None = None, splat_format: str = "ply") -> dict:
+def write_outputs(recon, out: Path, model_load_seconds: float | None = None, splat_format: str = "ply") -> dict:
     """gaussians.<format>, transforms.json + colmap/, preview.png and report.json in `out`;
     returns what the splat format quantised ({"format", "quantised"})."""
     from ..io.cameras import write_camera_files
@@ -125,19 +130,19 @@ def write_outputs(scene, out: Path, model_load_seconds: float | None = None, spl
     from ..render import render_preview
 
     out.mkdir(parents=True, exist_ok=True)
-    splat_file = out / f"gaussians{FORMATS[splat_format]}"
+    splat_file = out / f"gaussians{FORMATS[splat_format].extension}"
     if splat_format == "ply":  # from the covariances, so scales and rotations reproduce them exactly
-        write_ply(splat_file, scene)
+        write_ply(splat_file, recon.scene)
         written = {"format": "PLY", "quantised": None}
     else:
-        written = write_splats(splat_file, scene)
-    write_camera_files(out, scene, scene.sources)
-    render_preview(scene, out / "preview.png")
-    report = dict(scene.info)
+        written = write_splats(splat_file, recon.scene)
+    write_camera_files(out, recon.cameras, recon.scene)
+    render_preview(recon.scene, recon.cameras, out / "preview.png")
+    report = dict(recon.info)
     if model_load_seconds is not None:
         report.setdefault("timings", {})["model_load_s"] = model_load_seconds
-    report.update({"inputs": scene.sources, "poses_given": scene.poses_given,
-                   "intrinsics_given": scene.intrinsics_given, "sh_degree": scene.sh_degree,
+    report.update({"inputs": recon.sources, "poses_given": recon.poses_given,
+                   "intrinsics_given": recon.intrinsics_given, "sh_degree": recon.scene.sh_degree,
                    "gaussians_file": {"name": splat_file.name, **written}})
     with atomic_write(out / "report.json", "w") as handle:
         json.dump(report, handle, indent=2)

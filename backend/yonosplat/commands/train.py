@@ -8,7 +8,7 @@ import dataclasses
 import os
 
 
-def _image_size(text: str) -> tuple[int, int]:
+def _height_width(text: str) -> tuple[int, int]:
     """'224' or '224x280' (height x width) -> (H, W)."""
     try:
         parts = [int(p) for p in text.lower().split("x")]
@@ -50,7 +50,7 @@ def register(subparsers) -> None:
     g.add_argument("--min-gap", type=int, default=None, help="fewest frames spanned by the context views (default: the dataset's)")
     g.add_argument("--max-gap", type=int, default=None, help="most frames spanned by the context views")
     g.add_argument("--flip", type=float, default=0.5, help="probability of a horizontal flip per scene")
-    g.add_argument("--image-size", type=_image_size, default=None, metavar="HxW", help="training resolution (default: the preset's)")
+    g.add_argument("--image-size", type=_height_width, default=None, metavar="HxW", help="training resolution (default: the preset's)")
     g = p.add_argument_group("optimisation")
     g.add_argument("--lr", type=float, default=2e-4, help="learning rate of the heads")
     g.add_argument("--backbone-lr-mult", type=float, default=0.1, help="learning-rate factor of the pretrained encoder/decoder")

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from .arrays import is_tensor, namespace, to_tensor
-from .geometry import invert_rigid
+from .arrays import as_float64, is_tensor, namespace, to_tensor
+from .geometry import invert_rigid, similarity_factor
 
 
 @dataclass
@@ -77,6 +77,26 @@ class Cameras:
             scale = min(1.0, max_side / max(width, height))
             out.append(self[i].resized(max(1, round(width * scale)), max(1, round(height * scale))))
         return Cameras.concatenate(out)
+
+    def transformed(self, matrix) -> "Cameras":
+        """The cameras moved with a scene moved by the 4x4 ``matrix`` (as `GaussianScene.transformed`
+        moves it): a rotation, a uniform scale and a translation. Each camera keeps its K and image
+        size, since the scaled world seen from the moved camera makes the same picture. numpy arrays of
+        the cameras' own float dtype."""
+        if is_tensor(self.c2w):
+            raise TypeError("transformed() works on numpy cameras")
+        matrix = np.asarray(matrix, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise InputError(f"a camera transform must be a 4x4 matrix, got shape {matrix.shape}")
+        scale = similarity_factor(matrix[:3, :3]) if np.isfinite(matrix).all() else None
+        if scale is None or not np.array_equal(matrix[3], [0.0, 0.0, 0.0, 1.0]):
+            raise InputError("cameras move only by a rotation, a uniform scale and a translation, and this transform "
+                             "also shears, mirrors or scales unevenly; move the Gaussians alone "
+                             "(reconstruction.scene.transformed(matrix)) or pass a similarity")
+        c2w = np.array(as_float64(self.c2w))
+        c2w[:, :3, :3] = (matrix[:3, :3] / scale) @ c2w[:, :3, :3]
+        c2w[:, :3, 3] = c2w[:, :3, 3] @ matrix[:3, :3].T + matrix[:3, 3]
+        return Cameras(c2w.astype(self.c2w.dtype), np.array(self.K), np.array(self.sizes), list(self.names))
 
     @staticmethod
     def concatenate(parts: list["Cameras"]) -> "Cameras":

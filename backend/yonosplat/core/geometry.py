@@ -60,8 +60,13 @@ def matrix_to_quat(rot):
     q = candidates[0]
     for i in (1, 2, 3):
         q = xp.where(best == i, candidates[i], q)
-    q = _unit(q)
-    return xp.where(q[..., :1] < 0, -q, q)
+    return canonical_quat(_unit(q))
+
+
+def canonical_quat(q):
+    """Each (..., 4) wxyz quaternion with the sign that makes w >= 0: the same rotation, by
+    an angle of at most 180 degrees."""
+    return namespace(q).where(q[..., :1] < 0, -q, q)
 
 
 def quat_multiply(a, b):
@@ -108,9 +113,34 @@ def invert_rigid(mat):
     return out
 
 
+def look_at(eyes: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) OpenCV camera-to-world of cameras at ``eyes`` (..., 3) looking at ``target`` (3,),
+    the world direction ``up`` pointing up in the picture (numpy only; up must not be parallel
+    to the view direction)."""
+    eyes = np.asarray(eyes, dtype=np.float64)
+    forward = _unit(np.asarray(target, dtype=np.float64) - eyes)
+    right = _unit(np.cross(forward, np.broadcast_to(np.asarray(up, dtype=np.float64), forward.shape)))
+    c2w = np.zeros((*eyes.shape[:-1], 4, 4))
+    c2w[..., :3, 0], c2w[..., :3, 1], c2w[..., :3, 2] = right, np.cross(forward, right), forward
+    c2w[..., :3, 3], c2w[..., 3, 3] = eyes, 1.0
+    return c2w
+
+
 def opencv_to_opengl(c2w):
     """Camera-to-world in OpenCV axes -> OpenGL/Blender/nerfstudio axes (and back: it is an involution)."""
     return c2w @ constant_like(OPENCV_TO_OPENGL, c2w)
+
+
+BLENDER_SENSOR_WIDTH_MM = 36.0  # Blender's default camera sensor width
+
+
+def pinhole_to_blender_lens(K, width: int, height: int,
+                            sensor_width: float = BLENDER_SENSOR_WIDTH_MM) -> tuple[float, float, float]:
+    """Pixel K of a W x H image -> Blender's (lens in mm, shift_x, shift_y) for a horizontal
+    sensor fit. Blender has square pixels (fy is not used) and measures both shifts in units
+    of the fitted side, here the width, whatever the image's orientation."""
+    fx, cx, cy = float(K[0][0]), float(K[0][2]), float(K[1][2])
+    return fx * sensor_width / width, (width / 2.0 - cx) / width, (cy - height / 2.0) / width
 
 
 def denormalize_intrinsics(K, width: float, height: float):

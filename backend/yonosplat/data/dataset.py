@@ -3,7 +3,7 @@ cropped, normalised context/target views.
 
 Each item is one scene. Sampling follows the paper's recipe (see sampling.py), then:
   * images are resized to cover the model size and centre-cropped, K adjusted
-    (yonosplat.io.images.prepare_views);
+    (yonosplat.model.inputs.prepare_views);
   * poses are divided by the largest distance between CONTEXT camera centres and
     expressed relative to context view 0 (yonosplat.core.geometry.normalize_poses); targets
     go through the same transform, so they live in the same frame and scale;
@@ -38,7 +38,7 @@ from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
 from ..core.geometry import invert_rigid, normalize_poses
-from ..io.images import prepare_depths, prepare_views
+from ..model.inputs import prepare_depths, prepare_views
 from . import nerfstudio, re10k
 from .sampling import sample_views
 from .scenes import SceneRecord, pixel_k

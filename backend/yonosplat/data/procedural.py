@@ -1,10 +1,11 @@
 """Fast procedural training scenes, rendered by analytic ray casting in torch.
 
-Blender (`yonosplat make-data`) makes the richer scenes, but at seconds per frame on a
-two-core CPU. This engine makes scenes of the same kind -- a textured room with textured
-boxes and spheres inside, lit by a point light, seen along walk-through and orbit camera
-paths -- at milliseconds per frame, so that a small model can be trained on a CPU within
-an hour. Everything is seeded: the same seed gives the same scenes and cameras.
+Blender (`yonosplat make-data`) makes the richer scenes, but path-traced frames are slow
+on a CPU (benchmarks/results/datagen_speed.json). This engine makes scenes of the same
+kind -- a textured room with textured boxes and spheres inside, lit by a point light, seen
+along walk-through and orbit camera paths -- by analytic ray casting, cheap enough that a
+small model can be trained on a CPU (the bundled model's card says how it was). Everything
+is seeded: the same seed gives the same scenes and cameras.
 
 World axes are y-up; cameras are OpenCV camera-to-world (x right, y down, z forward).
 """
@@ -18,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from ..core import geometry
 
 TEXTURE_SIZE = 128
 
@@ -45,7 +48,7 @@ class Scene:
 
 # -- textures ---------------------------------------------------------------------------
 
-def _palette(rng: np.random.Generator, n: int) -> np.ndarray:
+def _random_colours(rng: np.random.Generator, n: int) -> np.ndarray:
     hue = rng.uniform(0, 1) + np.linspace(0, rng.uniform(0.15, 0.6), n)
     sat, val = rng.uniform(0.3, 0.9, n), rng.uniform(0.35, 0.95, n)
     # HSV -> RGB
@@ -82,7 +85,7 @@ def random_texture(rng: np.random.Generator) -> torch.Tensor:
             up = F.interpolate(grid, size=(t + t // cells, t + t // cells), mode="bicubic", align_corners=True)
             field = field + up[0, 0, :t, :t].numpy() / (octave + 1)
     field = (field - field.min()) / max(float(np.ptp(field)), 1e-6)
-    colours = _palette(rng, 3)
+    colours = _random_colours(rng, 3)
     ramp = np.stack([np.interp(field, [0, 0.5, 1], colours[:, ch]) for ch in range(3)])
     ramp *= rng.uniform(0.85, 1.0, (t, t))[None]  # fine grain: gives every surface texture to match
     return torch.from_numpy(np.clip(ramp, 0, 1)).float()
@@ -113,17 +116,7 @@ def random_scene(rng: np.random.Generator) -> Scene:
                  [_surface(rng) for _ in range(spheres)], light, float(rng.uniform(0.25, 0.45)))
 
 
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """OpenCV camera-to-world looking from `eye` at `target` with the world y axis up."""
-    forward = target - eye
-    forward = forward / np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([right, down, forward], axis=1)
-    c2w[:3, 3] = eye
-    return c2w
+Y_UP = np.array([0.0, 1.0, 0.0])  # the rooms' up axis: cameras look at targets with it up in the picture
 
 
 def camera_path(scene: Scene, rng: np.random.Generator, frames: int) -> np.ndarray:
@@ -148,7 +141,7 @@ def camera_path(scene: Scene, rng: np.random.Generator, frames: int) -> np.ndarr
         pan = rng.uniform(-0.3, 0.3) * np.linspace(-1, 1, frames)
         targets = eyes + 3.0 * (look + pan[:, None] * along) + np.array([0.0, rng.uniform(-0.5, 0.2), 0.0])
     jitter = rng.normal(0, 0.01, eyes.shape)
-    return np.stack([look_at(e + j, t) for e, j, t in zip(eyes, jitter, targets)])
+    return np.stack([geometry.look_at(e + j, t, Y_UP) for e, j, t in zip(eyes, jitter, targets)])
 
 
 def random_intrinsics(rng: np.random.Generator) -> np.ndarray:
@@ -165,35 +158,65 @@ def _sample(surface: Surface, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(surface.texture[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
 
 
-def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1,
-           return_hits: bool = False, return_depth: bool = False):
+def raycast(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height: int, supersample: int = 1,
+            return_hits: bool = False, return_depth: bool = False):
     """uint8 (H, W, 3) image of the scene from one camera. With `return_hits` also the
     (H*W*s*s, 3) world points that the (supersampled) pixel rays hit; with `return_depth`
     also the (H, W) float32 z-depth of each pixel in the camera frame (the mean over its
     supersamples). Extra outputs follow the image in that order."""
     w, h = width * supersample, height * supersample
+    pose = torch.from_numpy(c2w).float()
+    origin, dirs = _camera_rays(pose, K_norm, w, h)
+    nearest = _NearestHit(dirs.shape[0])
+    _hit_room(scene, origin, dirs, nearest)
+    _hit_boxes(scene, origin, dirs, nearest)
+    _hit_spheres(scene, origin, dirs, nearest)
+    points = origin + nearest.t[:, None] * dirs
+    image = _shade_hits(scene, points, nearest, h, w)
+    image = F.avg_pool2d(image[None], supersample)[0].permute(1, 2, 0)
+    pixels = (image.numpy() * 255 + 0.5).astype(np.uint8)
+    extras = []
+    if return_hits:
+        extras.append(points.numpy())
+    if return_depth:
+        # z = t * (unit ray . camera forward axis): the depth convention of a pinhole camera.
+        z = (nearest.t * (dirs @ pose[:3, 2])).reshape(1, 1, h, w)
+        extras.append(F.avg_pool2d(z, supersample)[0, 0].numpy())
+    return (pixels, *extras) if extras else pixels
+
+
+def _camera_rays(pose: torch.Tensor, K_norm: np.ndarray, w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(origins, unit world directions), (w*h, 3) each, of the rays through the pixel centres, row-major."""
     xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w
     ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     K = torch.from_numpy(K_norm).float()
     dirs_cam = torch.stack([(xx - K[0, 2]) / K[0, 0], (yy - K[1, 2]) / K[1, 1], torch.ones_like(xx)], -1).reshape(-1, 3)
-    pose = torch.from_numpy(c2w).float()
     dirs = dirs_cam @ pose[:3, :3].T
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-    origin = pose[:3, 3].expand_as(dirs)
-    n = dirs.shape[0]
-    best_t = torch.full((n,), float("inf"), dtype=torch.float32)
-    normal = torch.zeros(n, 3, dtype=torch.float32)
-    colour = torch.zeros(n, 3, dtype=torch.float32)
+    return pose[:3, 3].expand_as(dirs), dirs
 
-    def take(t, hit_normal, hit_colour_fn):
-        closer = torch.isfinite(t) & (t > 1e-4) & (t < best_t)
+
+class _NearestHit:
+    """Per ray, the nearest hit so far: its distance ``t`` (inf: none yet), surface normal and colour."""
+
+    def __init__(self, n: int):
+        self.t = torch.full((n,), float("inf"), dtype=torch.float32)
+        self.normal = torch.zeros(n, 3, dtype=torch.float32)
+        self.colour = torch.zeros(n, 3, dtype=torch.float32)
+
+    def take(self, t: torch.Tensor, hit_normal: torch.Tensor, hit_colour_fn) -> None:
+        """Keep the hits at ``t`` nearer than the nearest so far; ``hit_colour_fn(mask)`` colours those rays."""
+        closer = torch.isfinite(t) & (t > 1e-4) & (t < self.t)
         if bool(closer.any()):
-            best_t[closer] = t[closer]
-            normal[closer] = hit_normal[closer]
-            colour[closer] = hit_colour_fn(closer).float()
+            self.t[closer] = t[closer]
+            self.normal[closer] = hit_normal[closer]
+            self.colour[closer] = hit_colour_fn(closer).float()
 
-    # Room interior: the exit point through the nearest wall.
+
+def _hit_room(scene: Scene, origin: torch.Tensor, dirs: torch.Tensor, nearest: _NearestHit) -> None:
+    """Room interior: the exit point through the nearest wall."""
+    n = dirs.shape[0]
     room = torch.from_numpy(scene.room).float()
     sign = torch.where(dirs > 0, 1.0, -1.0).float()
     # A ray parallel to a wall pair never meets it: +inf, so that min() picks another wall
@@ -218,9 +241,12 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
                 out[sel] = _sample(scene.room_surfaces[k], u[sel], v[sel])
         return out
 
-    take(t_room, wall_normal, wall_colour)
+    nearest.take(t_room, wall_normal, wall_colour)
 
-    # Boxes, rotated about y: slab test in box coordinates.
+
+def _hit_boxes(scene: Scene, origin: torch.Tensor, dirs: torch.Tensor, nearest: _NearestHit) -> None:
+    """Boxes, rotated about y: slab test in box coordinates."""
+    n = dirs.shape[0]
     for b in range(len(scene.box_half)):
         c, s = math.cos(scene.box_yaw[b]), math.sin(scene.box_yaw[b])
         rot = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float32)  # box -> world
@@ -241,8 +267,11 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
             p, idx = local_hit[mask].float(), face_uv[mask]
             return _sample(scene.box_surfaces[b], p.gather(1, idx[:, :1])[:, 0], p.gather(1, idx[:, 1:])[:, 0])
 
-        take(t_hit, local_normal @ rot.T, box_colour)
+        nearest.take(t_hit, local_normal @ rot.T, box_colour)
 
+
+def _hit_spheres(scene: Scene, origin: torch.Tensor, dirs: torch.Tensor, nearest: _NearestHit) -> None:
+    """Spheres: the nearer root of the ray-sphere quadratic, in front of the camera."""
     for k in range(len(scene.sphere_radii)):
         centre = torch.from_numpy(scene.sphere_centres[k]).float()
         oc = origin - centre
@@ -259,25 +288,18 @@ def render(scene: Scene, c2w: np.ndarray, K_norm: np.ndarray, width: int, height
             v = torch.acos(nrm[:, 1].clamp(-1, 1)) / math.pi * 2 * scene.sphere_radii[k]
             return _sample(scene.sphere_surfaces[k], u, v)
 
-        take(t_hit, sphere_normal, sphere_colour)
+        nearest.take(t_hit, sphere_normal, sphere_colour)
 
-    points = origin + best_t[:, None] * dirs
+
+def _shade_hits(scene: Scene, points: torch.Tensor, nearest: _NearestHit, h: int, w: int) -> torch.Tensor:
+    """(3, h, w) colours in [0, 1] of the hit points under the point light: ambient plus Lambert
+    with distance falloff."""
     to_light = torch.from_numpy(scene.light).float() - points
     dist = to_light.norm(dim=-1, keepdim=True)
-    lambert = ((normal * to_light / dist).sum(-1)).abs().clamp(0, 1)  # walls face inwards either way
+    lambert = ((nearest.normal * to_light / dist).sum(-1)).abs().clamp(0, 1)  # walls face inwards either way
     falloff = 1.0 / (1.0 + 0.04 * dist[:, 0] ** 2)
     shade = scene.ambient + (1 - scene.ambient) * lambert * falloff * 1.3
-    image = (colour * shade[:, None]).clamp(0, 1).reshape(h, w, 3).permute(2, 0, 1)
-    image = F.avg_pool2d(image[None], supersample)[0].permute(1, 2, 0)
-    pixels = (image.numpy() * 255 + 0.5).astype(np.uint8)
-    extras = []
-    if return_hits:
-        extras.append(points.numpy())
-    if return_depth:
-        # z = t * (unit ray . camera forward axis): the depth convention of a pinhole camera.
-        z = (best_t * (dirs @ pose[:3, 2])).reshape(1, 1, h, w)
-        extras.append(F.avg_pool2d(z, supersample)[0, 0].numpy())
-    return (pixels, *extras) if extras else pixels
+    return (nearest.colour * shade[:, None]).clamp(0, 1).reshape(h, w, 3).permute(2, 0, 1)
 
 
 # -- datasets -----------------------------------------------------------------------------
@@ -290,34 +312,63 @@ def make_scene_example(index: int, seed: int, frames: int, width: int, height: i
     scene = random_scene(rng)
     poses = camera_path(scene, rng, frames)
     K = random_intrinsics(rng)
-    images, depths = zip(*(render(scene, pose, K, width, height, return_depth=True) for pose in poses))
+    images, depths = zip(*(raycast(scene, pose, K, width, height, return_depth=True) for pose in poses))
     return make_example(f"procedural_{seed}_{index:05d}", images, poses, np.repeat(K[None], frames, 0), fmt="png",
                         depths=np.stack(depths))
 
 
+def _one_thread() -> None:
+    torch.set_num_threads(1)  # a worker process renders one scene at a time on one core
+
+
+def _examples(indices: list[int], seed: int, frames: int, width: int, height: int, workers: int):
+    """make_scene_example for each index, in order; ``workers`` > 1 renders them in that many
+    processes (a scene depends only on (seed, index), so the examples are the same)."""
+    if workers <= 1:
+        yield from (make_scene_example(i, seed, frames, width, height) for i in indices)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from itertools import repeat
+
+    # spawn, not fork: a forked child of a process whose OpenMP pool has run can hang.
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
+    try:
+        yield from pool.map(make_scene_example, indices, repeat(seed), repeat(frames), repeat(width), repeat(height))
+    finally:  # on an error or Ctrl-C, scenes not yet started are dropped, not rendered
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def write_procedural_dataset(out: str | Path, scenes: int, frames: int = 24, size: tuple[int, int] = (112, 112),
                              seed: int = 0, test_fraction: float = 0.1, chunk_size: int = 16,
-                             progress=None) -> dict[str, int]:
-    """Write `scenes` procedural scenes as RE10K chunks under out/train and out/test."""
+                             progress=None, workers: int = 1) -> dict[str, int]:
+    """Write `scenes` procedural scenes as RE10K chunks under out/train and out/test (the
+    first round(scenes * test_fraction) indices are the test split). ``workers`` > 1 renders
+    scenes in that many processes; the files are the same as with one."""
     from .re10k import write_chunk, write_index
 
     out = Path(out)
     width, height = size
     test_count = int(round(scenes * test_fraction))
+    splits = (("test", list(range(test_count))), ("train", list(range(test_count, scenes))))
+    examples = _examples(list(range(scenes)), seed, frames, width, height, workers)
     counts = {}
-    for split, indices in (("test", range(test_count)), ("train", range(test_count, scenes))):
-        folder = out / split
-        folder.mkdir(parents=True, exist_ok=True)
-        index, batch, chunk_id = {}, [], 0
-        for i in indices:
-            batch.append(make_scene_example(i, seed, frames, width, height))
-            if progress:
-                progress(f"{split} scene {i}", (i + 1) / scenes)
-            if len(batch) == chunk_size or i == indices[-1]:
-                name = f"{chunk_id:06d}.torch"
-                write_chunk(folder / name, batch)
-                index.update({ex["key"]: name for ex in batch})
-                batch, chunk_id = [], chunk_id + 1
-        write_index(folder, index)
-        counts[split] = len(indices)
+    try:
+        for split, indices in splits:
+            folder = out / split
+            folder.mkdir(parents=True, exist_ok=True)
+            index, batch, chunk_id = {}, [], 0
+            for i in indices:
+                batch.append(next(examples))
+                if progress:
+                    progress(f"{split} scene {i}", (i + 1) / scenes)
+                if len(batch) == chunk_size or i == indices[-1]:
+                    name = f"{chunk_id:06d}.torch"
+                    write_chunk(folder / name, batch)
+                    index.update({ex["key"]: name for ex in batch})
+                    batch, chunk_id = [], chunk_id + 1
+            write_index(folder, index)
+            counts[split] = len(indices)
+    finally:
+        examples.close()
     return counts

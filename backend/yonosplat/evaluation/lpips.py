@@ -38,8 +38,8 @@ _TAPS = (3, 8, 15, 22, 29)
 LAYER_CHANNELS = (64, 128, 256, 512, 512)
 
 # lpips' ScalingLayer: maps [-1, 1] inputs to ImageNet-normalised ones.
-_SHIFT = (-0.030, -0.088, -0.188)
-_SCALE = (0.458, 0.448, 0.450)
+_INPUT_SHIFT = (-0.030, -0.088, -0.188)
+_INPUT_SCALE = (0.458, 0.448, 0.450)
 
 
 class VGG16Features(nn.Module):
@@ -87,8 +87,8 @@ class LPIPS(nn.Module):
                 raise CheckpointError(f"LPIPS head file lacks lin{layer} of {channels} channels; reinstall lpips 0.1.4")
             heads.append(nn.Parameter(weight.detach().float().clone()))
         self.heads = nn.ParameterList(heads)
-        self.register_buffer("shift", torch.tensor(_SHIFT).view(1, 3, 1, 1))
-        self.register_buffer("scale", torch.tensor(_SCALE).view(1, 3, 1, 1))
+        self.register_buffer("shift", torch.tensor(_INPUT_SHIFT).view(1, 3, 1, 1))
+        self.register_buffer("scale", torch.tensor(_INPUT_SCALE).view(1, 3, 1, 1))
         self.requires_grad_(False)
         self.eval()
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import os
 import posixpath
 from dataclasses import dataclass
@@ -35,7 +34,8 @@ from ..core import Cameras
 from ..core.geometry import check_rigid, matrix_to_quat, opencv_to_opengl, quat_to_matrix
 from ..errors import InputError
 from .atomic import atomic_write
-from .checks import require_finite
+from .checks import (check_camera_position, check_image_size, check_pinhole, focal_from_angle, read_input_file,
+                     require_finite)
 
 
 @dataclass
@@ -70,10 +70,11 @@ def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
     naming the file and frame for missing intrinsics or non-finite / non-rigid matrices.
     """
     path = Path(path)
+    raw = read_input_file(path, "a nerfstudio transforms.json")
     try:
-        meta = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file; pass a nerfstudio transforms.json") from None
+        meta = json.loads(raw.decode("utf-8"))
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply; pass a nerfstudio transforms.json") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"{path}: not valid JSON ({exc}); pass a nerfstudio transforms.json") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
@@ -84,6 +85,8 @@ def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
         where = f"{path}, frame {index}"
         if not isinstance(frame, dict) or "transform_matrix" not in frame or "file_path" not in frame:
             raise InputError(f"{where}: needs 'file_path' and 'transform_matrix'")
+        if not isinstance(frame["file_path"], str) or not frame["file_path"].strip():
+            raise InputError(f"{where}: file_path must be the image's path, got {frame['file_path']!r}")
         where = f"{path}, frame {index} ({frame['file_path']})"
         K, width, height = _frame_intrinsics(where, frame, meta)
         try:
@@ -95,6 +98,7 @@ def read_transforms(path: str | os.PathLike) -> list[CameraFrame]:
         if matrix.shape != (4, 4):
             raise InputError(f"{where}: transform_matrix must be 4x4 (or 3x4), got shape {matrix.shape}")
         check_rigid(matrix, where)
+        check_camera_position(where, matrix)
         frames.append(CameraFrame(
             file_path=str(frame["file_path"]),
             c2w=opencv_to_opengl(matrix),
@@ -125,32 +129,28 @@ def _frame_intrinsics(where: str, frame: dict, meta: dict) -> tuple[np.ndarray, 
         value = frame.get(key, meta.get(key))
         if value is None:
             return None
-        try:
-            value = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"{where}: {key} must be a number, got {value!r}") from None
-        if not math.isfinite(value):
-            raise InputError(f"{where}: {key} is not finite")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where}: {key} must be a number, got {value!r}")
         return value
 
     w, h = get("w"), get("h")
-    if w is None or h is None or w <= 0 or h <= 0:
+    if w is None or h is None:
         raise InputError(f"{where}: image size missing; give positive 'w' and 'h' (pixels) at the top level or per frame")
-    fx = get("fl_x")
+    width, height = check_image_size(where, w, h)
+    fx, fy = get("fl_x"), get("fl_y")
     if fx is None and get("camera_angle_x") is not None:
-        fx = 0.5 * w / math.tan(0.5 * get("camera_angle_x"))
-    fy = get("fl_y")
+        fx = focal_from_angle(where, "camera_angle_x", get("camera_angle_x"), width)
     if fy is None and get("camera_angle_y") is not None:
-        fy = 0.5 * h / math.tan(0.5 * get("camera_angle_y"))
+        fy = focal_from_angle(where, "camera_angle_y", get("camera_angle_y"), height)
     if fx is None:
         raise InputError(f"{where}: focal length missing; give 'fl_x' (pixels) or 'camera_angle_x'")
     fy = fx if fy is None else fy
-    if fx <= 0 or fy <= 0:
-        raise InputError(f"{where}: focal lengths must be positive, got fl_x={fx}, fl_y={fy}")
-    cx = get("cx")
-    cy = get("cy")
-    K = np.array([[fx, 0.0, w / 2 if cx is None else cx], [0.0, fy, h / 2 if cy is None else cy], [0.0, 0.0, 1.0]])
-    return K, int(round(w)), int(round(h))
+    cx, cy = get("cx"), get("cy")
+    cx = width / 2 if cx is None else cx
+    cy = height / 2 if cy is None else cy
+    check_pinhole(where, fx, fy, cx, cy, width, height)
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return K, width, height
 
 
 def write_transforms(path: str | os.PathLike, c2w: np.ndarray, Ks: np.ndarray, sizes: np.ndarray,
@@ -276,7 +276,9 @@ def read_colmap_text(folder: str | os.PathLike) -> list[CameraFrame]:
             raise InputError(f"{folder / 'cameras.txt'} line {number}: camera model {model} with {len(params)} "
                              "parameters is not supported; undistort the images to PINHOLE first "
                              "(colmap image_undistorter)")
-        require_finite(f"{folder / 'cameras.txt'} line {number}", "the camera parameters", np.array([[fx, fy, cx, cy]]))
+        where = f"{folder / 'cameras.txt'} line {number} (camera {cam_id})"
+        w, h = check_image_size(where, w, h)
+        check_pinhole(where, fx, fy, cx, cy, w, h, names=("fx", "fy", "cx", "cy"))
         cameras[cam_id] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), w, h)
     frames = []
     lines = list(_data_lines(folder / "images.txt", keep_empty=True))
@@ -295,16 +297,18 @@ def read_colmap_text(folder: str | os.PathLike) -> list[CameraFrame]:
         w2c = np.eye(4)
         w2c[:3, :3] = quat_to_matrix(q)
         w2c[:3, 3] = t
+        c2w = np.linalg.inv(w2c)
+        check_camera_position(f"{where} ({name})", c2w)
         K, w, h = cameras[cam_id]
-        frames.append(CameraFrame(name, np.linalg.inv(w2c), K.copy(), w, h, folder.parent.parent / "images" / name))
+        frames.append(CameraFrame(name, c2w, K.copy(), w, h, folder.parent.parent / "images" / name))
     return sorted(frames, key=lambda f: f.file_path)
 
 
 def _data_lines(path: Path, keep_empty: bool = False):
+    if not path.exists():
+        raise InputError(f"{path}: no such file; a COLMAP text model needs cameras.txt and images.txt")
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file; a COLMAP text model needs cameras.txt and images.txt") from None
+        text = read_input_file(path, "a COLMAP text file").decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a COLMAP text file (it is not UTF-8 text); pass the folder of a COLMAP "
                          f"text model (cameras.txt, images.txt), or convert a binary model with "
@@ -321,18 +325,19 @@ def _data_lines(path: Path, keep_empty: bool = False):
 # Both, for a reconstruction
 # ----------------------------------------------------------------------------------------
 
-def write_camera_files(out_dir: str | os.PathLike, reconstruction, image_names: list[str]) -> dict[str, Path]:
-    """Write ``transforms.json`` and ``colmap/sparse/0/*.txt`` for a `Reconstruction`.
-
-    Cameras are the reconstruction's c2w with the intrinsics and sizes of the original
-    images; points3D holds the Gaussian centres with their base colours. image_names
-    are the file names the frames refer to (relative to ``out_dir`` for transforms.json).
+def write_camera_files(out_dir: str | os.PathLike, cameras, scene, image_names: list[str] | None = None
+                       ) -> dict[str, Path]:
+    """Write ``transforms.json`` and ``colmap/sparse/0/*.txt`` for a reconstruction's `Cameras`
+    (c2w with the intrinsics and sizes of the original images) and its `GaussianScene`
+    (points3D holds the Gaussian centres with their base colours). image_names are the file
+    names the frames refer to (relative to ``out_dir`` for transforms.json); by default the
+    cameras' names.
     """
     out_dir = Path(out_dir)
-    rec = reconstruction
-    transforms = write_transforms(out_dir / "transforms.json", rec.c2w, rec.intrinsics, rec.image_sizes, image_names)
-    colmap = write_colmap_text(out_dir / "colmap" / "sparse" / "0", rec.c2w, rec.intrinsics, rec.image_sizes,
-                               [Path(str(n)).name for n in image_names], rec.means, rec.colors)
+    names = list(cameras.names) if image_names is None else list(image_names)
+    transforms = write_transforms(out_dir / "transforms.json", cameras.c2w, cameras.K, cameras.sizes, names)
+    colmap = write_colmap_text(out_dir / "colmap" / "sparse" / "0", cameras.c2w, cameras.K, cameras.sizes,
+                               [Path(str(n)).name for n in names], scene.means, scene.colors)
     return {"transforms": transforms, "colmap": colmap}
 
 

@@ -22,9 +22,9 @@ import numpy as np
 from ..errors import InputError
 from ..core.sh import SH_C0
 from .atomic import atomic_write
-from .checks import read_input_file
+from .checks import read_input_file, require_finite, require_writable_scene
 from .parallel import for_row_blocks
-from .ply import GaussianScene, parse_ply_header
+from .ply import GaussianScene, check_body_size, parse_ply_header
 
 CHUNK = 256
 CHUNK_PROPERTIES = ("min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
@@ -33,7 +33,7 @@ CHUNK_PROPERTIES = ("min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
 VERTEX_PROPERTIES = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
 _ROTATION_SCALE = np.sqrt(2.0) * 0.5  # the three smaller components lie in [-1/sqrt2, 1/sqrt2]
 # An SH byte's value: the centre of its 1/256 bucket of [-4, 4], with 0 and 255 at the ends.
-_SH_OF_BYTE = ((np.r_[0.0, (np.arange(1, 255) + 0.5) / 256.0, 1.0] - 0.5) * 8.0).astype(np.float32)
+_SH_BUCKET_CENTRES = ((np.r_[0.0, (np.arange(1, 255) + 0.5) / 256.0, 1.0] - 0.5) * 8.0).astype(np.float32)
 
 
 def is_compressed_ply(header_text: str) -> bool:
@@ -82,6 +82,7 @@ def _pack_rotations(quats: np.ndarray) -> np.ndarray:
 
 def write_compressed_ply(path: str | os.PathLike, scene: GaussianScene) -> dict:
     """Write ``scene`` as a compressed PLY (atomically); returns what was quantised."""
+    require_writable_scene(scene, f"{path}: cannot write")
     n = scene.num_gaussians
     if n == 0:
         raise InputError(f"{path}: there are no Gaussians to write; a compressed PLY needs at least one")
@@ -143,10 +144,11 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
         missing = [p for p in wanted if p not in [q for q, _ in by_name[name][1]]]
         if missing:
             raise InputError(f"{path}: the '{name}' element lacks {', '.join(missing)}; not a compressed PLY")
+    if any(isinstance(t, tuple) for _, _, props in elements for _, t in props):
+        raise InputError(f"{path}: an element has list properties; not a compressed PLY")
+    check_body_size(path, raw, fmt, elements, body_start)
     tables, offset = {}, body_start
     for name, count, props in elements:
-        if any(isinstance(t, tuple) for _, t in props):
-            raise InputError(f"{path}: element {name!r} has list properties; not a compressed PLY")
         dtype = np.dtype([(p, "<" + t) for p, t in props])
         if len(raw) - offset < dtype.itemsize * count:
             raise InputError(f"{path}: the file is truncated: element {name!r} promises {count:,} rows "
@@ -154,6 +156,9 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
         tables[name] = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
         offset += dtype.itemsize * count
     chunk, vertex = tables["chunk"], tables["vertex"]
+    for name in chunk.dtype.names:
+        if chunk.dtype[name].kind == "f":
+            require_finite(str(path), f"the chunk bound {name}", chunk[name], item="chunk")
     n = len(vertex)
     if len(chunk) != -(-n // CHUNK):
         raise InputError(f"{path}: {len(chunk)} chunks for {n:,} splats; a compressed PLY has one chunk per "
@@ -210,8 +215,14 @@ def read_compressed_ply(path: str | os.PathLike, raw: bytes | None = None) -> Ga
         scene.opacities[lo:hi] = (packed & 255) / 255.0
         scene.sh[lo:hi, 0] = (unit - 0.5) / SH_C0
         if sh_table is not None:
-            values = _SH_OF_BYTE[sh_table[lo:hi]]
+            values = _SH_BUCKET_CENTRES[sh_table[lo:hi]]
             scene.sh[lo:hi, 1:] = values.reshape(rows, 3, coefficients - 1).transpose(0, 2, 1)
 
-    for_row_blocks(n, decode, multiple=CHUNK)
+    def decode_quietly(lo: int, hi: int) -> None:  # overflows are reported below, with the file's name
+        with np.errstate(over="ignore", invalid="ignore"):
+            decode(lo, hi)
+
+    for_row_blocks(n, decode_quietly, multiple=CHUNK)
+    for what, values in (("positions", scene.means), ("scales", scene.scales), ("colours", scene.sh)):
+        require_finite(str(path), f"{what} (its chunk's bounds overflow)", values, item="splat")
     return scene

@@ -24,16 +24,16 @@ def row_blocks(count: int, rows: int | None = None, multiple: int = 1) -> list[t
 
 
 def for_row_blocks(count: int, work: Callable[[int, int], None], rows: int | None = None, multiple: int = 1,
-                   workers: int | None = None) -> None:
+                   threads: int | None = None) -> None:
     """Call ``work(start, stop)`` for each row block, on a thread per core. The first
     exception a block raises is raised here; blocks not yet started are dropped."""
     blocks = row_blocks(count, rows, multiple)
-    workers = min(workers or os.cpu_count() or 1, len(blocks))
-    if workers <= 1:
+    threads = min(threads or os.cpu_count() or 1, len(blocks))
+    if threads <= 1:
         for start, stop in blocks:
             work(start, stop)
         return
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="yonosplat-io")
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="yonosplat-io")
     try:
         for future in [pool.submit(work, start, stop) for start, stop in blocks]:
             future.result()

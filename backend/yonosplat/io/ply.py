@@ -22,10 +22,11 @@ from ..core import GaussianScene
 from ..core.geometry import covariance_to_scale_rotation
 from ..core.sh import rgb_to_sh
 from .atomic import atomic_write
-from .checks import read_input_file, require_finite
+from .checks import map_input_file, require_finite, require_writable_scene
 
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest properties -> SH degree
 _HEADER_LIMIT = 1 << 20  # no real header is anywhere near 1 MiB
+_HARMLESS_TAIL = 16  # bytes of whitespace after the body; a Gaussian's row is at least 56
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
     "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
@@ -44,19 +45,21 @@ def write_ply(path: str | os.PathLike, scene: GaussianScene | None = None, *, me
               rotations=None, covariances=None, opacities=None, sh=None, extra: dict[str, np.ndarray] | None = None) -> Path:
     """Write Gaussians as a binary 3DGS PLY (atomically) and return the path.
 
-    ``scene``: a `GaussianScene` (a `Reconstruction` is one). Or pass arrays: means (N,3),
+    ``scene``: a `GaussianScene` (a `Reconstruction`'s ``.scene``). Or pass arrays: means (N,3),
     opacities (N,) in [0,1], sh (N,K,3) (or (N,3) base colours in [0,1]), and either
     scales (N,3) + rotations (N,4) wxyz in the world frame, or covariances (N,3,3), which
     are eigen-decomposed into scales and rotations.
     """
     if scene is not None:
         if not isinstance(scene, GaussianScene):
-            raise InputError(f"write_ply({path}): expected a GaussianScene (e.g. a Reconstruction), "
-                             f"got {type(scene).__name__}")
+            hint = "; pass its .scene" if hasattr(scene, "scene") else ""
+            raise InputError(f"write_ply({path}): expected a GaussianScene, got {type(scene).__name__}{hint}")
         scene = scene.to_numpy()
+        require_writable_scene(scene, f"{path}: cannot write")
         means, scales, rotations, opacities, sh = scene.means, scene.scales, scene.rotations, scene.opacities, scene.sh
         extra = dict(scene.extra) if extra is None else extra
-    table = _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra or {})
+    table = _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra or {},
+                          checked=scene is not None)
     header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat (3DGS layout, world-frame rotations)",
               f"element vertex {len(table)}"]
     for name in table.dtype.names:
@@ -64,11 +67,12 @@ def write_ply(path: str | os.PathLike, scene: GaussianScene | None = None, *, me
     header.append("end_header")
     with atomic_write(path, "wb") as handle:
         handle.write(("\n".join(header) + "\n").encode("ascii"))
-        handle.write(table.tobytes())
+        handle.write(memoryview(table).cast("B"))  # the array's own bytes: no second copy of the body
     return Path(path)
 
 
-def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra) -> np.ndarray:
+def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, extra, checked=False) -> np.ndarray:
+    """The vertex rows; ``checked``: require_writable_scene has already found every value finite."""
     def fail(msg: str):
         raise InputError(f"write_ply({path}): {msg}")
 
@@ -101,7 +105,7 @@ def _vertex_table(path, means, scales, rotations, covariances, opacities, sh, ex
         fail(f"scales must be ({n}, 3) and rotations ({n}, 4), got {scales.shape} and {rotations.shape}")
     for name, arr in (("means", means), ("scales", scales), ("rotations", rotations), ("opacities", opacities),
                       ("sh", sh)):
-        if not np.isfinite(arr).all():
+        if not checked and not np.isfinite(arr).all():
             fail(f"{name} contains NaN or infinite values")
     rotations = _unit_quaternions(rotations)
     # Clamp so that fully transparent/opaque and zero-size Gaussians stay finite on disk.
@@ -145,6 +149,8 @@ def _unit_quaternions(quats: np.ndarray) -> np.ndarray:
     that write -> read -> write round trips are bit exact. Zero quaternions become identity."""
     norm = np.linalg.norm(quats, axis=1, keepdims=True)
     needs = np.abs(norm - 1) > 1e-6
+    if not needs.any():  # all unit already (zero ones are not): nothing to change
+        return quats
     out = np.where(needs, quats / np.where(norm > 0, norm, 1), quats)
     return np.where(norm > 0, out, np.array([1.0, 0.0, 0.0, 0.0]))
 
@@ -162,26 +168,87 @@ def _type_name(dtype: np.dtype) -> str:
 # Reading
 # ----------------------------------------------------------------------------------------
 
-def read_ply(path: str | os.PathLike) -> GaussianScene:
+def read_ply(path: str | os.PathLike, max_sh_degree: int | None = None) -> GaussianScene:
     """Read a 3DGS Gaussian PLY (binary little/big endian or ASCII).
+
+    ``max_sh_degree``: read the SH bands up to this degree only (the others are not
+    converted at all; `yonosplat filter` passes its --filter-harmonics degree).
 
     Raises InputError naming the file when it is not a PLY, is truncated, or lacks the
     Gaussian properties (x y z f_dc_0..2 opacity scale_0..2 rot_0..3).
     """
     path = Path(path)
-    raw = read_input_file(path, "a Gaussian splat .ply")
+    raw = map_input_file(path, "a Gaussian splat .ply")  # mapped: the vertex rows are read in place
     fmt, elements, body_start = parse_ply_header(path, raw)
     if any(name == "vertex" and any(p == "packed_position" for p, _ in props) for name, _, props in elements):
         from .compressed_ply import read_compressed_ply  # a compressed PLY behind a plain .ply name
 
-        return read_compressed_ply(path, raw)
+        return read_compressed_ply(path, raw[:])  # its bytes
+    check_body_size(path, raw, fmt, elements, body_start)
     vertex = _read_vertex_element(path, raw, fmt, elements, body_start)
-    return _to_scene(path, vertex)
+    return _to_scene(path, vertex, max_sh_degree)
+
+
+ROW_KEY = "_yonosplat_row"  # an extra column: each splat's row in the file read_ply_rows read
+
+
+def read_ply_rows(path: str | os.PathLike, max_sh_degree: int | None = None):
+    """(scene, rows) for a plain PLY: binary little-endian, one element (the vertices), every
+    property a float32, as 3DGS tools and we write it. ``scene`` is read_ply's, with each
+    splat's row number in ``scene.extra[ROW_KEY]``; ``rows`` is the file's own vertex table,
+    (names, (N, P) float32 rows), for write_ply_rows. Any other PLY gives (read_ply's scene,
+    None)."""
+    path = Path(path)
+    raw = map_input_file(path, "a Gaussian splat .ply")
+    fmt, elements, body_start = parse_ply_header(path, raw)
+    plain = fmt == "binary_little_endian" and len(elements) == 1 and elements[0][0] == "vertex" and \
+        all(t == "f4" for _, t in elements[0][2])
+    if not plain:
+        return read_ply(path, max_sh_degree), None
+    check_body_size(path, raw, fmt, elements, body_start)
+    vertex = _read_vertex_element(path, raw, fmt, elements, body_start)
+    scene = _to_scene(path, vertex, max_sh_degree)
+    scene.extra[ROW_KEY] = np.arange(len(vertex))
+    names = list(vertex.dtype.names)
+    return scene, (names, vertex.view(np.float32).reshape(len(vertex), len(names)))
+
+
+def write_ply_rows(path: str | os.PathLike, rows, kept: np.ndarray | None, sh_degree: int) -> Path:
+    """Write rows ``kept`` (None: all) of a file's own vertex table (read_ply_rows' ``rows``)
+    as they are, with the SH bands above ``sh_degree`` left out: the values of the splats a
+    filter keeps are the file's, byte for byte, and no row is converted."""
+    names, table = rows
+    rest = [name for name in names if name.startswith("f_rest_")]
+    in_file = len(rest) // 3
+    per_channel = (sh_degree + 1) ** 2 - 1
+    columns, header_names = list(range(len(names))), list(names)
+    if per_channel < in_file:  # the bands above sh_degree go; the kept f_rest are numbered anew (channel-major)
+        renamed = {f"f_rest_{c * in_file + k}": f"f_rest_{c * per_channel + k}" for c in range(3)
+                   for k in range(per_channel)}
+        columns = [i for i, name in enumerate(names) if not name.startswith("f_rest_") or name in renamed]
+        header_names = [renamed.get(names[i], names[i]) for i in columns]
+    count = len(table) if kept is None else len(kept)
+    header = ["ply", "format binary_little_endian 1.0", "comment written by yonosplat filter (the kept rows as read)",
+              f"element vertex {count}", *(f"property float {name}" for name in header_names), "end_header"]
+    with atomic_write(path, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        if kept is None and len(columns) == len(names):
+            handle.write(memoryview(np.ascontiguousarray(table)).cast("B"))  # the file's rows: no copy
+            return Path(path)
+        every = None if len(columns) == len(names) else np.asarray(columns)
+        for start in range(0, count, _ROWS_A_BLOCK):  # a block at a time: one block's memory, reused
+            picked = slice(start, start + _ROWS_A_BLOCK) if kept is None else kept[start:start + _ROWS_A_BLOCK]
+            block = table[picked] if every is None else table[picked][:, every]
+            handle.write(memoryview(np.ascontiguousarray(block)).cast("B"))
+    return Path(path)
+
+
+_ROWS_A_BLOCK = 1 << 16
 
 
 def parse_ply_header(path: Path, raw: bytes):
     """(format, [[element, count, [(property, type)]]], offset of the body), or InputError naming the file."""
-    if not raw.startswith(b"ply"):
+    if raw[:3] != b"ply":  # (raw may be an mmap, which has no startswith)
         raise InputError(f"{path}: not a PLY file (it does not start with 'ply'); pass a Gaussian splat .ply")
     end = raw.find(b"end_header", 0, _HEADER_LIMIT)
     if end < 0:
@@ -198,18 +265,53 @@ def parse_ply_header(path: Path, raw: bytes):
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
-                elements.append([words[1], int(words[2]), []])
+                count = int(words[2])
+                if count < 0:
+                    raise InputError(f"{path}: PLY header line {number} gives element {words[1]!r} a negative "
+                                     f"count ({count}); the file is corrupt")
+                elements.append([words[1], count, []])
             elif words[0] == "property" and words[1] == "list":
                 elements[-1][2].append((words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
             elif words[0] == "property":
                 elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
             else:
                 raise ValueError(line)
+        except InputError:
+            raise
         except (IndexError, KeyError, ValueError):
             raise InputError(f"{path}: PLY header line {number} is malformed: {line.strip()!r}") from None
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise InputError(f"{path}: unsupported PLY format {fmt!r} (expected ascii or binary_little/big_endian)")
+    for name, count, props in elements:
+        names = [p for p, _ in props]
+        if len(set(names)) != len(names):
+            raise InputError(f"{path}: element {name!r} names a property twice; the header is corrupt")
+        if count and not props:
+            raise InputError(f"{path}: element {name!r} has {count} rows but no properties; the header is corrupt")
     return fmt, elements, body_start
+
+
+def check_body_size(path: Path, raw: bytes, fmt: str, elements, body_start: int) -> None:
+    """InputError unless the body holds exactly the rows the header counts: a count that is
+    too small would silently drop data, one too large reads past the end."""
+    if fmt == "ascii":
+        rows = sum(1 for line in raw[body_start:].splitlines() if line.strip())
+        promised = sum(count for _, count, _ in elements)
+        unit = "lines"
+    elif any(isinstance(t, tuple) for _, _, props in elements for _, t in props):
+        return  # list properties (a mesh's faces): their size is only known by reading them
+    else:
+        promised = sum(count * np.dtype([(p, t) for p, t in props]).itemsize for _, count, props in elements)
+        tail = raw[body_start + promised:]
+        # A stray newline or padding shorter than any Gaussian's row is harmless; more is data the count misses.
+        harmless = len(tail) <= _HARMLESS_TAIL and not tail.strip(b" \t\r\n\0")
+        rows = promised if harmless else len(raw) - body_start
+        unit = "bytes"
+    if rows != promised:
+        counts = ", ".join(f"{count:,} {name}" for name, count, _ in elements)
+        cause = "truncated" if rows < promised else "longer than its header says"
+        raise InputError(f"{path}: the header promises {counts} rows ({promised:,} {unit}) but the body holds "
+                         f"{rows:,} {unit}: the file is {cause} (a wrong count, or a cut or joined file)")
 
 
 def _read_vertex_element(path: Path, raw: bytes, fmt: str, elements, body_start: int) -> np.ndarray:
@@ -276,19 +378,20 @@ def _column_reader(vertex: np.ndarray):
         def stack(props, out_dtype=np.float64):
             cols = [index[p] for p in props]
             start = cols[0]
-            if cols == list(range(start, start + len(cols))):  # contiguous block: one slice
-                return matrix[:, start:start + len(cols)].astype(out_dtype)
+            if cols == list(range(start, start + len(cols))):  # contiguous block: one slice, a view for float32
+                return matrix[:, start:start + len(cols)].astype(out_dtype, copy=False)
             return matrix[:, cols].astype(out_dtype)
 
         return stack
 
     def stack(props, out_dtype=np.float64):
-        return np.stack([vertex[p].astype(out_dtype) for p in props], axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite values are named after the read
+            return np.stack([vertex[p].astype(out_dtype) for p in props], axis=1)
 
     return stack
 
 
-def _to_scene(path: Path, vertex: np.ndarray) -> GaussianScene:
+def _to_scene(path: Path, vertex: np.ndarray, max_sh_degree: int | None = None) -> GaussianScene:
     names = set(vertex.dtype.names)
     required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
                 "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -305,15 +408,20 @@ def _to_scene(path: Path, vertex: np.ndarray) -> GaussianScene:
 
     n = len(vertex)
     degree = _REST_COUNTS[len(rest_names)]
+    in_file = (degree + 1) ** 2 - 1  # coefficients a channel in the file
+    if max_sh_degree is not None and 0 <= max_sh_degree < degree:
+        degree = max_sh_degree
     rest_per_channel = (degree + 1) ** 2 - 1
+    if rest_per_channel < in_file:  # channel-major: each channel's first coefficients
+        rest_names = [f"f_rest_{c * in_file + k}" for c in range(3) for k in range(rest_per_channel)]
     sh = np.empty((n, rest_per_channel + 1, 3), dtype=np.float32)
     sh[:, 0, :] = stack(["f_dc_0", "f_dc_1", "f_dc_2"], np.float32)
     if rest_per_channel:
         sh[:, 1:, :] = stack(rest_names, np.float32).reshape(n, 3, rest_per_channel).transpose(0, 2, 1)
-    means = stack(["x", "y", "z"], np.float32)
+    means = np.array(stack(["x", "y", "z"], np.float32))  # its own, writable array: not a view of the file
     log_scales = stack(["scale_0", "scale_1", "scale_2"])
     raw_rotations = stack(["rot_0", "rot_1", "rot_2", "rot_3"])
-    logits = vertex["opacity"].astype(np.float64)
+    logits = stack(["opacity"])[:, 0]
     for what, values in (("x y z", means), ("scale_*", log_scales), ("rot_*", raw_rotations), ("opacity", logits),
                          ("f_dc_* / f_rest_*", sh)):
         require_finite(str(path), what, values, item="vertex")
@@ -325,7 +433,7 @@ def _to_scene(path: Path, vertex: np.ndarray) -> GaussianScene:
         raise InputError(f"{path}: {huge.size:,} Gaussian(s) have a log scale too large for float32 (exp overflows), "
                          f"the first at vertex {int(huge[0])} (scale {log_scales[huge[0]].max():g}); scale_* must be "
                          f"natural logs of standard deviations")
-    known = set(required) | set(rest_names) | set(_NORMALS)
+    known = set(required) | {p for p in names if p.startswith("f_rest_")} | set(_NORMALS) | {ROW_KEY}
     extra = {p: np.array(vertex[p]) for p in vertex.dtype.names if p not in known}
     return GaussianScene(
         means=means,

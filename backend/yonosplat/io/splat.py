@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError
 from ..core.sh import SH_C0
 from .atomic import atomic_write
-from .checks import read_input_file, require_finite
+from .checks import read_input_file, require_finite, require_writable_scene
 from ..core import GaussianScene
 
 RECORD = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("colour", "u1", 4), ("rotation", "u1", 4)])
@@ -23,6 +23,7 @@ RECORD = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("colour", "u1",
 
 def write_splat(path: str | os.PathLike, scene: GaussianScene) -> dict:
     """Write ``scene`` as .splat (atomically); returns what was dropped and quantised."""
+    require_writable_scene(scene, f"{path}: cannot write")
     n = scene.num_gaussians
     table = np.empty(n, dtype=RECORD)
     table["position"] = scene.means

@@ -18,7 +18,6 @@ This module writes version 3 (gzip: read by every SPZ reader) and reads 2 to 4.
 
 from __future__ import annotations
 
-import gzip
 import os
 import struct
 import zlib
@@ -29,16 +28,16 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
-from .checks import read_input_file, require_finite
+from .checks import read_input_file, require_finite, require_writable_scene
 from .parallel import for_row_blocks
 from ..core import GaussianScene
 
-MAGIC = 0x5053474E  # "NGSP" little endian
+SPZ_MAGIC = 0x5053474E  # "NGSP" little endian
 WRITE_VERSION = 3
 COLOR_SCALE = 0.15
 # Bits kept of each SH byte, every band. The reference writer keeps 4 for degrees 2-3,
-# which costs a degree-3 scene about 5 dB of render PSNR against the PLY (37 dB in
-# tests/test_formats.py); 5 bits keeps it above 40 dB for a few percent more file size.
+# which costs a degree-3 scene several dB of render PSNR against the PLY; 5 bits keeps it
+# above the 40 dB that tests/test_formats.py asks, for a slightly larger file.
 SH_BITS = 5
 MAX_FRACTIONAL_BITS = 12  # 1/4096 units; fewer where the scene is too large for 24 bits
 _SQRT1_2 = np.float64(np.sqrt(0.5))
@@ -129,6 +128,7 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
 
     gzip level 1 by default: the quantised bytes compress to within about 10 % of level 6
     in a fraction of the time."""
+    require_writable_scene(scene, f"{path}: cannot write")
     path = Path(path)
     n = scene.num_gaussians
     degree = scene.sh_degree
@@ -140,7 +140,7 @@ def write_spz(path: str | os.PathLike, scene: GaussianScene, compression_level: 
     if extent * (1 << fractional_bits) >= (1 << 23) - 1:
         raise InputError(f"{path}: a position reaches {extent:g}, beyond what SPZ's 24-bit fixed point holds "
                          f"({(1 << 23) - 1:,} units); scale the scene down first")
-    header = struct.pack("<IIIBBBB", MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
+    header = struct.pack("<IIIBBBB", SPZ_MAGIC, WRITE_VERSION, n, degree, fractional_bits, 0, 0)
     stream = np.empty(len(header) + sum(_stream_sizes(n, degree, 4)), dtype=np.uint8)
     stream[: len(header)] = np.frombuffer(header, dtype=np.uint8)
     positions, alphas, colors, scales, rotations, sh = _stream_views(stream[len(header):], n, degree, 4)
@@ -171,11 +171,8 @@ def read_spz(path: str | os.PathLike) -> GaussianScene:
     raw = read_input_file(path, "an .spz file")
     if raw[:4] == b"NGSP":
         return _read_v4(path, raw)
-    try:
-        data = gzip.decompress(raw)  # every member (a concatenated stream is valid gzip); CRCs checked
-    except (OSError, EOFError, zlib.error) as exc:
-        raise InputError(f"{path}: not an SPZ file (neither gzip nor an 'NGSP' header: {exc}); pass a real .spz "
-                         f"file or re-export it") from None
+    inflater = _Inflater(path, raw)
+    data = inflater.read(16)
     if len(data) < 16:
         raise InputError(f"{path}: the SPZ stream is only {len(data)} bytes; the file is truncated")
     magic, version, n, degree, fractional_bits, flags, _ = struct.unpack("<IIIBBBB", data[:16])
@@ -183,18 +180,68 @@ def read_spz(path: str | os.PathLike) -> GaussianScene:
     rotation_bytes = 4 if version >= 3 else 3
     sizes = _stream_sizes(n, degree, rotation_bytes)
     needed = 16 + sum(sizes)
+    _check_count(path, n, needed, len(raw), DEFLATE_MAX_RATIO)
+    data += inflater.read(needed - 16)  # never more than the header's splats need
     if len(data) < needed:
         raise InputError(f"{path}: the header promises {n:,} splats ({needed:,} bytes) but the data holds "
                          f"{len(data):,}; the file is truncated or its count is wrong")
+    if inflater.read(1):
+        raise InputError(f"{path}: the data goes on past the header's {n:,} splats; its count is wrong or the "
+                         f"file is corrupt")
     streams, offset = [], 16
     for size in sizes:
         streams.append(np.frombuffer(data, dtype=np.uint8, count=size, offset=offset))
         offset += size
-    return _decode(path, n, degree, fractional_bits, rotation_bytes, streams)
+    return _scene_from_streams(path, n, degree, fractional_bits, rotation_bytes, streams)
+
+
+# Deflate cannot shrink data by more than about 1032:1, zstd by more than about 32768:1
+# (its largest blocks of one repeated byte), so a header whose count needs more bytes than
+# its file can hold lies, and is refused before anything is decompressed.
+DEFLATE_MAX_RATIO = 1100
+ZSTD_MAX_RATIO = 40000
+MAX_SPLATS = 1 << 26  # far beyond real scenes (tens of millions); bounds what a bomb can allocate
+
+
+def _check_count(path, n: int, needed: int, file_size: int, max_ratio: int) -> None:
+    if n > MAX_SPLATS or needed > file_size * max_ratio:
+        raise InputError(f"{path}: the header claims {n:,} splats ({needed:,} bytes), more than a file of "
+                         f"{file_size:,} bytes can hold (or than this reader takes, {MAX_SPLATS:,}); the file is "
+                         f"corrupt")
+
+
+class _Inflater:
+    """The gzip members of an SPZ file, inflated a bounded piece at a time."""
+
+    def __init__(self, path, raw: bytes):
+        self.path, self.rest = path, raw
+        self.inflater = zlib.decompressobj(wbits=31)
+
+    def read(self, size: int) -> bytes:
+        """Up to ``size`` more bytes of the decompressed stream (fewer at its end)."""
+        pieces, wanted = [], size
+        try:
+            while wanted > 0:
+                if self.inflater.eof:  # a member ended; another may follow (concatenated gzip is valid)
+                    self.rest = self.inflater.unused_data
+                    if not self.rest:
+                        break
+                    self.inflater = zlib.decompressobj(wbits=31)
+                before = len(self.rest)
+                piece = self.inflater.decompress(self.rest, wanted)
+                self.rest = self.inflater.unconsumed_tail
+                if not piece and not self.inflater.eof and len(self.rest) == before:
+                    raise InputError(f"{self.path}: the gzip stream ends early; the file is truncated")
+                pieces.append(piece)
+                wanted -= len(piece)
+        except zlib.error as exc:
+            raise InputError(f"{self.path}: not an SPZ file (neither gzip nor an 'NGSP' header: {exc}); pass a "
+                             f"real .spz file or re-export it") from None
+        return b"".join(pieces)
 
 
 def _check_header(path, magic, version, degree, versions) -> None:
-    if magic != MAGIC:
+    if magic != SPZ_MAGIC:
         raise InputError(f"{path}: wrong magic number {magic:#010x} (SPZ files start with 'NGSP'); not an SPZ file")
     if version not in versions:
         raise InputError(f"{path}: SPZ version {version} is not supported (this reader knows 2, 3 and 4)")
@@ -226,6 +273,7 @@ def _read_v4(path: Path, raw: bytes) -> GaussianScene:
     magic, version, n, degree, fractional_bits, flags, num_streams, toc = struct.unpack("<IIIBBBBI", raw[:20])
     _check_header(path, magic, version, degree, (4,))
     sizes = [s for s in _stream_sizes(n, degree, 4) if s]
+    _check_count(path, n, sum(sizes), len(raw), ZSTD_MAX_RATIO)
     if num_streams != len(sizes) or toc < 32 or toc + 16 * num_streams > len(raw):
         raise InputError(f"{path}: the SPZ stream table does not match {n:,} splats of SH degree {degree}; "
                          f"the file is corrupt")
@@ -253,10 +301,10 @@ def _read_v4(path: Path, raw: bytes) -> GaussianScene:
     # An empty stream (SH at degree 0, everything when there are no splats) has no entry.
     filled = iter(streams)
     streams = [next(filled) if size else np.zeros(0, dtype=np.uint8) for size in _stream_sizes(n, degree, 4)]
-    return _decode(path, n, degree, fractional_bits, 4, streams)
+    return _scene_from_streams(path, n, degree, fractional_bits, 4, streams)
 
 
-def _decode(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianScene:
+def _scene_from_streams(path, n, degree, fractional_bits, rotation_bytes, streams) -> GaussianScene:
     positions, alphas, colors, scales, rotations, sh = (
         stream.reshape(n, width) for stream, width in zip(streams, _bytes_per_splat(degree, rotation_bytes)))
     coefficients = (degree + 1) ** 2

@@ -10,11 +10,11 @@ output projections, the pixel heads, the intrinsic head, the camera head, every
 LayerNorm and LayerScale stay float32: they are cheap, and they set the outputs'
 precision (poses, focal, Gaussian parameters) and the residual stream's.
 
-Why torch.ao's dynamic quantised Linear (fbgemm/x86 kernels) and not torchao: measured on
-torch 2.13 with torchao 0.18 on a 2-core AVX2 CPU, a 1024->4096->1024 MLP over 783 tokens
-took 208 ms in fp32, 106 ms with torch.ao's int8 Linear and 4.3 s with torchao's
-Int8DynamicActivationInt8WeightConfig, whose CPU path is only fast under torch.compile;
-torch._int_mm and oneDNN's qlinear were slower than fp32 there too. torch.ao's modules
+Why torch.ao's dynamic quantised Linear (fbgemm/x86 kernels) and not torchao: on an AVX2
+CPU with torch 2.13 and torchao 0.18, torch.ao's int8 Linear was the only int8 path that beat
+fp32 on the network's MLP shape; torchao's Int8DynamicActivationInt8WeightConfig is only
+fast under torch.compile, and torch._int_mm and oneDNN's qlinear were slower than fp32
+(docs/performance.md, "int8"). torch.ao's modules
 are deprecated (the quantised tensors they hold are to be removed in a future torch), so
 they are used here and nowhere else, their warnings are silenced here only, and torch is
 pinned (tools/requirements.txt): a torch upgrade that drops them breaks this one module,
@@ -88,7 +88,7 @@ def _torch_ao():
 def _int8_linear(linear: nn.Linear) -> nn.Module:
     DynamicLinear, per_channel_dynamic_qconfig = _torch_ao()
     # One scale per output channel: each row keeps its own resolution instead of the largest
-    # row's, at no cost in speed (measured: the same kernel time as one scale per tensor).
+    # row's; the fbgemm kernel is the same as for one scale per tensor.
     linear.qconfig = per_channel_dynamic_qconfig
     with torch.no_grad():
         return DynamicLinear.from_float(linear.float())

@@ -89,16 +89,16 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
                          f"got {render_mode!r}")
     if backend not in ("auto", "torch", "numba", "gsplat"):
         raise InputError(f"rasterize: backend must be 'auto', 'torch', 'numba' or 'gsplat', got {backend!r}")
-    if backend == "gsplat" and not (means.is_cuda and _gsplat_available()):
+    if backend == "gsplat" and not (means.is_cuda and _available("gsplat")):
         raise InputError("rasterize: backend 'gsplat' needs CUDA tensors and the gsplat package "
                          "(pip install gsplat); use backend='torch' or 'auto' otherwise")
     numba_fits = means.device.type == "cpu" and _all_float32(means, quats, scales, covars, opacities, colors,
                                                              viewmats, Ks, backgrounds)
-    if backend == "numba" and not (numba_fits and _numba_available()):
+    if backend == "numba" and not (numba_fits and _available("numba")):
         raise InputError("rasterize: backend 'numba' needs float32 CPU tensors and the numba package "
                          "(pip install numba); use backend='torch' or 'auto' otherwise")
     # Checking is_cuda first means a CPU call never looks for (let alone imports) gsplat.
-    use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and _gsplat_available())
+    use_gsplat = backend == "gsplat" or (backend == "auto" and means.is_cuda and _available("gsplat"))
     if use_gsplat:
         from .gsplat_backend import rasterize_gsplat
 
@@ -106,7 +106,7 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
                                 sh_degree, backgrounds, near_plane, far_plane, render_mode)
     if covars is None:
         covars = build_covariance(scales, quats)
-    if backend == "numba" or (backend == "auto" and numba_fits and _numba_available()):
+    if backend == "numba" or (backend == "auto" and numba_fits and _available("numba")):
         from .numba_rasterizer import rasterize_numba as rasterize_cpu
     else:
         from .torch_rasterizer import rasterize_torch as rasterize_cpu
@@ -118,16 +118,16 @@ def _all_float32(*tensors: Tensor | None) -> bool:
     return all(t is None or t.dtype == torch.float32 for t in tensors)
 
 
-def _numba_available() -> bool:
+def _available(backend: str) -> bool:
+    """Whether the optional package behind ``backend`` ("gsplat" or "numba") is installed; the
+    backend's module is imported only when this is asked."""
+    if backend == "gsplat":
+        from .gsplat_backend import gsplat_available
+
+        return gsplat_available()
     from .numba_rasterizer import numba_available
 
     return numba_available()
-
-
-def _gsplat_available() -> bool:
-    from .gsplat_backend import gsplat_available
-
-    return gsplat_available()
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
@@ -171,8 +171,10 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
         fail(f"backgrounds must be ({c}, {colors.shape[-1]}), got {tuple(backgrounds.shape)}")
 
 
-def render_preview(*args, **kwargs):
-    """See `yonosplat.render.preview.render_preview` (imported lazily)."""
-    from .preview import render_preview as _render_preview
+def __getattr__(name: str):
+    """`render_preview` comes from preview.py on first use (it loads Pillow)."""
+    if name == "render_preview":
+        from .preview import render_preview
 
-    return _render_preview(*args, **kwargs)
+        return render_preview
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

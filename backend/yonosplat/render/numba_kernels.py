@@ -454,7 +454,7 @@ def _nonzero_span(values, first, end):
 def _sum_terms(terms, first, end, out, row):
     """out[row, :6] = terms[:6, first:end].sum(1), added in any order, so that LLVM keeps a
     partial sum per SIMD lane. In float32: over at most 256 lanes that is well inside the
-    gradients' tolerance, and backward runs about 10 % faster than with float64 sums."""
+    gradients' tolerance, and lighter on the backward pass than float64 sums."""
     s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
     for p in range(first, end):
         s0 += terms[0, p]

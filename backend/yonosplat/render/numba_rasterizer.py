@@ -21,8 +21,6 @@ from .projection import ALPHA_MAX, Projected, camera_centres, project
 from .splatting import TRANSMITTANCE_MIN, composite, coverage_limit
 from .torch_rasterizer import rasterize_torch
 
-TILE = 16  # numba_kernels.TILE and MAX_TILE_LIST, repeated so that this module loads without numba
-MAX_TILE_LIST = 1 << 24
 
 
 @functools.cache
@@ -125,9 +123,11 @@ def composite_numba(means2d: Tensor, conics: Tensor, opacities: Tensor, features
     A tile whose list reaches MAX_TILE_LIST entries (tens of millions of Gaussians over one
     16x16 tile) is beyond the kernels' float32 entry counts: such a render goes to
     splatting.composite."""
+    from . import numba_kernels  # numba is imported when a render needs it
+
     num_cams, num_gauss = visible.shape
     tiles = _Tiles(means2d, cov2d, opacities, depths, visible, width, height)
-    if tiles.longest_list() >= MAX_TILE_LIST:
+    if tiles.longest_list() >= numba_kernels.MAX_TILE_LIST:
         return composite(means2d, conics, opacities, features, depths, visible, cov2d, width, height)
     inputs = (means2d, conics, opacities, features.expand(num_cams, num_gauss, -1))
     if tiles.gauss.shape[0] == 0:
@@ -154,7 +154,7 @@ class _Tiles:
         self.gauss, self.camera_starts, self.q_max, self.x0, self.x1, self.y0, self.y1 = numba_kernels.footprints(
             *arrays, width, height)
         self.num_cams, self.num_gauss, self.width, self.height = visible.shape[0], visible.shape[1], width, height
-        self.tiles_x, self.tiles_y = -(-width // TILE), -(-height // TILE)
+        self.tiles_x, self.tiles_y = -(-width // numba_kernels.TILE), -(-height // numba_kernels.TILE)
         self.offsets, self.entries = numba_kernels.bin_tiles(self.camera_starts, self.x0, self.x1, self.y0, self.y1,
                                                              self.num_cams, self.tiles_x, self.tiles_y)
 

@@ -1,4 +1,4 @@
-"""preview.png: a reconstruction rendered from its own input cameras, side by side."""
+"""preview.png: a reconstruction's scene rendered from its own input cameras, side by side."""
 
 from __future__ import annotations
 
@@ -13,15 +13,14 @@ from ..core.arrays import to_uint8
 from ..io.atomic import atomic_write
 
 
-def render_preview(reconstruction, path: str | os.PathLike, max_views: int = 3, tile_size: int = 256,
+def render_preview(scene, cameras, path: str | os.PathLike, max_views: int = 3, tile_size: int = 256,
                    background=(0.0, 0.0, 0.0)) -> Path:
-    """Render the first ``max_views`` input views of ``reconstruction`` (at most
+    """Render ``scene`` (a `GaussianScene`) from the first ``max_views`` of ``cameras`` (at most
     ``tile_size`` pixels on the longer side each), place them in a row and write a PNG.
 
     Returns the path written. Uses the CPU rasterizer (a preview must not need a GPU).
     """
-    rec = reconstruction
-    tiles = [render_view(rec, i, tile_size, background) for i in range(min(max_views, rec.num_views))]
+    tiles = [render_view(scene, cameras[i], tile_size, background) for i in range(min(max_views, len(cameras)))]
     height = max(t.shape[0] for t in tiles)
     canvas = np.zeros((height, sum(t.shape[1] for t in tiles), 3), dtype=np.uint8)
     x = 0
@@ -31,13 +30,13 @@ def render_preview(reconstruction, path: str | os.PathLike, max_views: int = 3, 
     return write_png(path, canvas)
 
 
-def render_view(rec, view: int, max_side: int, background=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """uint8 (H, W, 3) image of the reconstruction seen by input camera ``view``."""
+def render_view(scene, camera, max_side: int, background=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """uint8 (H, W, 3) image of ``scene`` seen by one camera, shrunk to at most ``max_side`` pixels a side."""
     from . import render
 
-    camera = rec.cameras[view].fit_within(max_side)
     with torch.no_grad():
-        colours = render(rec, camera, background=background, backend="auto", render_mode="RGB").colors
+        colours = render(scene, camera.fit_within(max_side), background=background, backend="auto",
+                         render_mode="RGB").colors
     return to_uint8(colours[0])
 
 

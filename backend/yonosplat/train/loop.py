@@ -27,7 +27,7 @@ from ..precision import parse_dtype
 from . import ddp
 from .losses import LossWeights
 from .mix_forcing import use_ground_truth_poses
-from .objective import compute_step
+from .objective import StepResult, compute_step
 from .optim import build_optimizer, set_learning_rate, split_parameters
 from .run_files import MetricsLog, plot_losses, save_image_grid
 from .schedule import gt_pose_probability, lr_factor
@@ -97,8 +97,8 @@ class TrainResult:
 BatchFactory = Callable[[TrainSettings, tuple[int, int], int, int, int], Iterator[dict]]
 
 
-def autocast_dtype(name: str, device: torch.device | None = None) -> torch.dtype | None:
-    """The autocast dtype for --dtype ``name`` (None: plain fp32); "auto" picks for ``device``.
+def training_dtype(name: str, device: torch.device | None = None) -> torch.dtype | None:
+    """The autocast dtype of training with --dtype ``name`` (None: plain fp32); "auto" picks for ``device``.
     int8 is an InputError: quantised layers have no gradients."""
     dtype = parse_dtype(name, device if device is not None else "cpu")
     if dtype == torch.int8:
@@ -109,7 +109,9 @@ def autocast_dtype(name: str, device: torch.device | None = None) -> torch.dtype
 
 def validate_settings(s: TrainSettings) -> None:
     """Reject impossible option combinations before anything is loaded."""
-    problems = []
+    problems = [f"--{f.name.replace('_', '-')} must be a finite number (got {getattr(s, f.name)})"
+                for f in dataclasses.fields(s)
+                if isinstance(getattr(s, f.name), float) and not math.isfinite(getattr(s, f.name))]
     if s.steps < 1:
         problems.append(f"--steps must be at least 1 (got {s.steps})")
     if s.stop_at is not None and not 1 <= s.stop_at <= s.steps:
@@ -143,7 +145,7 @@ def validate_settings(s: TrainSettings) -> None:
         problems.append(f"--t-end ({t_end}) must not come before --t-start ({t_start})")
     if not 0 <= s.gt_final <= 1:
         problems.append(f"--gt-final must lie in [0, 1] (got {s.gt_final})")
-    autocast_dtype(s.dtype)
+    training_dtype(s.dtype)
     if problems:
         raise InputError("; ".join(problems))
 
@@ -247,7 +249,7 @@ def train(s: TrainSettings, batches: BatchFactory | None = None, progress: bool 
     log = log or (lambda message: print(message, flush=True))
     main_log = log if ctx.is_main else (lambda message: None)
     try:
-        result = _train(s, ctx, device, batches, progress and ctx.is_main, cancel, main_log)
+        result = _run_training(s, ctx, device, batches, progress and ctx.is_main, cancel, main_log)
     except BaseException:
         ddp.destroy_process_group()  # no barrier: another rank may be gone
         raise
@@ -266,7 +268,76 @@ def _with_saved_data(s: TrainSettings) -> TrainSettings:
     return s
 
 
-def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
+def _run_training(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
+    return _loop(_set_up(s, ctx, device, batches, log), show_progress, cancel, log)
+
+
+# -- setting a run up --------------------------------------------------------------------
+
+@dataclass
+class _Run:
+    """What the step loop works on, built once by _set_up."""
+
+    s: TrainSettings
+    ctx: ddp.DistributedContext
+    device: torch.device
+    run_dir: Path
+    model: torch.nn.Module
+    net: torch.nn.Module  # the model, or its DistributedDataParallel wrapper
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator  # the loop's own draws (mix-forcing, intrinsics dropout)
+    start_step: int
+    end_step: int
+    stream: Iterator[dict]
+    val_batch: dict | None
+    weights: LossWeights
+    dtype: torch.dtype | None
+    params: list
+    lpips_model: torch.nn.Module | None
+    settings_record: dict
+    metrics: MetricsLog
+
+
+def _set_up(s, ctx, device, batches, log) -> _Run:
+    run_dir = _prepare_run_dir(s, ctx)
+    if batches is None:  # bad --data fails before anything is built
+        _check_data(s.data)
+    model, checkpoint_step = _model_to_train(s, run_dir, device, log)
+    optimizer = build_optimizer(model, s.lr, s.backbone_lr_mult, s.weight_decay)
+    # The loop's own draws (mix-forcing, intrinsics dropout) come from this generator, the same
+    # on all ranks; the data's draws are seeded by (seed, epoch, scene) in yonosplat.data; ranks
+    # differ only in the batches they read.
+    generator = torch.Generator().manual_seed(s.seed)
+    end_step = s.stop_at if s.stop_at is not None else s.steps
+    start_step = _resume_state(s, run_dir, optimizer, generator, checkpoint_step, end_step, log)
+
+    lpips_model, lpips_skip_reason = _lpips_for(s, device, log)
+    image_size = tuple(s.image_size or model.cfg.image_size)
+    settings_record = _settings_record(s, ctx, image_size, lpips_model, lpips_skip_reason)
+    metrics = MetricsLog.resume(run_dir / "metrics.jsonl", start_step) if s.resume else MetricsLog(run_dir / "metrics.jsonl")
+    if ctx.is_main:
+        with atomic_write(run_dir / "settings.json", "w") as handle:
+            json.dump(settings_record, handle, indent=2)
+
+    net = model
+    if ctx.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    stream = (batches or default_batches)(s, image_size, ctx.rank, ctx.world_size, start_step)
+    val_batch = None
+    if ctx.is_main and batches is None:
+        from .batches import validation_batch
+
+        val_batch = _to_device(validation_batch(s, image_size), device)
+    weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0,
+                          pose=s.pose_weight, depth=s.depth_weight)
+    params = [p for group in split_parameters(model) for p in group]
+    return _Run(s, ctx, device, run_dir, model, net, optimizer, generator, start_step, end_step, stream, val_batch,
+                weights, training_dtype(s.dtype, device), params, lpips_model, settings_record, metrics)
+
+
+def _prepare_run_dir(s: TrainSettings, ctx) -> Path:
+    """RUN/, made by rank 0 once the options allow it (every rank waits for it)."""
     run_dir = Path(s.out)
     if s.resume and not run_dir.is_dir():
         raise FileNotFoundError(f"--resume: run folder {run_dir} does not exist; start without --resume")
@@ -276,12 +347,19 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     if ctx.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     ddp.barrier(ctx)
+    return run_dir
 
-    if batches is None:  # bad --data fails before anything is built
-        from ..data.dataset import detect_layout
 
-        for folder in s.data:
-            detect_layout(folder, "train")
+def _check_data(folders: list[str]) -> None:
+    from ..data.dataset import detect_layout
+
+    for folder in folders:
+        detect_layout(folder, "train")
+
+
+def _model_to_train(s: TrainSettings, run_dir: Path, device: torch.device, log: Callable[[str], None]):
+    """The network on ``device`` in training mode, at --image-size, with --checkpointing and
+    --geometry-only applied. Returns (model, the step its checkpoint records or None)."""
     torch.manual_seed(s.seed)  # the same initial weights on every rank (DDP also broadcasts them)
     model, checkpoint_step = _build_model(s, run_dir, log)
     if s.image_size:  # the saved config records the resolution the network was trained at
@@ -299,135 +377,160 @@ def _train(s, ctx, device, batches, show_progress, cancel, log) -> TrainResult:
     if s.geometry_only:  # heads that no geometric loss reaches stay as they are (DDP needs them frozen)
         for parameter in model.parameters_unused_by_geometry(with_depth=s.depth_weight > 0):
             parameter.requires_grad_(False)
-    optimizer = build_optimizer(model, s.lr, s.backbone_lr_mult, s.weight_decay)
-    # The loop's own draws (mix-forcing, intrinsics dropout) come from this generator, the same
-    # on all ranks; the data's draws are seeded by (seed, epoch, scene) in yonosplat.data; ranks
-    # differ only in the batches they read.
-    generator = torch.Generator().manual_seed(s.seed)
+    return model, checkpoint_step
 
-    start_step = 0
-    end_step = s.stop_at if s.stop_at is not None else s.steps
-    if s.resume:
-        state = load_training_state(run_dir)
-        start_step = int(state["step"])
-        if checkpoint_step is not None and int(checkpoint_step) != start_step:
-            raise CheckpointError(
-                f"--resume: {run_dir} holds a model of step {checkpoint_step} but a training state of step "
-                f"{start_step} (a save was interrupted); delete the newer files or start a new run")
-        optimizer.load_state_dict(state["optimizer"])
-        restore_rng(state["rng"], generator)
-        if start_step >= end_step:
-            log(f"--resume: the run already reached step {start_step} (this invocation ends at {end_step}); "
-                "nothing to do")
 
-    lpips_model, lpips_skip_reason = _lpips_for(s, device, log)
-    model_cfg = model.cfg
-    image_size = tuple(s.image_size or model_cfg.image_size)
-    settings_record = {**asdict(s), "image_size": list(image_size), "world_size": ctx.world_size,
-                       "lpips_used": lpips_model is not None, "lpips_skip_reason": lpips_skip_reason,
-                       "mix_forcing": dict(zip(("t_start", "t_end"), s.resolved_mix_forcing()))}
-    metrics = MetricsLog.resume(run_dir / "metrics.jsonl", start_step) if s.resume else MetricsLog(run_dir / "metrics.jsonl")
-    if ctx.is_main:
-        with atomic_write(run_dir / "settings.json", "w") as handle:
-            json.dump(settings_record, handle, indent=2)
+def _resume_state(s: TrainSettings, run_dir: Path, optimizer, generator, checkpoint_step, end_step: int,
+                  log: Callable[[str], None]) -> int:
+    """With --resume, the optimizer and generator state of RUN/training_state.pt; returns the
+    step to start from (0 for a new run)."""
+    if not s.resume:
+        return 0
+    state = load_training_state(run_dir)
+    start_step = int(state["step"])
+    if checkpoint_step is not None and int(checkpoint_step) != start_step:
+        raise CheckpointError(
+            f"--resume: {run_dir} holds a model of step {checkpoint_step} but a training state of step "
+            f"{start_step} (a save was interrupted); delete the newer files or start a new run")
+    optimizer.load_state_dict(state["optimizer"])
+    restore_rng(state["rng"], generator)
+    if start_step >= end_step:
+        log(f"--resume: the run already reached step {start_step} (this invocation ends at {end_step}); "
+            "nothing to do")
+    return start_step
 
-    net = model
-    if ctx.enabled:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
-    stream = (batches or default_batches)(s, image_size, ctx.rank, ctx.world_size, start_step)
-    val_batch = _to_device(validation_batch(s, image_size), device) if ctx.is_main and batches is None else None
-    weights = LossWeights(lpips=LossWeights.lpips if lpips_model is not None else 0.0,
-                          pose=s.pose_weight, depth=s.depth_weight)
-    dtype = autocast_dtype(s.dtype, device)
-    t_start, t_end = s.resolved_mix_forcing()
-    params = [p for group in split_parameters(model) for p in group]
 
+def _settings_record(s: TrainSettings, ctx, image_size, lpips_model, lpips_skip_reason) -> dict:
+    """RUN/settings.json: the options as run, with what was decided from them."""
+    return {**asdict(s), "image_size": list(image_size), "world_size": ctx.world_size,
+            "lpips_used": lpips_model is not None, "lpips_skip_reason": lpips_skip_reason,
+            "mix_forcing": dict(zip(("t_start", "t_end"), s.resolved_mix_forcing()))}
+
+
+# -- the loop ----------------------------------------------------------------------------
+
+@dataclass
+class _Tally:
+    """What the loop counts: the values since the last log row, and this invocation's
+    steps, examples and scenes (for ddp.json)."""
+
+    run_start: float
+    window_start: float
+    window: dict[str, list[float]] = field(default_factory=dict)
+    steps: int = 0
+    examples: int = 0
+    keys: list[str] = field(default_factory=list)  # the scenes this rank trained on (first 100)
+    skipped: int = 0
+    last_row: dict = field(default_factory=dict)
+    warned_no_depth: bool = False
+
+
+@dataclass
+class _StepOutcome:
+    batch: dict
+    result: StepResult
+    p_gt: float
+    use_gt: bool
+    grad_norm: float
+
+
+def _loop(run: _Run, show_progress: bool, cancel, log: Callable[[str], None]) -> TrainResult:
     bar = None
     if show_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=end_step, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
-    window: dict[str, list[float]] = {}
-    steps_done_here = 0
-    examples_here = 0
-    keys_here: list[str] = []  # the scenes this rank trained on (first 100), for ddp.json
-    skipped = 0
-    run_start = time.perf_counter()
-    window_start = run_start
-    step = start_step
-    last_row: dict = {}
-    warned_no_depth = False
+        bar = tqdm(total=run.end_step, initial=run.start_step, desc="train", unit="step", dynamic_ncols=True)
+    now = time.perf_counter()
+    tally = _Tally(run_start=now, window_start=now)
+    step = run.start_step
     try:
-        while step < end_step:
+        while step < run.end_step:
             if cancel is not None and cancel.is_set():
                 raise Cancelled(f"training cancelled at step {step}")
-            batch = _to_device(next(stream), device)
-            if s.depth_weight > 0 and "depth" not in batch["context"] and not warned_no_depth:
-                warned_no_depth = True
-                log(f"--depth-weight {s.depth_weight}: step {step + 1} has no depth maps (only synthetic data "
-                    "carries them); the point-map loss is left out wherever depth is missing")
-            if val_batch is None and ctx.is_main:
-                val_batch = batch  # batches from elsewhere: watch the first one improve
-            p_gt = gt_pose_probability(step, t_start, t_end, s.gt_final)
-            use_gt = use_ground_truth_poses(p_gt, generator)
-            give_k = not use_ground_truth_poses(s.intrinsics_dropout, generator)
-            set_learning_rate(optimizer, lr_factor(step, s.steps, s.warmup))
-
-            result = compute_step(net, batch, use_gt, weights, lpips_model, dtype, give_k,
-                                  render=not s.geometry_only)
-            finite = torch.tensor([1.0 if math.isfinite(float(result.loss.detach())) else 0.0], device=device)
-            if ctx.enabled:
-                torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
-            optimizer.zero_grad(set_to_none=True)
-            if finite.item() > 0:
-                result.loss.backward()
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, s.clip if s.clip > 0 else float("inf")))
-                optimizer.step()
-            else:  # a NaN/inf on any rank: every rank skips, so the weights stay identical
-                skipped += 1
-                grad_norm = float("nan")
-                log(f"step {step + 1}: non-finite loss, step skipped")
+            done = _optimise(run, tally, step, log)
             step += 1
-            steps_done_here += 1
-            examples_here += int(batch["context"]["image"].shape[0])
-            keys_here.extend(list(batch.get("key") or [])[: max(0, 100 - len(keys_here))])
-
-            for key, value in {"loss": float(result.loss.detach()), **result.parts, "grad_norm": grad_norm,
-                               "used_gt_poses": float(use_gt)}.items():
-                window.setdefault(key, []).append(value)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}",
-                                rot=f"{math.degrees(result.parts['pose_rot_rad']):.1f}deg")
-
-            is_last = step == end_step
-            if (s.log_every and step % s.log_every == 0) or is_last:
-                means = {k: _nanmean(v) for k, v in window.items()}
-                means = ddp.average_scalars(means, ctx, device)
-                now = time.perf_counter()
-                row = {"step": step, **means, "lr": optimizer.param_groups[0]["lr"], "p_gt": p_gt,
-                       "seconds": now - window_start, "steps_in_row": len(window["loss"]),
-                       "elapsed": now - run_start, "skipped": skipped, "lpips_used": lpips_model is not None}
-                window, window_start = {}, now
-                last_row = row
-                if ctx.is_main:
-                    metrics.append(row)
-            if ctx.is_main and ((s.val_every and step % s.val_every == 0) or is_last):
-                metrics.append(_validate(model, val_batch, step, run_dir, dtype))
-            if (s.save_every and step % s.save_every == 0) or is_last:
-                _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
+            _tally_step(tally, done, bar)
+            is_last = step == run.end_step
+            if (run.s.log_every and step % run.s.log_every == 0) or is_last:
+                _log_row(run, tally, step, done.p_gt)
+            if run.ctx.is_main and ((run.s.val_every and step % run.s.val_every == 0) or is_last):
+                run.metrics.append(_validation_row(run.model, run.val_batch, step, run.run_dir, run.dtype))
+            if (run.s.save_every and step % run.s.save_every == 0) or is_last:
+                _save_all(run, step)
     except (KeyboardInterrupt, Cancelled):
-        if step > start_step:  # keep what was learned so --resume continues from here
-            _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx)
-            log(f"stopped at step {step}; state saved in {run_dir} (continue with --resume)")
+        if step > run.start_step:  # keep what was learned so --resume continues from here
+            _save_all(run, step)
+            log(f"stopped at step {step}; state saved in {run.run_dir} (continue with --resume)")
         raise
     finally:
         if bar is not None:
             bar.close()
 
-    _write_ddp_record(model, run_dir, ctx, device, steps_done_here, examples_here, keys_here, start_step, step)
-    return TrainResult(run_dir, start_step, step, last_row, time.perf_counter() - run_start)
+    _write_ddp_record(run, tally, step)
+    return TrainResult(run.run_dir, run.start_step, step, tally.last_row, time.perf_counter() - tally.run_start)
+
+
+def _optimise(run: _Run, tally: _Tally, step: int, log: Callable[[str], None]) -> _StepOutcome:
+    """One optimiser step on this rank's next batch (skipped on every rank when any rank's
+    loss is not finite, so the weights stay identical)."""
+    s = run.s
+    batch = _to_device(next(run.stream), run.device)
+    if s.depth_weight > 0 and "depth" not in batch["context"] and not tally.warned_no_depth:
+        tally.warned_no_depth = True
+        log(f"--depth-weight {s.depth_weight}: step {step + 1} has no depth maps (only synthetic data "
+            "carries them); the point-map loss is left out wherever depth is missing")
+    if run.val_batch is None and run.ctx.is_main:
+        run.val_batch = batch  # batches from elsewhere: watch the first one improve
+    t_start, t_end = s.resolved_mix_forcing()
+    p_gt = gt_pose_probability(step, t_start, t_end, s.gt_final)
+    use_gt = use_ground_truth_poses(p_gt, run.generator)
+    give_k = not use_ground_truth_poses(s.intrinsics_dropout, run.generator)
+    set_learning_rate(run.optimizer, lr_factor(step, s.steps, s.warmup))
+
+    result = compute_step(run.net, batch, use_gt, run.weights, run.lpips_model, run.dtype, give_k,
+                          render=not s.geometry_only)
+    finite = torch.tensor([1.0 if math.isfinite(float(result.loss.detach())) else 0.0], device=run.device)
+    if run.ctx.enabled:
+        torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+    run.optimizer.zero_grad(set_to_none=True)
+    if finite.item() > 0:
+        result.loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(run.params, s.clip if s.clip > 0 else float("inf")))
+        run.optimizer.step()
+    else:
+        tally.skipped += 1
+        grad_norm = float("nan")
+        log(f"step {step + 1}: non-finite loss, step skipped")
+    return _StepOutcome(batch, result, p_gt, use_gt, grad_norm)
+
+
+def _tally_step(tally: _Tally, done: _StepOutcome, bar) -> None:
+    """Add a finished step to the tally and the progress bar."""
+    tally.steps += 1
+    tally.examples += int(done.batch["context"]["image"].shape[0])
+    tally.keys.extend(list(done.batch.get("key") or [])[: max(0, 100 - len(tally.keys))])
+    result = done.result
+    for key, value in {"loss": float(result.loss.detach()), **result.parts, "grad_norm": done.grad_norm,
+                       "used_gt_poses": float(done.use_gt)}.items():
+        tally.window.setdefault(key, []).append(value)
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(result.loss.detach()):.4f}", psnr=f"{result.parts['psnr']:.1f}",
+                        rot=f"{math.degrees(result.parts['pose_rot_rad']):.1f}deg")
+
+
+def _log_row(run: _Run, tally: _Tally, step: int, p_gt: float) -> None:
+    """A metrics row of the window's means over all ranks (a collective: every rank calls it)."""
+    means = {k: _nanmean(v) for k, v in tally.window.items()}
+    means = ddp.average_scalars(means, run.ctx, run.device)
+    now = time.perf_counter()
+    row = {"step": step, **means, "lr": run.optimizer.param_groups[0]["lr"], "p_gt": p_gt,
+           "seconds": now - tally.window_start, "steps_in_row": len(tally.window["loss"]),
+           "elapsed": now - tally.run_start, "skipped": tally.skipped, "lpips_used": run.lpips_model is not None}
+    tally.window, tally.window_start = {}, now
+    tally.last_row = row
+    if run.ctx.is_main:
+        run.metrics.append(row)
 
 
 def _nanmean(values: list[float]) -> float:
@@ -447,7 +550,7 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 @torch.no_grad()
-def _validate(model, batch, step, run_dir, dtype) -> dict:
+def _validation_row(model, batch, step, run_dir, dtype) -> dict:
     """Render the fixed batch with ground-truth poses and with predicted poses (rank 0
     only, on the bare module: no collective runs); save the grid
     (context | target GT | render with GT poses) of its first scene."""
@@ -464,30 +567,31 @@ def _validate(model, batch, step, run_dir, dtype) -> dict:
     return row
 
 
-def _save_all(model, optimizer, generator, run_dir, step, s, settings_record, metrics, ctx) -> None:
+def _save_all(run: _Run, step: int) -> None:
     """Model first, then the state naming its step: a crash in between leaves a model that is
     newer than the state, which --resume detects through the step in the model's metadata."""
-    if ctx.is_main:
-        _save_model(model, run_dir, step, s)
-        save_training_state(run_dir, step, optimizer, generator, settings_record)
-        plot_losses([r for r in metrics.rows if "loss" in r], run_dir / "loss.png")
-    ddp.barrier(ctx)
+    if run.ctx.is_main:
+        _save_model(run.model, run.run_dir, step, run.s)
+        save_training_state(run.run_dir, step, run.optimizer, run.generator, run.settings_record)
+        plot_losses([r for r in run.metrics.rows if "loss" in r], run.run_dir / "loss.png")
+    ddp.barrier(run.ctx)
 
 
-def _write_ddp_record(model, run_dir, ctx, device, steps_here, examples_here, keys_here, start_step, final_step) -> None:
+def _write_ddp_record(run: _Run, tally: _Tally, final_step: int) -> None:
     """RUN/ddp.json: what each rank did (gathered to rank 0) and a checksum of each rank's
     weights -- equal checksums show that the ranks' gradients were averaged."""
-    mine = {"rank": ctx.rank, "steps": steps_here, "examples": examples_here, "scene_keys": keys_here,
-            "weight_checksum": float(sum(p.detach().double().sum() for p in model.parameters()))}
+    ctx = run.ctx
+    mine = {"rank": ctx.rank, "steps": tally.steps, "examples": tally.examples, "scene_keys": tally.keys,
+            "weight_checksum": float(sum(p.detach().double().sum() for p in run.model.parameters()))}
     if ctx.enabled:
         gathered: list = [None] * ctx.world_size
         torch.distributed.all_gather_object(gathered, mine)
     else:
         gathered = [mine]
     if ctx.is_main:
-        record = {"world_size": ctx.world_size, "start_step": start_step, "final_step": final_step,
+        record = {"world_size": ctx.world_size, "start_step": run.start_step, "final_step": final_step,
                   "backend": torch.distributed.get_backend() if ctx.enabled else None, "ranks": gathered}
-        with atomic_write(run_dir / "ddp.json", "w") as handle:
+        with atomic_write(run.run_dir / "ddp.json", "w") as handle:
             json.dump(record, handle, indent=2)
 
 
@@ -495,9 +599,3 @@ def default_batches(s: TrainSettings, image_size, rank: int, world_size: int, st
     from .batches import batches_from_folders
 
     return batches_from_folders(s, image_size, rank, world_size, start_step)
-
-
-def validation_batch(s: TrainSettings, image_size) -> dict:
-    from .batches import validation_batch as fixed_batch
-
-    return fixed_batch(s, image_size)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..core.arrays import to_uint8
 from ..io.atomic import atomic_write
 
 
@@ -49,10 +50,14 @@ class MetricsLog:
 
 
 def plot_losses(rows: list[dict], path: Path) -> None:
-    """Loss and its parts against step, log-scaled, written as a PNG."""
+    """Loss and its parts against step, log-scaled, written as a PNG; without matplotlib (an
+    optional dependency: the 'plot' extra) there is no plot, and metrics.jsonl holds the numbers."""
     if not rows:
         return
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        return
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -75,15 +80,10 @@ def plot_losses(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def _to_uint8(images) -> np.ndarray:
-    """(N, 3, H, W) float tensor/array in [0, 1] -> (N, H, W, 3) uint8."""
-    array = images.detach().float().clamp(0, 1).cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
-    return (np.clip(array, 0, 1).transpose(0, 2, 3, 1) * 255 + 0.5).astype(np.uint8)
-
-
 def save_image_grid(context, targets, renders, path: Path, gap: int = 2) -> None:
-    """Three rows -- context views | ground-truth targets | renders -- as one PNG."""
-    rows = [_to_uint8(context), _to_uint8(targets), _to_uint8(renders)]
+    """Three rows -- context views | ground-truth targets | renders, each (N, 3, H, W) in [0, 1] --
+    as one PNG."""
+    rows = [to_uint8(images).transpose(0, 2, 3, 1) for images in (context, targets, renders)]  # (N, H, W, 3)
     height, width = rows[0].shape[1:3]
     columns = max(len(r) for r in rows)
     canvas = np.full((3 * height + 2 * gap, columns * width + (columns - 1) * gap, 3), 255, np.uint8)

@@ -6,7 +6,7 @@ that connects stdin/stdout, such as ``["ssh", "gpu-box", "/opt/venv/bin/yonospla
 
     with WorkerClient(argv) as client:             # starts the worker and handshakes
         print(client.info["device"])
-        scene = client.reconstruct([("a.jpg", data_a), ("b.jpg", data_b)], progress=cb, cancel=event)
+        recon = client.reconstruct([("a.jpg", data_a), ("b.jpg", data_b)], progress=cb, cancel=event)
 
 Faults become WorkerError subclasses that name the command: it fails to start, dies,
 stays silent longer than ``timeout`` (the worker sends a heartbeat every second while
@@ -307,12 +307,12 @@ class WorkerClient:
             fields = {"id": request_id, "names": names, "options": dict(options or {})}
             conn.send(Message(protocol.RECONSTRUCT, fields, arrays, blobs))
             reply = self._wait_for(protocol.RESULT, request_id, "the reconstruction", self.timeout, progress, cancel)
-            scene = protocol.message_to_reconstruction(reply)
-            scene.info.setdefault("worker", self.command)
-            return scene
+            recon = protocol.message_to_reconstruction(reply)
+            recon.info.setdefault("worker", self.command)
+            return recon
 
     def close(self) -> None:
-        """Ask the worker to exit (kill it if it does not within 2 s)."""
+        """Ask the worker to exit (killed if it has not exited within ``shutdown``'s wait)."""
         conn, self._conn = self._conn, None
         if conn is not None:
             conn.shutdown()
@@ -418,7 +418,8 @@ class WorkerClient:
             message: Message = item
             if message.type == protocol.HEARTBEAT:
                 continue
-            if request_id is not None and message.get("id") != request_id:
+            fatal = message.type == protocol.ERROR and message.get("fatal")
+            if request_id is not None and message.get("id") != request_id and not fatal:
                 continue  # a late reply to an earlier request that was abandoned (cancelled)
             if message.type == protocol.PROGRESS:
                 if progress is not None:

@@ -33,7 +33,8 @@ from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
-from ..errors import YoNoSplatError
+from ..core import Cameras, GaussianScene
+from ..errors import InputError, YoNoSplatError
 from ..reconstruction import Reconstruction
 
 MAGIC = b"YNSW"
@@ -43,10 +44,15 @@ _FIXED = struct.Struct("<4sHHII")
 FIXED_HEADER_SIZE = _FIXED.size  # 16
 _SIZE = struct.Struct("<Q")
 
-# Sanity limits: a corrupt length field must give an error, not a 40 GB allocation.
-MAX_JSON_BYTES = 64 << 20
+# Limits, checked from the frame header before anything is read: a corrupt or hostile
+# length field gets an error, not an allocation. The largest real payloads are a result's
+# arrays (a few hundred MB for 32 views) and encoded images.
+MAX_JSON_BYTES = 16 << 20
 MAX_PAYLOADS = 4096
-MAX_PAYLOAD_BYTES = 1 << 40
+MAX_PAYLOAD_BYTES = 4 << 30
+MAX_FRAME_BYTES = 16 << 30
+FIRST_ALLOCATION = 64 << 20  # larger buffers grow as their bytes arrive
+ARRAY_KINDS = "biuf"  # bool, signed and unsigned integers, floats
 CHUNK_BYTES = 1 << 20  # reads and writes go in pieces so watchdogs see progress
 
 # Message types.
@@ -68,7 +74,18 @@ class WorkerError(YoNoSplatError):
 
 
 class ProtocolError(WorkerError):
-    """Bytes that are not a valid frame of this protocol (garbage, truncation, bad JSON)."""
+    """Bytes that are not a valid frame of this protocol (garbage, truncation, bad JSON).
+
+    ``request_id``: the id of the request the frame carried, when it could be read."""
+
+    def __init__(self, message: str, request_id: Any = None):
+        super().__init__(message)
+        self.request_id = request_id
+
+
+class MalformedMessage(ProtocolError):
+    """A frame that arrived whole but whose header or array descriptions are invalid; the
+    stream is still in step, so the reader can answer it and go on."""
 
 
 class ProtocolVersionError(ProtocolError):
@@ -107,7 +124,7 @@ def _little_endian(array: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(array)
 
 
-def _dtype_name(dtype: np.dtype) -> str:
+def _wire_dtype(dtype: np.dtype) -> str:
     # "<f4", "|u1": the byte order is explicit so the reader never guesses.
     return dtype.newbyteorder("<").str if dtype.itemsize > 1 else dtype.str
 
@@ -120,7 +137,7 @@ def encode_message(message: Message) -> tuple[bytes, list[memoryview]]:
     arrays_meta = {}
     for name, array in message.arrays.items():
         array = _little_endian(array)
-        arrays_meta[name] = {"dtype": _dtype_name(array.dtype), "shape": list(array.shape), "payload": len(payloads)}
+        arrays_meta[name] = {"dtype": _wire_dtype(array.dtype), "shape": list(array.shape), "payload": len(payloads)}
         payloads.append(memoryview(array.reshape(-1)).cast("B") if array.size else memoryview(b""))
     if arrays_meta:
         header["arrays"] = arrays_meta
@@ -162,16 +179,22 @@ def write_message(stream: BinaryIO, message: Message, on_progress: Callable[[], 
 
 
 def _read_exact(stream: BinaryIO, size: int, what: str, on_progress: Callable[[], None] | None) -> bytearray:
-    buffer = bytearray(size)
+    # The buffer grows with the bytes that really arrive: a size field that lies costs no memory.
+    buffer = bytearray(min(size, FIRST_ALLOCATION))
     view = memoryview(buffer)
     got = 0
     while got < size:
-        n = stream.readinto(view[got : min(size, got + CHUNK_BYTES)])
+        if got == len(buffer):
+            view.release()
+            buffer += bytes(min(len(buffer), size - len(buffer)))
+            view = memoryview(buffer)
+        n = stream.readinto(view[got : min(len(buffer), got + CHUNK_BYTES)])
         if not n:
             raise ProtocolError(f"stream ended in the middle of {what} ({got} of {size} bytes)")
         got += n
         if on_progress is not None:
             on_progress()
+    view.release()
     return buffer
 
 
@@ -179,10 +202,26 @@ def _describe(data: bytes) -> str:
     return repr(bytes(data[:64]))
 
 
+def _parse_header(text: bytearray) -> tuple[dict | None, str | None]:
+    """(header, None) or (None, what is wrong with it)."""
+    try:
+        header = json.loads(text.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        return None, f"frame header is not valid JSON ({reason}): {_describe(text)}"
+    if not isinstance(header, dict) or not isinstance(header.get("type"), str):
+        return None, f"frame header must be a JSON object with a 'type' string, got {_describe(text)}"
+    return header, None
+
+
 def read_message(stream: BinaryIO, on_progress: Callable[[], None] | None = None) -> Message | None:
     """Read one frame; None at a clean end of stream (before any byte of a frame).
 
-    Raises ProtocolVersionError for another version, ProtocolError for anything malformed.
+    Raises ProtocolVersionError for another version, MalformedMessage for a whole frame
+    whose header or array descriptions are wrong (the stream is still in step: the reader
+    may answer and go on), and ProtocolError for anything that leaves the stream out of
+    step (garbage, truncation, sizes beyond the limits, which are refused before any
+    payload byte is read or allocated).
     """
     first = stream.read(FIXED_HEADER_SIZE)
     if not first:
@@ -201,62 +240,75 @@ def read_message(stream: BinaryIO, on_progress: Callable[[], None] | None = None
     if version != PROTOCOL_VERSION:
         raise ProtocolVersionError(version, PROTOCOL_VERSION)
     if json_size > MAX_JSON_BYTES or count > MAX_PAYLOADS:
-        raise ProtocolError(f"frame header announces {json_size} JSON bytes and {count} payloads: corrupt")
+        raise ProtocolError(f"frame header announces {json_size} JSON bytes and {count} payloads (limits "
+                            f"{MAX_JSON_BYTES} and {MAX_PAYLOADS}): corrupt")
     text = _read_exact(stream, json_size, "a JSON header", on_progress)
-    try:
-        header = json.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ProtocolError(f"frame header is not valid JSON ({exc}): {_describe(text)}") from None
-    if not isinstance(header, dict) or not isinstance(header.get("type"), str):
-        raise ProtocolError(f"frame header must be a JSON object with a 'type' string, got {_describe(text)}")
+    header, problem = _parse_header(text)
+    request_id = header.get("id") if header is not None else None
     table = _read_exact(stream, count * _SIZE.size, "the payload size table", on_progress)
     sizes = [_SIZE.unpack_from(table, i * _SIZE.size)[0] for i in range(count)]
-    if any(size > MAX_PAYLOAD_BYTES for size in sizes):
-        raise ProtocolError(f"frame announces a payload of {max(sizes)} bytes: corrupt")
+    if any(size > MAX_PAYLOAD_BYTES for size in sizes) or sum(sizes) > MAX_FRAME_BYTES:
+        raise ProtocolError(f"frame announces payloads of {max(sizes)} bytes ({sum(sizes)} in all), beyond the "
+                            f"limits of {MAX_PAYLOAD_BYTES} a payload and {MAX_FRAME_BYTES} a frame: refused",
+                            request_id=request_id)
     payloads = [_read_exact(stream, size, f"payload {i}", on_progress) for i, size in enumerate(sizes)]
-    return _decode(header, payloads)
+    if header is None:
+        raise MalformedMessage(problem)
+    return _message_from_frame(header, payloads)
 
 
-def _decode(header: dict, payloads: list[bytearray]) -> Message:
+def _payload(payloads: list[bytearray], index: Any, what: str) -> bytearray:
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(payloads):
+        held = f"payloads 0 to {len(payloads) - 1}" if payloads else "no payloads"
+        raise ValueError(f"{what} names payload {index!r}, but the frame has {held}")
+    return payloads[index]
+
+
+def _message_from_frame(header: dict, payloads: list[bytearray]) -> Message:
     kind = header.pop("type")
+    request_id = header.get("id")
     arrays = {}
     try:
-        for name, meta in header.pop("arrays", {}).items():
+        described = header.pop("arrays", {})
+        if not isinstance(described, dict):
+            raise ValueError(f"'arrays' must be an object of name: description, got {type(described).__name__}")
+        for name, meta in described.items():
+            if not isinstance(meta, dict):
+                raise ValueError(f"array {name!r}: its description must be an object")
             dtype = np.dtype(meta["dtype"])
-            shape = tuple(int(s) for s in meta["shape"])
-            data = payloads[meta["payload"]]
-            if dtype.hasobject or len(data) != dtype.itemsize * int(np.prod(shape, dtype=np.int64)):
-                raise ProtocolError(f"array {name!r}: {len(data)} bytes do not hold {dtype} {shape}")
+            if dtype.kind not in ARRAY_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+                raise ValueError(f"array {name!r}: dtype {dtype} is not a plain number type")
+            shape = meta["shape"]
+            if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                      for s in shape):
+                raise ValueError(f"array {name!r}: shape {shape!r} is not a list of sizes >= 0")
+            data = _payload(payloads, meta["payload"], f"array {name!r}")
+            if len(data) != dtype.itemsize * int(np.prod(shape, dtype=object)):
+                raise ValueError(f"array {name!r}: {len(data)} bytes do not hold {dtype} {tuple(shape)}")
             # Frombuffer on a bytearray: writable, no copy. Native byte order for the caller.
             array = np.frombuffer(data, dtype=dtype).reshape(shape)
             arrays[name] = array if dtype.isnative else array.astype(dtype.newbyteorder("="))
-        blobs = [bytes(payloads[i]) for i in header.pop("blobs", [])]
+        listed = header.pop("blobs", [])
+        if not isinstance(listed, list):
+            raise ValueError(f"'blobs' must be a list of payload indices, got {type(listed).__name__}")
+        blobs = [bytes(_payload(payloads, i, "a blob")) for i in listed]
     except (KeyError, TypeError, IndexError, ValueError) as exc:
-        if isinstance(exc, ProtocolError):
-            raise
-        raise ProtocolError(f"malformed array or blob description in a {kind!r} frame: {exc}") from None
+        raise MalformedMessage(f"malformed array or blob description in a {kind!r} frame: {exc}",
+                               request_id=request_id) from None
     return Message(kind, header, arrays, blobs)
 
 
 # --------------------------------------------------------------------------- reconstructions
 
-_ARRAY_FIELDS = (
-    "means",
-    "scales",
-    "rotations",
-    "opacities",
-    "sh",
-    "view_index",
-    "c2w",
-    "intrinsics",
-    "image_sizes",
-    "predicted_focal",
-    "model_intrinsics",
-)
+_SCENE_FIELDS = GaussianScene.PER_GAUSSIAN  # means, scales, rotations, opacities, sh
+_CAMERA_FIELDS = ("c2w", "intrinsics", "image_sizes")  # the wire's names for the Cameras' c2w, K and sizes
+_ARRAY_FIELDS = _SCENE_FIELDS + ("view_index",) + _CAMERA_FIELDS + ("predicted_focal", "model_intrinsics")
 
 
 def reconstruction_to_message(rec: Reconstruction, request_id: Any, include_images: bool = True) -> Message:
-    arrays = {name: getattr(rec, name) for name in _ARRAY_FIELDS}
+    arrays = {name: getattr(rec.scene, name) for name in _SCENE_FIELDS}
+    arrays.update(view_index=rec.view_index, c2w=rec.c2w, intrinsics=rec.intrinsics, image_sizes=rec.image_sizes,
+                  predicted_focal=rec.predicted_focal, model_intrinsics=rec.model_intrinsics)
     if include_images and rec.images is not None:
         arrays["images"] = rec.images
     fields = {
@@ -274,13 +326,23 @@ def message_to_reconstruction(message: Message) -> Reconstruction:
     missing = [name for name in _ARRAY_FIELDS if name not in message.arrays]
     if missing:
         raise ProtocolError(f"result message lacks the arrays {missing}")
+    arrays = message.arrays
     width, height = message.get("model_size", (0, 0))
-    return Reconstruction(
-        **{name: message.arrays[name] for name in _ARRAY_FIELDS},
-        model_size=(int(width), int(height)),
-        images=message.arrays.get("images"),
-        sources=list(message.get("sources", [])),
-        poses_given=bool(message.get("poses_given", False)),
-        intrinsics_given=bool(message.get("intrinsics_given", False)),
-        info=dict(message.get("info") or {}),
-    )
+    sources = [str(name) for name in message.get("sources", [])]
+    try:
+        cameras = Cameras(arrays["c2w"], arrays["intrinsics"], arrays["image_sizes"],
+                          sources if len(sources) == len(arrays["c2w"]) else [])
+        return Reconstruction(
+            scene=GaussianScene(**{name: arrays[name] for name in _SCENE_FIELDS}),
+            cameras=cameras,
+            view_index=arrays["view_index"],
+            predicted_focal=arrays["predicted_focal"],
+            model_intrinsics=arrays["model_intrinsics"],
+            model_size=(int(width), int(height)),
+            images=arrays.get("images"),
+            poses_given=bool(message.get("poses_given", False)),
+            intrinsics_given=bool(message.get("intrinsics_given", False)),
+            info=dict(message.get("info") or {}),
+        )
+    except InputError as exc:
+        raise ProtocolError(f"result message: {exc}") from None

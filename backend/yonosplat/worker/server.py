@@ -25,8 +25,9 @@ from typing import Any, BinaryIO, Callable
 from .. import __version__
 from ..errors import Cancelled, CheckpointError, InputError, YoNoSplatError
 from ..io.images import load_image_bytes
+from ..options import RANGES
 from . import protocol
-from .protocol import Message, ProtocolError, ProtocolVersionError
+from .protocol import MalformedMessage, Message, ProtocolError, ProtocolVersionError
 
 # Options of a reconstruct request, passed on to yonosplat.reconstruct (plus our own).
 RECONSTRUCT_OPTIONS = {"prune_threshold", "dtype", "include_images"}
@@ -114,11 +115,19 @@ class WorkerServer:
                 self._log(f"stopping: {refusal}")
                 self._send_error(None, refusal, fatal=True)
                 return 3
-            except ProtocolError as exc:
+            except MalformedMessage as exc:  # the whole frame was read: answer it and go on
+                self._log(f"refused a frame: {exc}")
+                self._send_error(exc.request_id, exc)
+                continue
+            except ProtocolError as exc:  # the stream is out of step: nothing after this can be read
                 self._log(f"stopping: {exc}")
-                self._send_error(None, exc, fatal=True)
+                self._send_error(exc.request_id, exc, fatal=True)
                 return 3
-            if message is None:  # the client closed our input: it is gone
+            except OSError as exc:  # our input broke under us: the client is gone
+                self._log(f"stopping: cannot read requests ({exc})")
+                return 0
+            if message is None:  # the client closed our input: answer what it asked last, then stop
+                self._finish_last_job()
                 return 0
             if message.type == protocol.SHUTDOWN:
                 self._send(Message(protocol.BYE, {"id": message.get("id")}))
@@ -131,9 +140,23 @@ class WorkerServer:
                 continue
             handler = {protocol.HANDSHAKE: self._handshake, protocol.RECONSTRUCT: self._reconstruct}.get(message.type)
             if handler is None:
-                self._send_error(message.get("id"), InputError(f"unknown request type {message.type!r}"))
+                known = ", ".join((protocol.HANDSHAKE, protocol.RECONSTRUCT, protocol.CANCEL, protocol.SHUTDOWN))
+                self._send_error(message.get("id"), MalformedMessage(
+                    f"unknown request type {message.type!r}; a worker answers {known}"))
                 continue
             self._start(message, handler)
+
+    def _finish_last_job(self) -> None:
+        """A request sent just before the client closed our input still gets its reply, unless
+        the client stops reading too (a heartbeat or reply then fails): then the job is cancelled."""
+        job = self._job
+        if job is None or job.thread is None:
+            return
+        while job.thread.is_alive():
+            if self._client_gone:
+                job.cancel.set()
+                return
+            job.thread.join(0.1)
 
     def _start(self, message: Message, handler: Callable[[Message, _Job], Message]) -> None:
         with self._state_lock:
@@ -202,7 +225,7 @@ class WorkerServer:
         self._send(Message(protocol.ERROR, fields))
 
     def _progress(self, job: _Job) -> Callable[[str, float], None]:
-        """A progress callback that forwards to the client, at most every 50 ms per stage."""
+        """A progress callback that forwards to the client, at most every PROGRESS_MIN_INTERVAL per stage."""
         last = {"stage": None, "time": 0.0}
 
         def report(stage: str, fraction: float) -> None:
@@ -262,20 +285,27 @@ class WorkerServer:
 
     def _reconstruct(self, message: Message, job: _Job) -> Message:
         names = message.get("names")
-        if not isinstance(names, list) or len(names) != len(message.blobs):
+        if not isinstance(names, list) or len(names) != len(message.blobs) or not all(
+                isinstance(name, str) for name in names):
             raise InputError(
-                f"reconstruct request carries {len(message.blobs)} images but names {names!r}; "
-                "send one name per image"
+                f"reconstruct request carries {len(message.blobs)} images but names {str(names)[:200]}; "
+                "send one name (a string) per image"
             )
         options = message.get("options") or {}
+        if not isinstance(options, dict):
+            raise InputError(f"reconstruct options must be an object of name: value, got {str(options)[:200]}")
         unknown = sorted(set(options) - RECONSTRUCT_OPTIONS)
         if unknown:
             raise InputError(f"unknown reconstruct options {unknown}; known: {sorted(RECONSTRUCT_OPTIONS)}")
-        threshold = options.get("prune_threshold", 0.0)
-        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold <= 1:
-            raise InputError(f"reconstruct option prune_threshold {threshold!r}: give an opacity between 0 and 1")
-        include_images = bool(options.get("include_images", True))
         passed = {key: options[key] for key in ("prune_threshold", "dtype") if key in options}
+        if "prune_threshold" in passed:
+            passed["prune_threshold"] = RANGES["prune_threshold"].check(
+                passed["prune_threshold"], "reconstruct option prune_threshold")
+        if "dtype" in passed and not isinstance(passed["dtype"], str):
+            raise InputError(f"reconstruct option dtype {passed['dtype']!r}: give the name of a precision")
+        include_images = options.get("include_images", True)
+        if not isinstance(include_images, bool):
+            raise InputError(f"reconstruct option include_images {include_images!r}: give true or false")
         progress = self._progress(job)
         model = self._ensure_model(progress)
 
@@ -290,7 +320,7 @@ class WorkerServer:
 
         import yonosplat
 
-        scene = yonosplat.reconstruct(
+        recon = yonosplat.reconstruct(
             model,
             images,
             intrinsics=message.arrays.get("intrinsics"),
@@ -300,11 +330,11 @@ class WorkerServer:
             names=[str(name) for name in names],
             **passed,
         )
-        scene.info["worker_host"] = socket.gethostname()
+        recon.info["worker_host"] = socket.gethostname()
         if job.cancel.is_set():
             raise Cancelled("reconstruction cancelled")
         progress("sending result", 1.0)
-        return protocol.reconstruction_to_message(scene, job.request_id, include_images=include_images)
+        return protocol.reconstruction_to_message(recon, job.request_id, include_images=include_images)
 
 
 def _error_type(exc: BaseException) -> str:

@@ -1,13 +1,13 @@
-"""Photometric refinement through the differentiable renderer.
+"""Photometric refinement through the differentiable renderer: `yonosplat reconstruct --refine`.
 
-* `align_target_poses`: pose-free evaluation. The Gaussians stay fixed; each target
-  camera gets an SE(3) correction (axis-angle + translation, applied in the camera's own
-  frame: c2w = c2w_init @ delta) fitted by Adam to the target image.
 * `post_optimize`: the optional test-time optimisation of the paper: context camera
   corrections, Gaussian means and colours fitted to the context images.
 * `refine_reconstruction`: `post_optimize` for users, on a `Reconstruction`.
+* the pieces every photometric loop shares (`render_at`, `pose_delta`,
+  `optimisation_inputs`, `photometric_loss`); the evaluation's target-pose alignment
+  (`evaluation.align`) is built from them.
 
-Both loops report progress(stage, fraction) and stop with `Cancelled` when
+The loops report progress(stage, fraction) and stop with `Cancelled` when
 ``cancel.is_set()``.
 """
 
@@ -22,9 +22,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import Cancelled, InputError
-from ..core import Cameras, GaussianScene
-from ..core.geometry import build_covariance, max_pairwise_distance
+from .core import Cameras, GaussianScene
+from .core.geometry import build_covariance, max_pairwise_distance
+from .errors import InputError, stop_if_cancelled
+from .reconstruction import Reconstruction
 
 Progress = Callable[[str, float], None]
 
@@ -50,7 +51,7 @@ def render_at(scene: GaussianScene, c2w: Tensor, K: Tensor, width: int, height: 
     """(C, H, W, 3) images of ``scene`` from c2w (C, 4, 4) cameras with pixel K (C, 3, 3);
     Gaussians outside ``depth_range`` (near, far) in camera z are not drawn. ``covars``: the
     scene's 3D covariances, when the caller keeps them (its shapes stay fixed)."""
-    from ..render import render
+    from .render import render
 
     return render(scene, Cameras.of_size(c2w, K, width, height), background=background,
                   near_plane=float(depth_range[0]), far_plane=float(depth_range[1]), render_mode="RGB",
@@ -83,7 +84,7 @@ def _images_tensor(images, device, what: str, count: int, width: int | None = No
     return tensor.to(device, torch.float32)
 
 
-def _optimisation_inputs(gaussians, c2w, K, images, what: str):
+def optimisation_inputs(gaussians, c2w, K, images, what: str):
     """The scene, its 3D covariances (both loops keep its shapes fixed, so they are built once,
     not every step), float32 poses and pixel K on the scene's device, and the images as
     (V, H, W, 3) float, checked against the number of poses -- the common start of every
@@ -96,66 +97,11 @@ def _optimisation_inputs(gaussians, c2w, K, images, what: str):
     return splats, covars, poses, intrinsics, _images_tensor(images, device, what, poses.shape[0])
 
 
-def _check_cancel(cancel) -> None:
-    if cancel is not None and cancel.is_set():
-        raise Cancelled("refinement cancelled")
-
-
-def _photometric_loss(rendered: Tensor, target: Tensor, lpips_model, lpips_weight: float) -> Tensor:
+def photometric_loss(rendered: Tensor, target: Tensor, lpips_model, lpips_weight: float) -> Tensor:
     loss = (rendered - target).pow(2).mean()
     if lpips_model is not None and lpips_weight > 0:
         loss = loss + lpips_weight * lpips_model(rendered.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2)).mean()
     return loss
-
-
-@dataclass
-class AlignResult:
-    c2w: Tensor  # (T, 4, 4) refined target poses
-    losses: list[float]  # loss before each step, then the final loss
-    seconds: float
-
-
-def align_target_poses(gaussians, target_c2w_init, K, images, steps: int = 100, lr: float = 0.005,
-                       lpips_weight: float = 0.0, lpips_model=None, final_lr_fraction: float = 1.0,
-                       background: Tensor | None = None, depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
-                       progress: Progress | None = None, cancel=None) -> AlignResult:
-    """Fit each target camera's pose to its image with the Gaussians held fixed.
-
-    target_c2w_init (T, 4, 4) OpenCV c2w in the Gaussians' frame; K (T, 3, 3) pixels of
-    ``images`` (T, H, W, 3), uint8 or float in [0, 1]. Adam on per-target axis-angle and
-    translation corrections, MSE (+ lpips_weight * LPIPS when a model is given).
-    The paper's protocol keeps the rate constant (``final_lr_fraction=1``); a smaller
-    fraction decays it exponentially, which settles closer to the optimum in few steps.
-    """
-    start = time.perf_counter()
-    splats, covars, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, target_c2w_init, K, images,
-                                                                        "target images")
-    device = splats.means.device
-    num_targets = c2w_init.shape[0]
-    height, width = target.shape[1:3]
-
-    rotation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
-    translation = torch.zeros(num_targets, 3, device=device, requires_grad=True)
-    optimizer = torch.optim.Adam([rotation, translation], lr=lr)
-    decay = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=final_lr_fraction ** (1 / max(steps, 1)))
-    losses = []
-    for step in range(steps + 1):
-        _check_cancel(cancel)
-        c2w = c2w_init @ pose_delta(rotation, translation)
-        rendered = render_at(splats, c2w, intrinsics, width, height, background, depth_range, covars)
-        loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
-        losses.append(loss.detach().item())
-        if step == steps:  # the last pass only measures the final loss
-            break
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        decay.step()
-        if progress is not None:
-            progress("aligning target poses", (step + 1) / steps)
-    with torch.no_grad():
-        refined = c2w_init @ pose_delta(rotation, translation)
-    return AlignResult(refined.detach(), losses, time.perf_counter() - start)
 
 
 @dataclass
@@ -179,7 +125,7 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
     The loss is MSE (+ lpips_weight * LPIPS when a model is given).
     """
     start = time.perf_counter()
-    splats, covars, c2w_init, intrinsics, target = _optimisation_inputs(gaussians, context_c2w, K, images,
+    splats, covars, c2w_init, intrinsics, target = optimisation_inputs(gaussians, context_c2w, K, images,
                                                                         "context images")
     device = splats.means.device
     num_views = c2w_init.shape[0]
@@ -200,11 +146,11 @@ def post_optimize(gaussians, context_c2w, K, images, steps: int = 200, lr_pose: 
         free[0] = 0
     losses = []
     for step in range(steps + 1):
-        _check_cancel(cancel)
+        stop_if_cancelled(cancel, "refinement")
         c2w = c2w_init @ pose_delta(rotation * free, translation * free)
         rendered = render_at(dataclasses.replace(splats, means=means, sh=sh), c2w, intrinsics, width, height,
                              background, depth_range, covars)
-        loss = _photometric_loss(rendered, target, lpips_model, lpips_weight)
+        loss = photometric_loss(rendered, target, lpips_model, lpips_weight)
         losses.append(loss.detach().item())
         if step == steps:
             break
@@ -223,8 +169,9 @@ def _mse_to_psnr(mse: float) -> float:
     return float(-10 * np.log10(max(mse, 1e-10)))
 
 
-def refine_reconstruction(reconstruction, images=None, steps: int = 200, progress: Progress | None = None,
-                          cancel=None, device: str | torch.device | None = None):
+def refine_reconstruction(reconstruction: Reconstruction, images=None, steps: int = 200,
+                          progress: Progress | None = None, cancel=None,
+                          device: str | torch.device | None = None) -> Reconstruction:
     """A copy of ``reconstruction`` with camera poses, Gaussian means and colours refined
     against its input views (`post_optimize` with the paper's rates).
 
@@ -233,8 +180,6 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
     context PSNR before and after, and the time taken. ``device``: by default the one the
     reconstruction was made on (``info["device"]``), else the GPU when there is one.
     """
-    from ..reconstruction import Reconstruction
-
     if not isinstance(reconstruction, Reconstruction):
         raise InputError(f"refine_reconstruction needs a Reconstruction, got {type(reconstruction).__name__}")
     if steps < 1:
@@ -249,17 +194,18 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
         device = reconstruction.info.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
     if torch.device(device).type == "cuda" and not torch.cuda.is_available():
         device = "cpu"
-    c2w = torch.as_tensor(reconstruction.c2w, dtype=torch.float32)
+    scene = reconstruction.scene
+    c2w = torch.tensor(reconstruction.c2w, dtype=torch.float32)  # a copy: the view is read-only
     # The paper's rates assume a unit camera baseline; a single view has none, so its
     # scale is the typical distance of its Gaussians instead.
     if reconstruction.num_views > 1:
         scale = float(max_pairwise_distance(c2w))
     else:
-        scale = float(np.median(np.linalg.norm(reconstruction.means - reconstruction.c2w[0, :3, 3], axis=1)))
+        scale = float(np.median(np.linalg.norm(scene.means - reconstruction.c2w[0, :3, 3], axis=1)))
     scale = scale if np.isfinite(scale) and scale > 1e-6 else 1.0
 
     intrinsics = torch.as_tensor(reconstruction.model_intrinsics).to(device)
-    result = post_optimize(scene_tensors(reconstruction, device), c2w.to(device), intrinsics, views, steps=steps,
+    result = post_optimize(scene_tensors(scene, device), c2w.to(device), intrinsics, views, steps=steps,
                            scene_scale=scale, progress=progress, cancel=cancel)
     info = dict(reconstruction.info)
     info["refine"] = {
@@ -269,10 +215,7 @@ def refine_reconstruction(reconstruction, images=None, steps: int = 200, progres
         "seconds": result.seconds,
     }
     # Moving the centres keeps each Gaussian's shape; the cameras move with their corrections.
-    return dataclasses.replace(
-        reconstruction,
-        means=result.splats.means.cpu().numpy().astype(np.float32),
-        sh=result.splats.sh.cpu().numpy().astype(np.float32),
-        c2w=result.c2w.cpu().numpy().astype(np.float32),
-        info=info,
-    )
+    refined = dataclasses.replace(scene, means=result.splats.means.cpu().numpy().astype(np.float32),
+                                  sh=result.splats.sh.cpu().numpy().astype(np.float32))
+    cameras = dataclasses.replace(reconstruction.cameras, c2w=result.c2w.cpu().numpy().astype(np.float32))
+    return dataclasses.replace(reconstruction, scene=refined, cameras=cameras, info=info)

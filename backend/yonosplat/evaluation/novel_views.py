@@ -27,7 +27,6 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -37,12 +36,12 @@ from ..core.arrays import to_uint8
 from ..core.geometry import max_pairwise_distance, normalize_poses
 from ..io.atomic import atomic_write
 from ..precision import dtype_name, resolve_device
+from ..refine import Progress, post_optimize, render_at, scene_tensors
 from . import pose as pose_metrics
+from .align import align_target_poses
 from .lpips import LPIPSStatus, load_lpips
 from .metrics import finite_or_none, psnr, ssim
-from .refine import align_target_poses, post_optimize, render_at, scene_tensors
 
-Progress = Callable[[str, float], None]
 METRICS_FILE = "metrics.json"
 # Near and far planes in the dataset's units (RE10K convention of pixelSplat and its successors).
 DATASET_DEPTH_RANGE = (0.1, 100.0)
@@ -157,12 +156,56 @@ def _save_png(path: Path, image: np.ndarray) -> None:
 def evaluate_scene(model, record, context: list[int], targets: list[int], settings: EvalSettings,
                    lpips: LPIPSStatus, device: torch.device, cancel=None, progress: Progress | None = None):
     """Metrics of one scene; returns (entry for metrics.json, rendered targets (T, H, W, 3) uint8)."""
-    from ..api import reconstruct
-    from ..io.images import prepare_views
-
     report = progress or (lambda stage, fraction: None)
     times: dict[str, float] = {}
     start = time.perf_counter()
+    _check_scene_frames(record, context, targets, settings)
+    context_images, context_K = _scene_views(record, context)
+    target_images, target_K = _scene_views(record, targets)
+    times["load_s"] = time.perf_counter() - start
+
+    recon = _reconstruct_context(model, record, context, context_images, context_K, settings, cancel, report, times)
+    width, height = recon.model_size
+    ground_truth, K = _target_ground_truth(target_images, target_K, (width, height), device)
+    lpips_weight = _loss_lpips_weight(settings, lpips)
+
+    splats = scene_tensors(recon.scene, device)
+    context_c2w = torch.tensor(recon.c2w, dtype=torch.float32, device=device)
+    depth_range = _scene_depth_range(settings, record.c2w[context], recon.c2w.astype(np.float64))
+    if settings.post_opt_steps > 0:
+        splats, context_c2w = _refine_on_context(splats, context_c2w, recon, settings, lpips, lpips_weight,
+                                                 depth_range, device, cancel, report, times)
+
+    entry: dict = {"context": list(context), "target_frames": list(targets)}
+    if settings.pose_free:
+        predicted = context_c2w.cpu().double().numpy() if settings.rescale_targets else None
+        start_poses = torch.from_numpy(
+            _target_start_poses(record.c2w[context], record.c2w[targets], predicted)
+        ).float().to(device)
+        target_c2w = _align_targets(splats, start_poses, K, ground_truth, settings, lpips, lpips_weight,
+                                    depth_range, cancel, report, times)
+        errors = pose_metrics.pose_errors(context_c2w.cpu().double().numpy(), record.c2w[context],
+                                          settings.pose_protocol)
+        entry["pose_errors"] = {name: [float(v) for v in values] for name, values in errors.items()}
+    else:
+        target_c2w = torch.from_numpy(record.c2w[targets]).float().to(device)
+
+    if cancel is not None and cancel.is_set():
+        raise Cancelled("evaluation cancelled")
+    rendered, entry["targets"] = _score_targets(splats, target_c2w, K, (width, height), depth_range, ground_truth,
+                                                targets, lpips, times)
+    entry["gaussians"] = recon.num_gaussians
+    entry["refine_lpips_weight"] = lpips_weight
+    entry["depth_range"] = [float(d) for d in depth_range]
+    times["total_s"] = time.perf_counter() - start
+    entry["times"] = times
+    report("scene done", 1.0)
+    return entry, to_uint8(rendered)
+
+
+def _check_scene_frames(record, context: list[int], targets: list[int], settings: EvalSettings) -> None:
+    """InputError naming the scene when the index asks for frames it lacks, too few context views,
+    or (pose-free) context cameras with no baseline to place the targets by."""
     frames = record.num_frames
     bad = [i for i in context + targets if i >= frames]
     if bad:
@@ -175,65 +218,81 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         except ValueError:
             raise InputError(f"scene {record.key!r}: the context frames {context} have coincident camera centres "
                              "in the dataset; choose context frames further apart in the index") from None
-    context_images = record.images(context)
-    target_images = record.images(targets)
-    context_K = [_pixel_K(record.intrinsics[i], im) for i, im in zip(context, context_images)]
-    target_K = [_pixel_K(record.intrinsics[i], im) for i, im in zip(targets, target_images)]
-    times["load_s"] = time.perf_counter() - start
+
+
+def _scene_views(record, frames: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The images of ``frames`` and their pixel K."""
+    images = record.images(frames)
+    return images, [_pixel_K(record.intrinsics[i], image) for i, image in zip(frames, images)]
+
+
+def _reconstruct_context(model, record, context: list[int], images, K, settings: EvalSettings, cancel, report,
+                         times: dict[str, float]):
+    """The network's reconstruction of the context views (with their poses and intrinsics as the
+    settings give them); records network_s and reconstruct_s in ``times``."""
+    from ..api import reconstruct
 
     t = time.perf_counter()
-    scene = reconstruct(model, context_images, intrinsics=context_K if settings.given_intrinsics else None,
+    recon = reconstruct(model, images, intrinsics=K if settings.given_intrinsics else None,
                         c2w=None if settings.pose_free else record.c2w[context], dtype=settings.dtype,
                         cancel=cancel, progress=lambda s, f: report(s, 0.5 * f))
-    times["network_s"] = scene.info.get("timings", {}).get("network_s", time.perf_counter() - t)
+    times["network_s"] = recon.info.get("timings", {}).get("network_s", time.perf_counter() - t)
     times["reconstruct_s"] = time.perf_counter() - t
+    return recon
 
-    width, height = scene.model_size
-    prepared = prepare_views(target_images, size=(width, height), intrinsics=target_K)
-    ground_truth = torch.from_numpy(prepared.pixels).to(device)  # (T, 3, H, W)
-    K = torch.from_numpy(prepared.model_intrinsics).float().to(device)
-    lpips_weight = settings.align_lpips_weight
-    if lpips_weight is None:
-        lpips_weight = 0.05 if lpips.model is not None else 0.0
 
-    splats = scene_tensors(scene, device)
-    context_c2w = torch.from_numpy(scene.c2w).float().to(device)
-    depth_range = _scene_depth_range(settings, record.c2w[context], scene.c2w.astype(np.float64))
-    if settings.post_opt_steps > 0:
-        t = time.perf_counter()
-        scale = float(max_pairwise_distance(context_c2w)) if len(context) > 1 else 1.0
-        optimised = post_optimize(splats, context_c2w, torch.from_numpy(scene.model_intrinsics).float().to(device),
-                                  scene.images, steps=settings.post_opt_steps, scene_scale=max(scale, 1e-6),
-                                  lpips_weight=lpips_weight, lpips_model=lpips.model, depth_range=depth_range,
-                                  cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
-        splats, context_c2w = optimised.splats, optimised.c2w
-        times["post_opt_s"] = optimised.seconds
+def _target_ground_truth(images, K, size: tuple[int, int], device: torch.device):
+    """The target images cropped as the network's input, (T, 3, H, W), and their pixel K in that crop."""
+    from ..model.inputs import prepare_views
 
-    entry: dict = {"context": list(context), "target_frames": list(targets)}
-    if settings.pose_free:
-        predicted = context_c2w.cpu().double().numpy() if settings.rescale_targets else None
-        start_poses = torch.from_numpy(
-            _target_start_poses(record.c2w[context], record.c2w[targets], predicted)
-        ).float().to(device)
-        if settings.align_steps > 0:
-            aligned = align_target_poses(splats, start_poses, K, ground_truth.permute(0, 2, 3, 1),
-                                         steps=settings.align_steps, lr=settings.align_lr,
-                                         lpips_weight=lpips_weight, lpips_model=lpips.model,
-                                         depth_range=depth_range,
-                                         cancel=cancel,
-                                         progress=lambda s, f: report(s, 0.7 + 0.2 * f))
-            target_c2w = aligned.c2w
-            times["align_s"] = aligned.seconds
-        else:
-            target_c2w = start_poses
-        errors = pose_metrics.pose_errors(context_c2w.cpu().double().numpy(), record.c2w[context],
-                                          settings.pose_protocol)
-        entry["pose_errors"] = {name: [float(v) for v in values] for name, values in errors.items()}
-    else:
-        target_c2w = torch.from_numpy(record.c2w[targets]).float().to(device)
+    prepared = prepare_views(images, size=size, intrinsics=K)
+    return (torch.from_numpy(prepared.pixels).to(device),
+            torch.from_numpy(prepared.model_intrinsics).float().to(device))
 
-    if cancel is not None and cancel.is_set():
-        raise Cancelled("evaluation cancelled")
+
+def _loss_lpips_weight(settings: EvalSettings, lpips: LPIPSStatus) -> float:
+    """The LPIPS weight of post-optimisation's and alignment's loss: as set, else 0.05 with the
+    LPIPS weights and 0 (MSE alone) without them."""
+    if settings.align_lpips_weight is not None:
+        return settings.align_lpips_weight
+    return 0.05 if lpips.model is not None else 0.0
+
+
+def _refine_on_context(splats, context_c2w: torch.Tensor, recon, settings: EvalSettings, lpips: LPIPSStatus,
+                       lpips_weight: float, depth_range, device: torch.device, cancel, report,
+                       times: dict[str, float]):
+    """Post-optimise the Gaussians and context poses on the context images: (splats, context c2w);
+    records post_opt_s in ``times``."""
+    scale = float(max_pairwise_distance(context_c2w)) if len(context_c2w) > 1 else 1.0
+    optimised = post_optimize(splats, context_c2w, torch.from_numpy(recon.model_intrinsics).float().to(device),
+                              recon.images, steps=settings.post_opt_steps, scene_scale=max(scale, 1e-6),
+                              lpips_weight=lpips_weight, lpips_model=lpips.model, depth_range=depth_range,
+                              cancel=cancel, progress=lambda s, f: report(s, 0.5 + 0.2 * f))
+    times["post_opt_s"] = optimised.seconds
+    return optimised.splats, optimised.c2w
+
+
+def _align_targets(splats, start_poses: torch.Tensor, K, ground_truth, settings: EvalSettings, lpips: LPIPSStatus,
+                   lpips_weight: float, depth_range, cancel, report, times: dict[str, float]) -> torch.Tensor:
+    """Pose-free: the target cameras aligned photometrically from ``start_poses`` (unchanged with
+    no alignment steps); records align_s in ``times``."""
+    if settings.align_steps <= 0:
+        return start_poses
+    aligned = align_target_poses(splats, start_poses, K, ground_truth.permute(0, 2, 3, 1),
+                                 steps=settings.align_steps, lr=settings.align_lr,
+                                 lpips_weight=lpips_weight, lpips_model=lpips.model,
+                                 depth_range=depth_range,
+                                 cancel=cancel,
+                                 progress=lambda s, f: report(s, 0.7 + 0.2 * f))
+    times["align_s"] = aligned.seconds
+    return aligned.c2w
+
+
+def _score_targets(splats, target_c2w: torch.Tensor, K, size: tuple[int, int], depth_range, ground_truth,
+                   targets: list[int], lpips: LPIPSStatus, times: dict[str, float]):
+    """Render the targets and score them against their images: (renders (T, H, W, 3) in [0, 1],
+    {frame: PSNR, SSIM, LPIPS}); records render_s and metrics_s in ``times``."""
+    width, height = size
     t = time.perf_counter()
     with torch.no_grad():
         rendered = render_at(splats, target_c2w, K, width, height, depth_range=depth_range).clamp(0, 1)
@@ -246,17 +305,11 @@ def evaluate_scene(model, record, context: list[int], targets: list[int], settin
         ssims = ssim(prediction, ground_truth).tolist()
         lpipss = lpips.model(prediction, ground_truth).tolist() if lpips.model is not None else [None] * len(targets)
     times["metrics_s"] = time.perf_counter() - t
-    entry["targets"] = {
+    scores = {
         str(frame): {"psnr": finite_or_none(p), "ssim": finite_or_none(s), "lpips": None if l is None else finite_or_none(l)}
         for frame, p, s, l in zip(targets, psnrs, ssims, lpipss)
     }
-    entry["gaussians"] = scene.num_gaussians
-    entry["refine_lpips_weight"] = lpips_weight
-    entry["depth_range"] = [float(d) for d in depth_range]
-    times["total_s"] = time.perf_counter() - start
-    entry["times"] = times
-    report("scene done", 1.0)
-    return entry, to_uint8(rendered)
+    return rendered, scores
 
 
 def _mean(values) -> float | None:

@@ -1,0 +1,198 @@
+"""Floaters and connected clusters, found on a sparse voxel grid (numpy only).
+
+The grid is made of cubes of side ``voxel_size`` spanning the splats' centres; only the
+voxels that hold a splat's centre are stored, and only they can be solid. A voxel's opacity
+is 1 - prod(1 - a) over what the splats put in it: each splat fills the voxel that holds its
+centre with its full opacity (so splats smaller than a voxel count), and reaches the centres
+of the stored voxels in its 3-sigma box, at most REACH voxels either side of its own, with
+its falloff o exp(-q/2). A voxel whose opacity reaches ``opacity_cutoff`` is solid.
+
+- floaters: splats whose own voxel is not solid and that add at least
+  ``min_contribution`` to no solid voxel (splat-transform's rule, with this grid);
+- cluster: the solid voxels that touch across a face form clusters; the splats of one
+  (the one holding a seed point, or else the one with the most splat centres) are kept.
+
+Splats are taken in blocks so that the (splat, voxel) pairs of one block stay small.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import GaussianScene
+from ..core.geometry import quat_to_matrix
+from ..errors import InputError
+from .filters import _vector
+
+SIGMAS = 3.0  # a splat's box: where its falloff is below exp(-4.5) = 1 % of its opacity
+REACH = 2  # voxels either side of a splat's own that it may reach (bounds the work of huge splats)
+PAIRS_PER_BLOCK = 1 << 20
+MAX_CELLS_PER_AXIS = 1 << 20  # voxel keys are int64: x + y * nx + z * nx * ny
+
+
+def floaters_mask(scene: GaussianScene, voxel_size: float = 0.05, opacity_cutoff: float = 0.1,
+                  min_contribution: float = 1 / 255) -> np.ndarray:
+    """Keep splats that belong to solid matter: their own voxel is solid, or they add at
+    least ``min_contribution`` to a solid voxel."""
+    grid = _Grid.around(scene, voxel_size, "floaters", opacity_cutoff, min_contribution)
+    occupancy = grid.occupancy(scene, min_contribution)
+    return occupancy.splats_touching(occupancy.opacity >= opacity_cutoff)
+
+
+def cluster_mask(scene: GaussianScene, voxel_size: float = 1.0, seed=None, opacity_cutoff: float = 0.999,
+                 min_contribution: float = 0.1) -> np.ndarray:
+    """Keep the splats of one connected cluster of solid voxels: the one holding ``seed``
+    (the nearest solid voxel to it), or, without a seed, the one with the most splat centres."""
+    if seed is not None:
+        seed = _vector(seed, "cluster filter's seed point")  # a NaN seed would pick a cluster at random
+    grid = _Grid.around(scene, voxel_size, "cluster", opacity_cutoff, min_contribution)
+    occupancy = grid.occupancy(scene, min_contribution)
+    solid = np.flatnonzero(occupancy.opacity >= opacity_cutoff)  # indices into occupancy.keys
+    if solid.size == 0:
+        return np.zeros(scene.num_gaussians, dtype=bool)
+    labels = grid.face_connected_labels(occupancy.keys[solid])
+    if seed is not None:
+        centres = grid.centres(occupancy.keys[solid])
+        chosen = labels[np.argmin(((centres - seed) ** 2).sum(axis=1))]
+    else:
+        label_of_voxel = np.full(len(occupancy.keys), -1)
+        label_of_voxel[solid] = labels
+        own_labels = label_of_voxel[occupancy.own]
+        chosen = np.bincount(own_labels[own_labels >= 0], minlength=solid.size).argmax()
+    in_cluster = np.zeros(len(occupancy.keys), dtype=bool)
+    in_cluster[solid[labels == chosen]] = True
+    return occupancy.splats_touching(in_cluster)
+
+
+@dataclass
+class _Occupancy:
+    keys: np.ndarray  # sorted keys of the voxels that hold a splat centre
+    opacity: np.ndarray  # the opacity of each of those voxels
+    own: np.ndarray  # (N,) each splat's own voxel, an index into keys
+    pair_splats: np.ndarray  # splat of each (splat, voxel) pair with a contribution >= min_contribution
+    pair_voxels: np.ndarray  # voxel of each such pair, an index into keys
+
+    def splats_touching(self, voxels: np.ndarray) -> np.ndarray:
+        """Splats whose own voxel is one of ``voxels`` (a mask over keys), or that reach one."""
+        keep = voxels[self.own]
+        keep[self.pair_splats[voxels[self.pair_voxels]]] = True
+        return keep
+
+
+def _contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    if sorted_keys.size == 0:
+        return np.zeros(len(keys), dtype=bool)
+    index = np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)
+    return sorted_keys[index] == keys
+
+
+@dataclass
+class _Grid:
+    origin: np.ndarray  # (3,) the corner of voxel (0, 0, 0)
+    size: float
+    cells: np.ndarray  # (3,) voxels along each axis
+
+    @classmethod
+    def around(cls, scene: GaussianScene, size: float, what: str, cutoff: float, contribution: float) -> "_Grid":
+        if not (np.isfinite(size) and size > 0):
+            raise InputError(f"{what} filter: the voxel size must be a positive number, got {size:g}")
+        if not 0 < cutoff <= 1:
+            raise InputError(f"{what} filter: the opacity of a solid voxel must lie in (0, 1], got {cutoff:g}")
+        if not 0 <= contribution <= 1:
+            raise InputError(f"{what} filter: the smallest contribution must lie in [0, 1], got {contribution:g}")
+        means = np.asarray(scene.means, dtype=np.float64)
+        if not np.isfinite(means).all():
+            raise InputError(f"{what} filter: some splat positions are NaN or infinite; run the NaN filter first")
+        low = means.min(axis=0) if len(means) else np.zeros(3)
+        cells = np.floor((means.max(axis=0) - low) / size).astype(np.int64) + 1 if len(means) else np.ones(3, np.int64)
+        if cells.max() > MAX_CELLS_PER_AXIS:
+            raise InputError(f"{what} filter: a voxel size of {size:g} cuts the scene into {int(cells.max()):,} voxels "
+                             f"along one axis (at most {MAX_CELLS_PER_AXIS:,}); choose a larger voxel size")
+        return cls(low, float(size), cells)
+
+    def key(self, cells: np.ndarray) -> np.ndarray:
+        return cells[..., 0] + self.cells[0] * (cells[..., 1] + self.cells[1] * cells[..., 2])
+
+    def cell_of_key(self, keys: np.ndarray) -> np.ndarray:
+        x = keys % self.cells[0]
+        y = (keys // self.cells[0]) % self.cells[1]
+        return np.stack([x, y, keys // (self.cells[0] * self.cells[1])], axis=-1)
+
+    def centres(self, keys: np.ndarray) -> np.ndarray:
+        return self.origin + (self.cell_of_key(keys) + 0.5) * self.size
+
+    def occupancy(self, scene: GaussianScene, min_contribution: float) -> _Occupancy:
+        means = np.asarray(scene.means, dtype=np.float64)
+        opacities = np.clip(np.asarray(scene.opacities, dtype=np.float64).reshape(-1), 0.0, 1.0)
+        scales = np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-12)
+        axes = quat_to_matrix(np.asarray(scene.rotations, dtype=np.float64))  # columns: the splat's axes
+        # local coordinate j of an offset d is (R^T d)_j / s_j: one 3x3 per splat
+        to_local = (axes / scales[:, None, :]).astype(np.float32)
+        extent = SIGMAS * np.sqrt(((axes * scales[:, None, :]) ** 2).sum(axis=2))  # half-size of the 3-sigma box
+        own_cell = np.clip(np.floor((means - self.origin) / self.size).astype(np.int64), 0, self.cells - 1)
+        keys, own = np.unique(self.key(own_cell), return_inverse=True)
+        low = np.maximum(np.floor((means - extent - self.origin) / self.size).astype(np.int64), own_cell - REACH)
+        high = np.minimum(np.floor((means + extent - self.origin) / self.size).astype(np.int64), own_cell + REACH)
+        low, high = np.clip(low, 0, self.cells - 1), np.clip(high, 0, self.cells - 1)
+        span = high - low + 1
+
+        # opacity 1 - prod(1 - a) accumulates as a sum of -log(1 - a); every splat fills its own voxel
+        sums = np.bincount(own, -np.log1p(-np.minimum(opacities, 1 - 1e-7)), len(keys))
+        pair_splats, pair_voxels = [np.zeros(0, np.int32)], [np.zeros(0, np.int64)]
+        for splat, cell in _reached_cells(low, span):
+            cell_keys = self.key(cell)
+            voxel = np.minimum(np.searchsorted(keys, cell_keys), len(keys) - 1)
+            stored = (keys[voxel] == cell_keys) & (voxel != own[splat])  # own voxels are counted above
+            splat, voxel, cell = splat[stored], voxel[stored], cell[stored]
+            delta = (self.origin + (cell + 0.5) * self.size - means[splat]).astype(np.float32)
+            local = np.einsum("pa,paj->pj", delta, to_local[splat])
+            alpha = opacities[splat] * np.exp(-0.5 * (local * local).sum(axis=1, dtype=np.float64))
+            sums += np.bincount(voxel, -np.log1p(-np.minimum(alpha, 1 - 1e-7)), len(keys))
+            reaches = alpha >= min_contribution
+            pair_splats.append(splat[reaches].astype(np.int32))
+            pair_voxels.append(voxel[reaches])
+        return _Occupancy(keys, -np.expm1(-sums), own, np.concatenate(pair_splats), np.concatenate(pair_voxels))
+
+    def face_connected_labels(self, solid: np.ndarray) -> np.ndarray:
+        """For sorted voxel keys, the smallest index in each one's face-connected component."""
+        cells = self.cell_of_key(solid)
+        first, second = [], []
+        for axis in range(3):
+            neighbour = cells.copy()
+            neighbour[:, axis] += 1
+            inside = neighbour[:, axis] < self.cells[axis]
+            found = np.flatnonzero(inside)[_contains(solid, self.key(neighbour[inside]))]
+            first.append(found)
+            second.append(np.searchsorted(solid, self.key(neighbour[found])))
+        first, second = np.concatenate(first), np.concatenate(second)
+        labels = np.arange(len(solid))
+        while True:  # min-label propagation with pointer jumping: a few dozen rounds at most on real scenes
+            lowest = np.minimum(labels[first], labels[second])
+            updated = labels.copy()
+            np.minimum.at(updated, first, lowest)
+            np.minimum.at(updated, second, lowest)
+            updated = updated[updated]
+            if np.array_equal(updated, labels):
+                return labels
+            labels = updated
+
+
+def _reached_cells(low: np.ndarray, span: np.ndarray):
+    """Blocks of (splat, cell) pairs: every cell of each splat's box (``low``, ``span`` cells a side).
+
+    Splats are grouped by the shape of their box, so a block is one small table of offsets
+    added to each splat's corner: no per-pair division.
+    """
+    shape = span[:, 0] + (2 * REACH + 2) * (span[:, 1] + (2 * REACH + 2) * span[:, 2])
+    order = np.argsort(shape, kind="stable")
+    bounds = np.flatnonzero(np.diff(shape[order])) + 1
+    for members in np.split(order, bounds):
+        sx, sy, sz = span[members[0]]
+        offsets = np.stack(np.meshgrid(np.arange(sx), np.arange(sy), np.arange(sz), indexing="ij"), -1).reshape(-1, 3)
+        step = max(1, PAIRS_PER_BLOCK // len(offsets))
+        for first in range(0, len(members), step):
+            chosen = members[first:first + step]
+            cells = (low[chosen][:, None, :] + offsets[None]).reshape(-1, 3)
+            yield np.repeat(chosen, len(offsets)), cells

@@ -1,0 +1,66 @@
+"""What the Blender-side session scripts share (render_session.py, addon_release_session.py,
+cleanup_session.py, the session of test_addon_blender.py).
+
+They run in one release's Python, where this folder is on sys.path as any script's own
+folder is; pytest imports them too (for their constants), so nothing here imports bpy
+before it is called.
+"""
+
+from __future__ import annotations
+
+import functools
+from importlib import import_module
+from pathlib import Path
+
+from scenario_log import ScenarioLog
+
+ADDON_MODULE = "bl_ext.user_default.yonosplat"  # the extension zip, installed into the user_default repository
+
+
+def addon(name: str):
+    """The installed add-on's module ``name`` (e.g. "splats", "jobs")."""
+    return import_module(f"{ADDON_MODULE}.yonosplat_addon.{name}")
+
+
+def select_only(objects) -> None:
+    """Select ``objects`` and nothing else, the first one active (none when the list is empty)."""
+    import bpy
+
+    for other in bpy.context.view_layer.objects:
+        other.select_set(False)
+    for obj in objects:
+        obj.select_set(True)
+    bpy.context.view_layer.objects.active = objects[0] if objects else None
+
+
+def install_zip(zip_path: str) -> list:
+    """Install and enable the extension zip as a user does (Install from Disk); the operator's result."""
+    import bpy
+
+    return sorted(bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
+                                                           enable_on_install=True))
+
+
+def use_worker(worker_python: str):
+    """The installed add-on's preferences, set to reconstruct through the worker backend of
+    ``worker_python`` with the seeded ``tiny`` network on the CPU."""
+    import bpy
+
+    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
+    prefs.backend_mode = "SUBPROCESS"
+    prefs.worker_command = f"{worker_python} -m yonosplat.worker --preset tiny --device cpu"
+    return prefs
+
+
+def run_installed(out: Path, install, scenarios: dict, shared) -> None:
+    """Record ``install()`` as "install" in OUT/results.json; if it installed, record each of
+    ``scenarios`` (name -> f(shared) -> dict) in order, given ``shared()``'s one object."""
+    import bpy
+
+    record = ScenarioLog(out / "results.json", blender=bpy.app.version_string)
+    record("install")(install)
+    if not record.results["install"]["ok"]:
+        return
+    given = shared()
+    for name, run in scenarios.items():
+        record(name)(functools.partial(run, given))

@@ -1,0 +1,194 @@
+"""The Blender side of tests/test_cleanup_blender.py: the Clean Up operators in one release's bpy.
+
+``python cleanup_session.py OUT`` runs in the Python of one Blender release (bpy and numpy
+only), registers the add-on's ops_cleanup from this repository, and on each kind of splat
+object (the geometry-nodes mesh, the native point cloud and Blender 5.3's own PLY import)
+runs the operators as a user would. OUT/source.ply is prepared by pytest; every scenario
+records what it saw in OUT/results.json and exports files there, checked on the pytest side.
+
+Each ``@scenario("name")`` function runs once per kind of object and is recorded as
+``name_STYLE``; a failing one fails its tests with this file's failing line first.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import types
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from blender_session import select_only
+from scenario_log import ScenarioLog, Scenarios, error_message
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _addon():
+    """yonosplat_addon from the repository, without registering its other parts."""
+    sys.path.insert(0, str(REPO / "backend"))
+    package = types.ModuleType("yonosplat_addon")
+    package.__path__ = [str(REPO / "yonosplat_addon")]
+    sys.modules.setdefault("yonosplat_addon", package)
+    from yonosplat_addon import ops_cleanup
+
+    ops_cleanup.register()
+    return ops_cleanup
+
+
+# ====================================================================== helpers (bpy)
+
+def confidence(obj):
+    """The custom point attribute ``make`` numbered 0..N-1: which source splats are left."""
+    from yonosplat_addon.splats.points import point_count
+
+    values = np.empty(point_count(obj), dtype=np.float32)
+    obj.data.attributes["confidence"].data.foreach_get("value", values)
+    return values
+
+
+def kind(obj):
+    return {"type": obj.type, "data_type": getattr(obj.data, "type", None),
+            "modifiers": [m.type for m in obj.modifiers], "materials": len(obj.data.materials)}
+
+
+@dataclass
+class Shared:
+    """What every scenario is given: the output folder, its source.ply as read by the backend,
+    and the scene's collection."""
+
+    out: Path
+    source: object  # the backend's GaussianScene of OUT/source.ply
+    collection: object  # bpy.context.scene.collection
+
+    def make(self, style):
+        """A fresh splat object of ``style``, active, with a custom attribute to follow the points."""
+        import bpy
+
+        from yonosplat_addon.splats import build_splats
+        from yonosplat_addon.splats.points import point_count
+
+        if style == "BLENDER":
+            before = set(bpy.data.objects)
+            bpy.ops.wm.ply_import(filepath=str(self.out / "source.ply"))
+            obj = next(o for o in bpy.data.objects if o not in before)
+        else:
+            obj = build_splats(f"splats_{style}", self.collection, self.source, style=style)
+        tag = obj.data.attributes.new("confidence", "FLOAT", "POINT")
+        tag.data.foreach_set("value", np.arange(point_count(obj), dtype=np.float32))
+        select_only([obj])
+        return obj
+
+
+# ====================================================================== the session (bpy)
+
+scenario = Scenarios()  # @scenario("name") over f(shared, style) -> dict: the record "name_STYLE"
+
+
+def session(out: Path) -> None:
+    """Every scenario on each kind of splat object this release has, into OUT/results.json."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    operators = _addon()
+
+    from yonosplat.io.formats import read_splats
+    from yonosplat_addon.splats import native_splats_available
+
+    record = ScenarioLog(out / "results.json", blender=bpy.app.version_string)
+    shared = Shared(out=out, source=read_splats(out / "source.ply"), collection=bpy.context.scene.collection)
+    styles = ["GEOMETRY_NODES"] + (["NATIVE", "BLENDER"] if native_splats_available() else [])
+    for style in styles:
+        for name, run in scenario.items():
+            record(f"{name}_{style}")(functools.partial(run, shared, style))
+    operators.unregister()
+
+
+# ====================================================================== scenarios (bpy)
+
+@scenario("apply_transform")
+def apply_transform(shared: Shared, style: str) -> dict:
+    """Apply Transform on a placed object, exported as OUT/applied_STYLE.ply."""
+    import bpy
+    from addon_release_session import placement_matrix
+    from mathutils import Matrix
+
+    from yonosplat.io.formats import write_splats
+    from yonosplat_addon.splats import splat_object_to_scene
+
+    obj = shared.make(style)
+    obj.matrix_world = Matrix(placement_matrix().tolist())
+    bpy.context.view_layer.update()
+    result = sorted(bpy.ops.yonosplat.apply_splat_transform())
+    bpy.context.view_layer.update()
+    identity = np.allclose(np.array(obj.matrix_world), np.eye(4))
+    write_splats(shared.out / f"applied_{style}.ply", splat_object_to_scene(obj))
+    return {"result": result, "identity": bool(identity), **kind(obj)}
+
+
+@scenario("filters")
+def filters(shared: Shared, style: str) -> dict:
+    """Each filter in turn on one object (what is left after each), then the bad inputs;
+    exports OUT/opacity_STYLE.ply and OUT/final_STYLE.ply."""
+    import bpy
+
+    from yonosplat.io.formats import write_splats
+    from yonosplat_addon.splats import splat_object_to_scene
+    from yonosplat_addon.splats.points import PREVIEW_ATTRIBUTE, point_count
+
+    out = shared.out
+    obj = shared.make(style)
+    before = kind(obj)
+    record = {"before": before, "count": point_count(obj)}
+    # A preview marks what would go and changes nothing else.
+    bpy.ops.yonosplat.remove_by_opacity(threshold=0.5, preview=True)
+    marked = np.empty(point_count(obj), dtype=np.float32)
+    obj.data.attributes[PREVIEW_ATTRIBUTE].data.foreach_get("value", marked)
+    record["preview_count"], record["preview_marked"] = point_count(obj), np.flatnonzero(marked).tolist()
+    bpy.ops.yonosplat.remove_by_opacity(threshold=0.5)
+    record["opacity_kept"] = confidence(obj).astype(int).tolist()
+    record["preview_attribute_left"] = PREVIEW_ATTRIBUTE in obj.data.attributes
+    write_splats(out / f"opacity_{style}.ply", splat_object_to_scene(obj))
+    record["after"] = kind(obj)
+    # A box empty, turned and scaled, then a sphere empty.
+    bpy.ops.object.empty_add(type="CUBE", location=(0.1, -0.2, 0.0), rotation=(0.3, 0.2, 0.5),
+                             scale=(0.8, 0.6, 0.7))
+    box = bpy.context.active_object
+    select_only([obj])
+    bpy.ops.yonosplat.remove_outside(bounds=box.name)
+    record["box_kept"] = confidence(obj).astype(int).tolist()
+    record["box_matrix"] = np.array(box.matrix_world).tolist()
+    bpy.ops.object.empty_add(type="SPHERE", location=(0.0, 0.1, 0.1), radius=0.6)
+    sphere = bpy.context.active_object
+    select_only([obj])
+    bpy.ops.yonosplat.remove_outside(bounds=sphere.name, invert=True)
+    record["sphere_kept"] = confidence(obj).astype(int).tolist()
+    record["sphere_matrix"], record["sphere_name"] = np.array(sphere.matrix_world).tolist(), sphere.name
+    # Bad input: each one line, the object as it was.
+    count = point_count(obj)
+    sphere.scale = (0.0, 1.0, 1.0)
+    bpy.context.view_layer.update()
+    record["zero_volume"] = error_message(bpy.ops.yonosplat.remove_outside, bounds=sphere.name)
+    record["remove_all"] = error_message(bpy.ops.yonosplat.remove_by_opacity, threshold=0.999)
+    bpy.ops.yonosplat.reduce_sh(degree=1)
+    record["sh_too_high"] = error_message(bpy.ops.yonosplat.reduce_sh, degree=2)
+    record["unchanged_after_errors"] = point_count(obj) == count
+    bpy.ops.yonosplat.remove_by_size(mode="PERCENT", percent=10.0)
+    record["size_count"] = point_count(obj)
+    bpy.ops.yonosplat.decimate(mode="COUNT", count=50)
+    record["decimate_count"] = point_count(obj)
+    bpy.ops.yonosplat.remove_floaters(voxel_size=0.2)
+    bpy.ops.yonosplat.keep_largest_cluster(voxel_size=2.0, opacity_cutoff=0.5)
+    record["final_count"] = point_count(obj)
+    record["final"] = kind(obj)
+    write_splats(out / f"final_{style}.ply", splat_object_to_scene(obj))
+    plain = bpy.data.objects.new("plain mesh", bpy.data.meshes.new("plain mesh"))
+    shared.collection.objects.link(plain)
+    select_only([plain])
+    record["not_splats"] = error_message(bpy.ops.yonosplat.remove_floaters)
+    return record
+
+
+if __name__ == "__main__":
+    session(Path(sys.argv[1]))
