@@ -63,9 +63,9 @@ class _SplatFilter(_OnSplatObject):
 
         obj = context.active_object
         try:
-            gaussians = points.local_scene(obj)
+            gaussians = points.SplatFields(obj)  # each filter reads only the fields it looks at
             keep = self.keep_mask(context, obj, gaussians)
-            del gaussians  # the mask is all that is needed now: free the copy before editing
+            del gaussians  # the mask is all that is needed now: free what was read before editing
             removed, total = int(len(keep) - np.count_nonzero(keep)), len(keep)
             if self.preview:
                 points.mark_points(obj, ~keep)
@@ -286,14 +286,13 @@ class YONOSPLAT_OT_apply_splat_transform(_OnSplatObject, bpy.types.Operator):
         obj = context.active_object
         matrix = obj.matrix_basis.copy()
         try:
-            moved = points.local_scene(obj).transformed(np.array(matrix, dtype=np.float64))
-            points.write_fields(obj, moved)
+            count = points.apply_matrix(obj, np.array(matrix, dtype=np.float64))
         except Exception as exc:
             return reporting.report_failure(self, exc, f"cannot apply the transform of {obj.name!r}")
         obj.matrix_basis = Matrix.Identity(4)
         for child in obj.children:  # they stay where they were, as with Blender's own Apply
             child.matrix_parent_inverse = matrix @ child.matrix_parent_inverse
-        self.report({"INFO"}, f"YoNoSplat: baked the transform of {obj.name!r} into {moved.num_gaussians:,} splats")
+        self.report({"INFO"}, f"YoNoSplat: baked the transform of {obj.name!r} into {count:,} splats")
         return {"FINISHED"}
 
 

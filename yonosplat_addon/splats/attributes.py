@@ -42,6 +42,16 @@ def read_named(data, name: str, count: int, width: int) -> np.ndarray:
     return read_values(attribute, count).astype(np.float32, copy=False)
 
 
+def read_sh_bands(data, rest_names: list[str], count: int, band_zero: np.ndarray) -> np.ndarray:
+    """(count, 1 + len(rest_names), 3) SH coefficients: ``band_zero``, then one FLOAT_VECTOR
+    attribute per coefficient, filled in place (no list of bands to stack: one copy, not two)."""
+    sh = np.empty((count, 1 + len(rest_names), 3), dtype=np.float32)
+    sh[:, 0] = band_zero
+    for k, name in enumerate(rest_names, start=1):
+        sh[:, k] = read_named(data, name, count, 3)
+    return sh
+
+
 def write_named(data, name: str, data_type: str, values: np.ndarray) -> None:
     """Set the point attribute ``name`` (made with ``data_type`` when missing) to float32 ``values``."""
     attribute = data.attributes.get(name) or data.attributes.new(name, data_type, "POINT")

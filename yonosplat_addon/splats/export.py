@@ -14,7 +14,7 @@ import numpy as np
 from yonosplat.core import GaussianScene
 
 from . import names
-from .attributes import read_named
+from .attributes import read_named, read_sh_bands
 from .build import InputError
 from .native import is_native_splat_object, native_object_to_local_scene
 
@@ -54,14 +54,21 @@ def not_a_splat_object(obj) -> InputError:
 
 def mesh_to_local_scene(mesh) -> GaussianScene:
     """The Gaussians of a geometry-nodes splat mesh, in object space."""
+    return GaussianScene(**{field: read_mesh_field(mesh, field) for field in GaussianScene.PER_GAUSSIAN})
+
+
+_MESH_FIELDS = {"means": ("position", 3), "scales": (names.SCALE, 3), "rotations": (names.ROTATION, 4),
+                "opacities": (names.OPACITY, 1)}
+
+
+def read_mesh_field(mesh, field: str) -> np.ndarray:
+    """One field of `GaussianScene` (a name in its PER_GAUSSIAN) of a geometry-nodes splat mesh."""
     count = len(mesh.vertices)
-    bands = [read_named(mesh, names.SH_DC, count, 3)]
-    while names.sh_rest_name(len(bands) - 1) in mesh.attributes:
-        bands.append(read_named(mesh, names.sh_rest_name(len(bands) - 1), count, 3))
-    return GaussianScene(
-        means=read_named(mesh, "position", count, 3),
-        scales=read_named(mesh, names.SCALE, count, 3),
-        rotations=read_named(mesh, names.ROTATION, count, 4),
-        opacities=read_named(mesh, names.OPACITY, count, 1).reshape(count),
-        sh=np.stack(bands, axis=1),
-    )
+    if field == "sh":
+        rest = []
+        while names.sh_rest_name(len(rest)) in mesh.attributes:
+            rest.append(names.sh_rest_name(len(rest)))
+        return read_sh_bands(mesh, rest, count, read_named(mesh, names.SH_DC, count, 3))
+    name, width = _MESH_FIELDS[field]
+    values = read_named(mesh, name, count, width)
+    return values.reshape(count) if width == 1 else values

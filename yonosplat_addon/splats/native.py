@@ -16,7 +16,7 @@ import numpy as np
 from yonosplat.core import GaussianScene
 from yonosplat.errors import InputError
 
-from .attributes import read_named, write_named
+from .attributes import read_named, read_sh_bands, write_named
 from .build import checked_arrays, sh_by_coefficient
 
 SPLAT_TYPE = "GAUSSIAN_SPLAT"
@@ -67,19 +67,24 @@ def build_native_splat_object(name: str, collection: bpy.types.Collection, gauss
 
 def native_object_to_local_scene(obj: bpy.types.Object) -> GaussianScene:
     """The Gaussians of a GAUSSIAN_SPLAT object, in object space."""
+    return GaussianScene(**{field: read_native_field(obj, field) for field in GaussianScene.PER_GAUSSIAN})
+
+
+def read_native_field(obj: bpy.types.Object, field: str) -> np.ndarray:
+    """One field of `GaussianScene` (a name in its PER_GAUSSIAN) of a GAUSSIAN_SPLAT object."""
     cloud = obj.data
     count = len(cloud.points)
-    base = read_named(cloud, BASE, count, 4)
-    bands = [base[:, :3]]
-    while f"{SH_PREFIX}{len(bands) - 1}" in cloud.attributes:
-        bands.append(read_named(cloud, f"{SH_PREFIX}{len(bands) - 1}", count, 3))
-    if len(bands) not in (1, 4, 9, 16):
-        raise InputError(f"splat object {obj.name!r} has {len(bands) - 1} '{SH_PREFIX}*' attributes; "
+    if field == "means":
+        return read_named(cloud, "position", count, 3)
+    if field in ("scales", "rotations"):
+        return read_named(cloud, field[:-1], count, 4 if field == "rotations" else 3)
+    base = read_named(cloud, BASE, count, 4)  # band 0 and the opacity
+    if field == "opacities":
+        return base[:, 3].copy()
+    rest = []
+    while f"{SH_PREFIX}{len(rest)}" in cloud.attributes:
+        rest.append(f"{SH_PREFIX}{len(rest)}")
+    if len(rest) + 1 not in (1, 4, 9, 16):
+        raise InputError(f"splat object {obj.name!r} has {len(rest)} '{SH_PREFIX}*' attributes; "
                          f"3, 8 or 15 (SH degree 1-3) or none were expected")
-    return GaussianScene(
-        means=read_named(cloud, "position", count, 3),
-        scales=read_named(cloud, "scale", count, 3),
-        rotations=read_named(cloud, "rotation", count, 4),
-        opacities=base[:, 3].copy(),
-        sh=np.stack(bands, axis=1),
-    )
+    return read_sh_bands(cloud, rest, count, base[:, :3])

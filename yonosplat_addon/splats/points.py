@@ -1,10 +1,11 @@
 """Editing a splat object's points in place, for either style (the Clean Up operators).
 
-- `local_scene(obj)`: its Gaussians in object space (the readers export.py uses);
+- `local_scene(obj)`: its Gaussians in object space (the readers export.py uses), and
+  `SplatFields(obj)`, the same read one field at a time as a filter asks for them;
 - `keep_points(obj, keep)`: remove the other points, carrying every point attribute over,
   so the object keeps its data block, materials, custom attributes, modifier and type;
-- `write_fields(obj, gaussians)`: overwrite positions, scales, rotations and SH bands (the
-  same count of points), as Apply Transform needs;
+- `apply_matrix(obj, matrix)`: bake a transform into positions, rotations, scales and SH
+  bands (Apply Transform), through `write_fields(obj, gaussians)`;
 - `drop_sh_bands(obj, degree)` and `mark_points(obj, marked)` (a preview).
 
 One attribute is held in numpy at a time while points are removed: a million splats of
@@ -16,16 +17,17 @@ from __future__ import annotations
 import bpy
 import numpy as np
 from yonosplat.core import GaussianScene
-from yonosplat.core.sh import num_sh_coeffs
+from yonosplat.core.sh import num_sh_coeffs, sh_degree_of
 
 from . import names
 from .attributes import LAYOUTS, read_values, write_values
-from .export import is_splat_object, mesh_to_local_scene, not_a_splat_object
+from .export import is_splat_object, mesh_to_local_scene, not_a_splat_object, read_mesh_field
 from .inputs import set_input
-from .native import SH_PREFIX, is_native_splat_object, native_object_to_local_scene
+from .native import SH_PREFIX, is_native_splat_object, native_object_to_local_scene, read_native_field
 
 # Set to 1 on the points a previewed filter would remove (any style); removed by the next real run.
 PREVIEW_ATTRIBUTE = "yonosplat_removed"
+
 
 def local_scene(obj) -> GaussianScene:
     """The object's Gaussians in object space (float32); the object must be in Object Mode."""
@@ -34,6 +36,31 @@ def local_scene(obj) -> GaussianScene:
     if is_native_splat_object(obj):
         return native_object_to_local_scene(obj)
     return mesh_to_local_scene(obj.data)
+
+
+class SplatFields:
+    """The object's Gaussians in object space, each field read from its attributes when first
+    asked for (``fields.means``, ``fields.sh``, ...). It stands in for a `GaussianScene` in the
+    filters of ``yonosplat.edit``: one that looks at positions reads 12 MB of a million
+    splats, not the 225 MB of every field."""
+
+    def __init__(self, obj):
+        if not is_splat_object(obj):
+            raise not_a_splat_object(obj)
+        self._obj, self.num_gaussians = obj, point_count(obj)
+        self.extra = {}  # a Blender object carries no extra PLY properties for the filters
+
+    def __getattr__(self, field: str):  # called only for a field not read yet
+        if field not in GaussianScene.PER_GAUSSIAN:
+            raise AttributeError(field)
+        obj = self._obj
+        values = read_native_field(obj, field) if is_native_splat_object(obj) else read_mesh_field(obj.data, field)
+        setattr(self, field, values)
+        return values
+
+    @property
+    def sh_degree(self) -> int:
+        return sh_degree_of(self.sh.shape[-2])
 
 
 def point_count(obj) -> int:
@@ -83,6 +110,25 @@ def keep_points(obj, keep: np.ndarray) -> None:
     data.update()
 
 
+_ROWS_PER_BLOCK = 1 << 16
+
+
+def apply_matrix(obj, matrix: np.ndarray) -> int:
+    """Bake the 4x4 ``matrix`` into the object's positions, rotations, scales and SH bands (as
+    `GaussianScene.transformed` moves them); returns the number of splats. One copy of the
+    splats is held in numpy and moved block by block in place, so the transform's float64
+    work stays small."""
+    scene = local_scene(obj)
+    for first in range(0, scene.num_gaussians, _ROWS_PER_BLOCK):
+        rows = slice(first, first + _ROWS_PER_BLOCK)
+        moved = scene[rows].transformed(matrix)
+        for field in ("means", "scales", "rotations", "sh"):
+            getattr(scene, field)[rows] = getattr(moved, field)
+    write_fields(obj, scene)
+    return scene.num_gaussians
+
+
+
 def write_fields(obj, gaussians: GaussianScene) -> None:
     """Overwrite the object's positions, scales, rotations and SH bands 1..K-1 with the scene's."""
     data = obj.data
@@ -124,5 +170,5 @@ def mark_points(obj, marked: np.ndarray) -> None:
         data.update_tag()
 
 
-__all__ = ["PREVIEW_ATTRIBUTE", "drop_sh_bands", "keep_points", "local_scene", "mark_points", "point_count",
-           "sh_degree", "write_fields"]
+__all__ = ["PREVIEW_ATTRIBUTE", "SplatFields", "apply_matrix", "drop_sh_bands", "keep_points", "local_scene",
+           "mark_points", "point_count", "sh_degree", "write_fields"]

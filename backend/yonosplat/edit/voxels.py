@@ -12,7 +12,9 @@ its falloff o exp(-q/2). A voxel whose opacity reaches ``opacity_cutoff`` is sol
 - cluster: the solid voxels that touch across a face form clusters; the splats of one
   (the one holding a seed point, or else the one with the most splat centres) are kept.
 
-Splats are taken in blocks so that the (splat, voxel) pairs of one block stay small.
+Splats are taken in blocks so that the (splat, voxel) pairs of one block stay small, and the
+pairs are made again when they are needed a second time: a filter on a million splats works in
+a fraction of the memory of the splats themselves.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from .filters import _vector
 
 SIGMAS = 3.0  # a splat's box: where its falloff is below exp(-4.5) = 1 % of its opacity
 REACH = 2  # voxels either side of a splat's own that it may reach (bounds the work of huge splats)
-PAIRS_PER_BLOCK = 1 << 20
+PAIRS_PER_BLOCK = 1 << 18  # bounds the memory of one block of (splat, voxel) pairs
+SPLATS_PER_BLOCK = 1 << 16
 MAX_CELLS_PER_AXIS = 1 << 20  # voxel keys are int64: x + y * nx + z * nx * ny
 
 
@@ -71,13 +74,19 @@ class _Occupancy:
     keys: np.ndarray  # sorted keys of the voxels that hold a splat centre
     opacity: np.ndarray  # the opacity of each of those voxels
     own: np.ndarray  # (N,) each splat's own voxel, an index into keys
-    pair_splats: np.ndarray  # splat of each (splat, voxel) pair with a contribution >= min_contribution
-    pair_voxels: np.ndarray  # voxel of each such pair, an index into keys
+    footprints: "_Footprints"  # replays the (splat, voxel, alpha) contributions
 
     def splats_touching(self, voxels: np.ndarray) -> np.ndarray:
-        """Splats whose own voxel is one of ``voxels`` (a mask over keys), or that reach one."""
+        """Splats whose own voxel is one of ``voxels`` (a mask over keys), or that add at least
+        the grid's smallest contribution to one.
+
+        The contributions are computed again rather than kept from the first pass: a scene
+        of large splats has up to (2 REACH + 1)^3 of them per splat, too many to hold.
+        """
         keep = voxels[self.own]
-        keep[self.pair_splats[voxels[self.pair_voxels]]] = True
+        for splat, voxel, alpha in self.footprints.contributions(self.keys, self.own, among=~keep):
+            reaches = voxels[voxel] & (alpha >= self.footprints.min_contribution)
+            keep[splat[reaches]] = True
         return keep
 
 
@@ -124,36 +133,15 @@ class _Grid:
         return self.origin + (self.cell_of_key(keys) + 0.5) * self.size
 
     def occupancy(self, scene: GaussianScene, min_contribution: float) -> _Occupancy:
-        means = np.asarray(scene.means, dtype=np.float64)
-        opacities = np.clip(np.asarray(scene.opacities, dtype=np.float64).reshape(-1), 0.0, 1.0)
-        scales = np.maximum(np.asarray(scene.scales, dtype=np.float64), 1e-12)
-        axes = quat_to_matrix(np.asarray(scene.rotations, dtype=np.float64))  # columns: the splat's axes
-        # local coordinate j of an offset d is (R^T d)_j / s_j: one 3x3 per splat
-        to_local = (axes / scales[:, None, :]).astype(np.float32)
-        extent = SIGMAS * np.sqrt(((axes * scales[:, None, :]) ** 2).sum(axis=2))  # half-size of the 3-sigma box
-        own_cell = np.clip(np.floor((means - self.origin) / self.size).astype(np.int64), 0, self.cells - 1)
-        keys, own = np.unique(self.key(own_cell), return_inverse=True)
-        low = np.maximum(np.floor((means - extent - self.origin) / self.size).astype(np.int64), own_cell - REACH)
-        high = np.minimum(np.floor((means + extent - self.origin) / self.size).astype(np.int64), own_cell + REACH)
-        low, high = np.clip(low, 0, self.cells - 1), np.clip(high, 0, self.cells - 1)
-        span = high - low + 1
-
+        footprints = _Footprints.of(scene, self, min_contribution)
+        keys, own = np.unique(self.key(footprints.own_cells), return_inverse=True)
+        own = own.astype(np.int32).reshape(-1)
+        del footprints.own_cells  # the keys say it now
         # opacity 1 - prod(1 - a) accumulates as a sum of -log(1 - a); every splat fills its own voxel
-        sums = np.bincount(own, -np.log1p(-np.minimum(opacities, 1 - 1e-7)), len(keys))
-        pair_splats, pair_voxels = [np.zeros(0, np.int32)], [np.zeros(0, np.int64)]
-        for splat, cell in _reached_cells(low, span):
-            cell_keys = self.key(cell)
-            voxel = np.minimum(np.searchsorted(keys, cell_keys), len(keys) - 1)
-            stored = (keys[voxel] == cell_keys) & (voxel != own[splat])  # own voxels are counted above
-            splat, voxel, cell = splat[stored], voxel[stored], cell[stored]
-            delta = (self.origin + (cell + 0.5) * self.size - means[splat]).astype(np.float32)
-            local = np.einsum("pa,paj->pj", delta, to_local[splat])
-            alpha = opacities[splat] * np.exp(-0.5 * (local * local).sum(axis=1, dtype=np.float64))
-            sums += np.bincount(voxel, -np.log1p(-np.minimum(alpha, 1 - 1e-7)), len(keys))
-            reaches = alpha >= min_contribution
-            pair_splats.append(splat[reaches].astype(np.int32))
-            pair_voxels.append(voxel[reaches])
-        return _Occupancy(keys, -np.expm1(-sums), own, np.concatenate(pair_splats), np.concatenate(pair_voxels))
+        sums = np.bincount(own, _absorption(footprints.opacities), len(keys))
+        for _, voxel, alpha in footprints.contributions(keys, own):
+            sums += np.bincount(voxel, _absorption(alpha), len(keys))
+        return _Occupancy(keys, -np.expm1(-sums), own, footprints)
 
     def face_connected_labels(self, solid: np.ndarray) -> np.ndarray:
         """For sorted voxel keys, the smallest index in each one's face-connected component."""
@@ -179,20 +167,82 @@ class _Grid:
             labels = updated
 
 
-def _reached_cells(low: np.ndarray, span: np.ndarray):
-    """Blocks of (splat, cell) pairs: every cell of each splat's box (``low``, ``span`` cells a side).
+def _absorption(alpha: np.ndarray) -> np.ndarray:
+    return -np.log1p(-np.minimum(alpha.astype(np.float64), 1 - 1e-7))
 
-    Splats are grouped by the shape of their box, so a block is one small table of offsets
-    added to each splat's corner: no per-pair division.
+
+@dataclass
+class _Footprints:
+    """Each splat's box of voxels (its 3-sigma box, at most REACH voxels either side of its own),
+    and the opacity it puts at the centres of the stored voxels in it.
+
+    Held per splat: only the box's corner and size, the clipped opacity and the own voxel
+    (about 35 bytes); the 3x3 matrices and the (splat, voxel) pairs are made block by block.
     """
-    shape = span[:, 0] + (2 * REACH + 2) * (span[:, 1] + (2 * REACH + 2) * span[:, 2])
-    order = np.argsort(shape, kind="stable")
-    bounds = np.flatnonzero(np.diff(shape[order])) + 1
-    for members in np.split(order, bounds):
-        sx, sy, sz = span[members[0]]
-        offsets = np.stack(np.meshgrid(np.arange(sx), np.arange(sy), np.arange(sz), indexing="ij"), -1).reshape(-1, 3)
-        step = max(1, PAIRS_PER_BLOCK // len(offsets))
-        for first in range(0, len(members), step):
-            chosen = members[first:first + step]
-            cells = (low[chosen][:, None, :] + offsets[None]).reshape(-1, 3)
-            yield np.repeat(chosen, len(offsets)), cells
+
+    grid: "_Grid"
+    scene: GaussianScene
+    min_contribution: float
+    opacities: np.ndarray  # (N,) float32 in [0, 1]
+    own_cells: np.ndarray  # (N, 3) int32, each splat's own voxel (dropped once keyed)
+    low: np.ndarray  # (N, 3) int32, the box's first voxel
+    span: np.ndarray  # (N, 3) int8, voxels along each axis (1 to 2 REACH + 1)
+
+    @classmethod
+    def of(cls, scene: GaussianScene, grid: "_Grid", min_contribution: float) -> "_Footprints":
+        count = scene.num_gaussians
+        opacities = np.clip(np.asarray(scene.opacities, dtype=np.float32).reshape(-1), 0.0, 1.0)
+        own_cells, low = np.empty((count, 3), np.int32), np.empty((count, 3), np.int32)
+        span = np.empty((count, 3), np.int8)
+        for first in range(0, count, SPLATS_PER_BLOCK):  # blocks: the rotation matrices stay small
+            rows = slice(first, first + SPLATS_PER_BLOCK)
+            means = np.asarray(scene.means[rows], dtype=np.float64)
+            axes, scales = _axes_and_scales(scene, rows)
+            extent = SIGMAS * np.sqrt(((axes * scales[:, None, :]) ** 2).sum(axis=2))  # the 3-sigma box's half-size
+            own = np.clip(np.floor((means - grid.origin) / grid.size), 0, grid.cells - 1).astype(np.int64)
+            box_low = np.maximum(np.floor((means - extent - grid.origin) / grid.size), own - REACH)
+            box_high = np.minimum(np.floor((means + extent - grid.origin) / grid.size), own + REACH)
+            box_low, box_high = np.clip(box_low, 0, grid.cells - 1), np.clip(box_high, 0, grid.cells - 1)
+            own_cells[rows], low[rows], span[rows] = own, box_low, box_high - box_low + 1
+        return cls(grid, scene, float(min_contribution), opacities, own_cells, low, span)
+
+    def contributions(self, keys: np.ndarray, own: np.ndarray, among: np.ndarray | None = None):
+        """Blocks of (splat, voxel, alpha): what each splat (of the mask ``among``, or all) puts at
+        the centre of each stored voxel of its box other than its own (``keys`` sorted, ``own``
+        each splat's index into them).
+
+        Splats are grouped by the shape of their box, so a block is one small table of offsets
+        added to each splat's corner: no per-pair division.
+        """
+        grid, span = self.grid, self.span.astype(np.int32)
+        shape = span[:, 0] + (2 * REACH + 2) * (span[:, 1] + (2 * REACH + 2) * span[:, 2])
+        order = np.argsort(shape, kind="stable")
+        if among is not None:
+            order = order[among[order]]
+        bounds = np.flatnonzero(np.diff(shape[order])) + 1
+        for members in np.split(order, bounds) if len(order) else []:
+            sx, sy, sz = span[members[0]]
+            offsets = np.stack(np.meshgrid(np.arange(sx), np.arange(sy), np.arange(sz), indexing="ij"),
+                               -1).reshape(-1, 3).astype(np.int32)
+            step = max(1, PAIRS_PER_BLOCK // len(offsets))
+            for first in range(0, len(members), step):
+                chosen = np.sort(members[first:first + step])
+                cells = (self.low[chosen][:, None, :] + offsets[None]).reshape(-1, 3)
+                cell_keys = grid.key(cells.astype(np.int64))
+                voxel = np.minimum(np.searchsorted(keys, cell_keys), len(keys) - 1).astype(np.int32)
+                pair = np.repeat(np.arange(len(chosen)), len(offsets))
+                stored = (keys[voxel] == cell_keys) & (voxel != own[chosen][pair])  # own voxels: counted apart
+                pair, voxel, cells = pair[stored], voxel[stored], cells[stored]
+                axes, scales = _axes_and_scales(self.scene, chosen)
+                to_local = (axes / scales[:, None, :]).astype(np.float32)  # (R^T d)_j / s_j, one 3x3 a splat
+                means = np.asarray(self.scene.means[chosen], dtype=np.float64)
+                delta = (grid.origin + (cells + 0.5) * grid.size - means[pair]).astype(np.float32)
+                local = np.einsum("pa,paj->pj", delta, to_local[pair])
+                alpha = self.opacities[chosen][pair] * np.exp(-0.5 * (local * local).sum(axis=1, dtype=np.float64))
+                yield chosen[pair], voxel, alpha
+
+
+def _axes_and_scales(scene: GaussianScene, rows) -> tuple[np.ndarray, np.ndarray]:
+    """The splats' rotation matrices (columns: their axes) and standard deviations, in float64."""
+    axes = quat_to_matrix(np.asarray(scene.rotations[rows], dtype=np.float64))
+    return axes, np.maximum(np.asarray(scene.scales[rows], dtype=np.float64), 1e-12)
