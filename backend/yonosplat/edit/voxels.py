@@ -74,7 +74,7 @@ class _Occupancy:
     keys: np.ndarray  # sorted keys of the voxels that hold a splat centre
     opacity: np.ndarray  # the opacity of each of those voxels
     own: np.ndarray  # (N,) each splat's own voxel, an index into keys
-    footprints: "_Footprints"  # replays the (splat, voxel, alpha) contributions
+    boxes: "_VoxelBoxes"  # replays the (splat, voxel, alpha) contributions
 
     def splats_touching(self, voxels: np.ndarray) -> np.ndarray:
         """Splats whose own voxel is one of ``voxels`` (a mask over keys), or that add at least
@@ -84,8 +84,8 @@ class _Occupancy:
         of large splats has up to (2 REACH + 1)^3 of them per splat, too many to hold.
         """
         keep = voxels[self.own]
-        for splat, voxel, alpha in self.footprints.contributions(self.keys, self.own, among=~keep):
-            reaches = voxels[voxel] & (alpha >= self.footprints.min_contribution)
+        for splat, voxel, alpha in self.boxes.contributions(self.keys, self.own, among=~keep):
+            reaches = voxels[voxel] & (alpha >= self.boxes.min_contribution)
             keep[splat[reaches]] = True
         return keep
 
@@ -133,15 +133,15 @@ class _Grid:
         return self.origin + (self.cell_of_key(keys) + 0.5) * self.size
 
     def occupancy(self, scene: GaussianScene, min_contribution: float) -> _Occupancy:
-        footprints = _Footprints.of(scene, self, min_contribution)
-        keys, own = np.unique(self.key(footprints.own_cells), return_inverse=True)
+        boxes, own_cells = _VoxelBoxes.of(scene, self, min_contribution)
+        keys, own = np.unique(self.key(own_cells), return_inverse=True)
         own = own.astype(np.int32).reshape(-1)
-        del footprints.own_cells  # the keys say it now
+        del own_cells
         # opacity 1 - prod(1 - a) accumulates as a sum of -log(1 - a); every splat fills its own voxel
-        sums = np.bincount(own, _absorption(footprints.opacities), len(keys))
-        for _, voxel, alpha in footprints.contributions(keys, own):
+        sums = np.bincount(own, _absorption(boxes.opacities), len(keys))
+        for _, voxel, alpha in boxes.contributions(keys, own):
             sums += np.bincount(voxel, _absorption(alpha), len(keys))
-        return _Occupancy(keys, -np.expm1(-sums), own, footprints)
+        return _Occupancy(keys, -np.expm1(-sums), own, boxes)
 
     def face_connected_labels(self, solid: np.ndarray) -> np.ndarray:
         """For sorted voxel keys, the smallest index in each one's face-connected component."""
@@ -172,24 +172,24 @@ def _absorption(alpha: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _Footprints:
+class _VoxelBoxes:
     """Each splat's box of voxels (its 3-sigma box, at most REACH voxels either side of its own),
     and the opacity it puts at the centres of the stored voxels in it.
 
-    Held per splat: only the box's corner and size, the clipped opacity and the own voxel
-    (about 35 bytes); the 3x3 matrices and the (splat, voxel) pairs are made block by block.
+    Held per splat: only the box's first voxel, its size and the clipped opacity (19 bytes);
+    the 3x3 matrices and the (splat, voxel) pairs are made block by block.
     """
 
     grid: "_Grid"
     scene: GaussianScene
     min_contribution: float
     opacities: np.ndarray  # (N,) float32 in [0, 1]
-    own_cells: np.ndarray  # (N, 3) int32, each splat's own voxel (dropped once keyed)
     low: np.ndarray  # (N, 3) int32, the box's first voxel
     span: np.ndarray  # (N, 3) int8, voxels along each axis (1 to 2 REACH + 1)
 
     @classmethod
-    def of(cls, scene: GaussianScene, grid: "_Grid", min_contribution: float) -> "_Footprints":
+    def of(cls, scene: GaussianScene, grid: "_Grid", min_contribution: float) -> tuple["_VoxelBoxes", np.ndarray]:
+        """The boxes, and (N, 3) int32 each splat's own voxel."""
         count = scene.num_gaussians
         opacities = np.clip(np.asarray(scene.opacities, dtype=np.float32).reshape(-1), 0.0, 1.0)
         own_cells, low = np.empty((count, 3), np.int32), np.empty((count, 3), np.int32)
@@ -204,7 +204,7 @@ class _Footprints:
             box_high = np.minimum(np.floor((means + extent - grid.origin) / grid.size), own + REACH)
             box_low, box_high = np.clip(box_low, 0, grid.cells - 1), np.clip(box_high, 0, grid.cells - 1)
             own_cells[rows], low[rows], span[rows] = own, box_low, box_high - box_low + 1
-        return cls(grid, scene, float(min_contribution), opacities, own_cells, low, span)
+        return cls(grid, scene, float(min_contribution), opacities, low, span), own_cells
 
     def contributions(self, keys: np.ndarray, own: np.ndarray, among: np.ndarray | None = None):
         """Blocks of (splat, voxel, alpha): what each splat (of the mask ``among``, or all) puts at
