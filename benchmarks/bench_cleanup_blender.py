@@ -5,13 +5,15 @@ Run:  .venv/bin/python benchmarks/bench_cleanup_blender.py [--count 1000000] [--
 Writes benchmarks/results/cleanup_blender.{json,md}. Each release runs in a child process of
 its own bpy (tests/conftest.py's environments); the peak memory is that process's maximum
 resident memory during each call above what it held before (Linux's VmHWM, reset before
-each call), beside the size of one copy of the splats' arrays.
+each call, with the object evaluated as a viewport would and the allocator's free memory
+handed back first), beside the size of one copy of the splats' arrays.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -33,6 +35,7 @@ OPERATIONS = (
 
 def child(count: int, out: Path) -> None:
     """Inside Blender: build, run, time."""
+    import ctypes
     import types
 
     sys.path.insert(0, str(REPO / "backend"))
@@ -46,6 +49,7 @@ def child(count: int, out: Path) -> None:
     from yonosplat_addon import ops_cleanup
     from yonosplat_addon.splats import build_splats, native_splats_available
 
+    libc = ctypes.CDLL("libc.so.6")
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ops_cleanup.register()
     rng = np.random.default_rng(0)
@@ -68,6 +72,10 @@ def child(count: int, out: Path) -> None:
             bpy.context.view_layer.objects.active = obj
             if operator == "remove_outside":
                 arguments = {"bounds": box.name}
+            # As in a session: the object drawn (its evaluated copy exists), and no freed memory
+            # left in the allocator for the call to reuse unseen (the previous object's).
+            bpy.context.evaluated_depsgraph_get()
+            libc.malloc_trim(0)
             Path("/proc/self/clear_refs").write_text("5")  # Linux: the peak (VmHWM) restarts from now
             before = _memory_mb("VmRSS")
             start = time.perf_counter()
@@ -81,6 +89,8 @@ def child(count: int, out: Path) -> None:
             (bpy.data.pointclouds if style == "NATIVE" else bpy.data.meshes).remove(data)
     out.write_text(json.dumps({"blender": bpy.app.version_string, "count": count, "one_copy_mb": copy_mb,
                                "rows": rows}))
+    sys.stdout.flush()
+    os._exit(0)  # bpy 4.5 can hang in its exit handlers after scenes this large; the results are written
 
 
 def _memory_mb(field: str) -> float:
@@ -93,7 +103,7 @@ def _memory_mb(field: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=1_000_000)
-    parser.add_argument("--versions", nargs="+", default=["5.0.1", "5.3.0"])
+    parser.add_argument("--versions", nargs="+", default=["4.5.18", "5.0.1", "5.3.0"])
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -112,7 +122,9 @@ def main() -> None:
              f"{results[0]['count']:,} splats of SH degree 3 (one copy of their arrays: "
              f"{results[0]['one_copy_mb']:.0f} MB); `benchmarks/bench_cleanup_blender.py`, {time.strftime('%Y-%m-%d')}. "
              "Seconds for the operator call (read, filter, edit); extra memory: the process's peak resident "
-             "memory during the call above what it held before it.", "",
+             "memory during the call above what it held before it, with the object evaluated first as a viewport "
+             "would (its evaluated copy shares the arrays) and the allocator's free memory handed back. Each "
+             "operator runs on a fresh object.", "",
              "| Blender | style | operator | seconds | extra peak memory (MB) |", "|---|---|---|---|---|"]
     for result in results:
         for row in result["rows"]:

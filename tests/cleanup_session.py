@@ -127,6 +127,25 @@ def apply_transform(shared: Shared, style: str) -> dict:
     return {"result": result, "identity": bool(identity), **kind(obj)}
 
 
+@scenario("failed_removal")
+def failed_removal(shared: Shared, style: str) -> dict:
+    """keep_points made to fail half-way: handed indices instead of a boolean mask, it empties the
+    object, then cannot write (one row more than it made room for). Every point must come back."""
+    from yonosplat.io.formats import write_splats
+    from yonosplat_addon.splats import splat_object_to_scene
+    from yonosplat_addon.splats.points import keep_points, point_count
+
+    obj = shared.make(style)
+    before = kind(obj)
+    try:
+        keep_points(obj, np.arange(point_count(obj)))  # count_nonzero says one fewer than it indexes
+        error = None
+    except Exception as exc:  # what Blender raises for the size mismatch differs between releases
+        error = f"{type(exc).__name__}: {exc}"
+    write_splats(shared.out / f"failed_{style}.ply", splat_object_to_scene(obj))
+    return {"error": error, "confidence": confidence(obj).astype(int).tolist(), "before": before, "after": kind(obj)}
+
+
 @scenario("filters")
 def filters(shared: Shared, style: str) -> dict:
     """Each filter in turn on one object (what is left after each), then the bad inputs;

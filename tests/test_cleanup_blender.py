@@ -93,6 +93,17 @@ def test_filters_remove_what_the_backend_filters_say_and_keep_everything_else(re
 
 
 @pytest.mark.parametrize("style", STYLES)
+def test_a_removal_that_fails_half_way_puts_every_point_back(release, style):
+    r = _scenario(release, "failed_removal", style)
+    assert r["error"]  # it did fail, after emptying the object
+    source = _read(release["_out"] / "source.ply")
+    assert r["confidence"] == list(range(source.num_gaussians)) and r["before"] == r["after"]
+    restored = arrays_of(_read(release["_out"] / f"failed_{style}.ply"))
+    for key, values in arrays_of(source).items():
+        np.testing.assert_allclose(restored[key], values, atol=2e-6, err_msg=key)
+
+
+@pytest.mark.parametrize("style", STYLES)
 def test_bad_input_is_one_line_and_leaves_the_object_as_it_was(release, style):
     r = _scenario(release, "filters", style)
     assert "has zero volume" in r["zero_volume"] and repr(r["sphere_name"]) in r["zero_volume"]

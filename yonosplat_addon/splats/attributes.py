@@ -35,11 +35,16 @@ def read_named(data, name: str, count: int, width: int) -> np.ndarray:
     one that is missing or holds another number of values per point is an InputError."""
     if count == 0:  # every point deleted: Blender drops even the position attribute
         return np.zeros((0, width), dtype=np.float32)
+    return read_values(checked_attribute(data, name, width), count).astype(np.float32, copy=False)
+
+
+def checked_attribute(data, name: str, width: int):
+    """The point attribute ``name``, which must hold ``width`` numbers per point (else an InputError)."""
     attribute = data.attributes.get(name)
     if attribute is None or LAYOUTS.get(attribute.data_type, (None, None, None))[2] != width:
         raise InputError(f"{data.name!r} has no {name!r} attribute of {width} number(s) per point; it is not a "
                          "complete Gaussian splat object (import its file again)")
-    return read_values(attribute, count).astype(np.float32, copy=False)
+    return attribute
 
 
 def read_sh_bands(data, rest_names: list[str], count: int, band_zero: np.ndarray) -> np.ndarray:

@@ -5,22 +5,23 @@
 - `keep_points(obj, keep)`: remove the other points, carrying every point attribute over,
   so the object keeps its data block, materials, custom attributes, modifier and type;
 - `apply_matrix(obj, matrix)`: bake a transform into positions, rotations, scales and SH
-  bands (Apply Transform), through `write_fields(obj, gaussians)`;
+  bands (Apply Transform), one group of attributes at a time;
 - `drop_sh_bands(obj, degree)` and `mark_points(obj, marked)` (a preview).
 
-One attribute is held in numpy at a time while points are removed: a million splats of
-SH degree 3 are about 250 MB per full copy.
+One attribute is held in numpy at a time while points are removed (a million splats of SH
+degree 3 are about 225 MB per full copy of every field).
 """
 
 from __future__ import annotations
 
 import bpy
 import numpy as np
-from yonosplat.core import GaussianScene
-from yonosplat.core.sh import num_sh_coeffs, sh_degree_of
+from yonosplat.core import GaussianScene, GaussianTransform
+from yonosplat.core.sh import num_sh_coeffs, sh_band_rotations, sh_degree_of
+from yonosplat.io.parallel import row_blocks
 
 from . import names
-from .attributes import LAYOUTS, read_values, write_values
+from .attributes import LAYOUTS, checked_attribute, read_named, read_values, write_values
 from .export import is_splat_object, mesh_to_local_scene, not_a_splat_object, read_mesh_field
 from .inputs import set_input
 from .native import SH_PREFIX, is_native_splat_object, native_object_to_local_scene, read_native_field
@@ -86,60 +87,109 @@ def _point_attributes(data) -> list:
 
 
 def keep_points(obj, keep: np.ndarray) -> None:
-    """Remove every point where ``keep`` is False; all point attributes follow the points."""
-    data = obj.data
+    """Remove every point where ``keep`` is False; all point attributes follow the points.
+
+    Blender can only empty a mesh or point cloud and grow it again, so the kept points come
+    back from a copy made first. The copy shares the arrays (Blender's implicit sharing) and
+    costs no memory. Reading an array that something else shares makes a private copy of it,
+    so the emptied object is evaluated before the copy is read: then the copy is the arrays'
+    only owner, and the call needs memory for the kept points and one attribute, not for every
+    field twice. If anything fails, every point is put back.
+    """
+    data, count = obj.data, point_count(obj)
+    source = data.copy()
+    try:
+        _refill(data, source, count, keep)
+    except BaseException:
+        _refill(data, source, count, None)
+        raise
+    finally:
+        (bpy.data.pointclouds if is_native_splat_object(obj) else bpy.data.meshes).remove(source)
+
+
+def _refill(data, source, count: int, keep: np.ndarray | None) -> None:
+    """Make ``data`` hold the points of ``source`` where ``keep`` (all of them for None), every
+    point attribute but the preview's."""
+    native = isinstance(data, bpy.types.PointCloud)
+    if native:
+        data.resize(0)
+        data.update_tag()
+    else:
+        data.clear_geometry()
+        data.update()
+    bpy.context.evaluated_depsgraph_get()  # the evaluated object lets go of the old arrays
+    kept = count if keep is None else int(np.count_nonzero(keep))
+    if native:
+        data.resize(kept)
+    else:
+        data.vertices.add(kept)
+    for attribute in _point_attributes(source):
+        if attribute.name == PREVIEW_ATTRIBUTE:
+            continue
+        target = data.attributes.get(attribute.name) or data.attributes.new(attribute.name, attribute.data_type,
+                                                                             "POINT")
+        values = read_values(attribute, count)
+        write_values(target, values if keep is None else values[keep])
     if PREVIEW_ATTRIBUTE in data.attributes:
         data.attributes.remove(data.attributes[PREVIEW_ATTRIBUTE])
-    count, kept = len(keep), int(np.count_nonzero(keep))
-    if is_native_splat_object(obj):
-        # A point cloud shrinks keeping its first points: move the kept ones to the front.
-        for attribute in _point_attributes(data):
-            values = read_values(attribute, count)
-            values[:kept] = values[keep]
-            write_values(attribute, values)
-        data.resize(kept)
+    if native:
         data.update_tag()
-        return
-    # A mesh cannot drop vertices through its API: read the kept values, clear, add them back.
-    saved = [(a.name, a.data_type, read_values(a, count)[keep]) for a in _point_attributes(data)]
-    data.clear_geometry()
-    data.vertices.add(kept)
-    for name, data_type, values in saved:
-        attribute = data.attributes.get(name) or data.attributes.new(name, data_type, "POINT")
-        write_values(attribute, values)
-    data.update()
+    else:
+        data.update()
 
 
-_ROWS_PER_BLOCK = 1 << 16
+_ROWS_PER_BLOCK = 1 << 16  # rows moved at once: bounds the float64 work of a transform
 
 
-def apply_matrix(obj, matrix: np.ndarray) -> int:
-    """Bake the 4x4 ``matrix`` into the object's positions, rotations, scales and SH bands (as
-    `GaussianScene.transformed` moves them); returns the number of splats. One copy of the
-    splats is held in numpy and moved block by block in place, so the transform's float64
-    work stays small."""
-    scene = local_scene(obj)
-    for first in range(0, scene.num_gaussians, _ROWS_PER_BLOCK):
-        rows = slice(first, first + _ROWS_PER_BLOCK)
-        moved = scene[rows].transformed(matrix)
-        for field in ("means", "scales", "rotations", "sh"):
-            getattr(scene, field)[rows] = getattr(moved, field)
-    write_fields(obj, scene)
-    return scene.num_gaussians
+def _blocks(count: int) -> list[slice]:
+    return [slice(start, stop) for start, stop in row_blocks(count, _ROWS_PER_BLOCK)]
 
 
+def apply_matrix(obj, matrix) -> int:
+    """Bake the 4x4 ``matrix`` into the object's positions, rotations, scales and SH bands as
+    `GaussianTransform` moves them; returns the number of splats.
 
-def write_fields(obj, gaussians: GaussianScene) -> None:
-    """Overwrite the object's positions, scales, rotations and SH bands 1..K-1 with the scene's."""
-    data = obj.data
+    One group of attributes at a time (positions; scales with rotations; each SH band) is
+    read, moved in blocks of rows and written back, so numpy holds at most the largest group
+    (the 7 coefficients of SH band 3), not every field. Every attribute is checked, and the
+    matrix too, before the first one is written.
+    """
+    move = GaussianTransform.of(matrix)
+    data, count = obj.data, point_count(obj)
     native = is_native_splat_object(obj)
-    columns = {"position": gaussians.means, ("scale" if native else names.SCALE): gaussians.scales,
-               ("rotation" if native else names.ROTATION): gaussians.rotations}
-    for k, name in enumerate(_sh_attribute_names(obj)):
-        columns[name] = gaussians.sh[:, k + 1]
-    for name, values in columns.items():
-        write_values(data.attributes[name], np.asarray(values, dtype=np.float32))
-    data.update_tag() if native else data.update()
+    scale, rotation = ("scale", "rotation") if native else (names.SCALE, names.ROTATION)
+    rest = _sh_attribute_names(obj)
+    band_turns = sh_band_rotations(move.sh_rotation, sh_degree_of(len(rest) + 1))
+    if count == 0 or move.is_identity:
+        return count
+    for name, width in [("position", 3), (scale, 3), (rotation, 4)] + [(name, 3) for name in rest]:
+        checked_attribute(data, name, width)
+
+    means = read_named(data, "position", count, 3)
+    for rows in _blocks(count):
+        means[rows] = move.points(means[rows])
+    write_values(data.attributes["position"], means)
+    del means
+    scales, rotations = read_named(data, scale, count, 3), read_named(data, rotation, count, 4)
+    for rows in _blocks(count):
+        scales[rows], rotations[rows] = move.frames(scales[rows], rotations[rows])
+    write_values(data.attributes[scale], scales)
+    write_values(data.attributes[rotation], rotations)
+    del scales, rotations
+    for band, turn in enumerate(band_turns, start=1):
+        band_names = rest[band * band - 1:(band + 1) * (band + 1) - 1]  # attribute k is coefficient k + 1
+        coefficients = np.empty((count, len(band_names), 3), dtype=np.float32)
+        for k, name in enumerate(band_names):
+            coefficients[:, k] = read_named(data, name, count, 3)
+        for rows in _blocks(count):
+            coefficients[rows] = np.einsum("jk,nkc->njc", turn, coefficients[rows].astype(np.float64))
+        for k, name in enumerate(band_names):
+            write_values(data.attributes[name], coefficients[:, k])
+    if native:
+        data.update_tag()
+    else:
+        data.update()
+    return count
 
 
 def drop_sh_bands(obj, degree: int) -> None:
@@ -171,4 +221,4 @@ def mark_points(obj, marked: np.ndarray) -> None:
 
 
 __all__ = ["PREVIEW_ATTRIBUTE", "SplatFields", "apply_matrix", "drop_sh_bands", "keep_points", "local_scene",
-           "mark_points", "point_count", "sh_degree", "write_fields"]
+           "mark_points", "point_count", "sh_degree"]

@@ -6,6 +6,6 @@ worker/ and the Blender add-on. See docs/architecture.md.
 """
 
 from .cameras import Cameras
-from .scene import GaussianScene
+from .scene import GaussianScene, GaussianTransform
 
-__all__ = ["Cameras", "GaussianScene"]
+__all__ = ["Cameras", "GaussianScene", "GaussianTransform"]

@@ -71,39 +71,66 @@ class GaussianScene:
                                             for name in GaussianScene.PER_GAUSSIAN})
 
     def transformed(self, matrix) -> "GaussianScene":
-        """The scene moved by a 4x4 affine ``matrix`` (numpy, float32 results).
-
-        Positions move as points. For a similarity (rotation and uniform scale) rotations
-        and scales are composed exactly; any other invertible matrix (non-uniform scale,
-        shear, mirror) transforms each covariance A Sigma A^T and re-decomposes it. The SH
-        bands of degree 1 to 3 turn with the orthogonal part of the matrix, so the
-        view-dependent colour follows the Gaussians.
-        """
+        """The scene moved by a 4x4 affine ``matrix`` (numpy, float32 results), as
+        `GaussianTransform` moves each field."""
         if is_tensor(self.means):
             raise TypeError("transformed() works on numpy scenes; call to_numpy() first")
-        matrix = np.asarray(matrix, dtype=np.float64)
-        if matrix.shape != (4, 4):
-            raise InputError(f"a scene transform must be a 4x4 matrix, got shape {matrix.shape}")
-        if np.array_equal(matrix, np.eye(4)):
+        move = GaussianTransform.of(matrix)
+        if move.is_identity:
             return self.to_numpy()
-        linear = matrix[:3, :3]
-        if not np.isfinite(matrix).all() or abs(np.linalg.det(linear)) < 1e-12:
-            raise InputError("the transform is not invertible (a zero scale or NaN in the matrix); fix the object's "
-                             "scale, or pass an invertible matrix")
-        means = as_float64(self.means) @ linear.T + matrix[:3, 3]
-        similarity = similarity_factor(linear)
-        if similarity is not None:
-            turn = quat_left_matrix(matrix_to_quat(linear / similarity))
-            rotations = as_float64(self.rotations) @ turn.T  # turn * q for every q, one matrix product
-            scales = as_float64(self.scales) * similarity
-            sh = rotate_sh(self.sh, linear / similarity)
-        else:
-            scales, rotations = transform_covariances(self.scales, self.rotations, linear)
-            sh = rotate_sh(self.sh, orthogonal_part(linear))
-        return dataclasses.replace(self, means=to_numpy(means), scales=to_numpy(scales),
+        scales, rotations = move.frames(self.scales, self.rotations)
+        return dataclasses.replace(self, means=to_numpy(move.points(self.means)), scales=to_numpy(scales),
                                    rotations=to_numpy(rotations), opacities=to_numpy(self.opacities),
-                                   sh=to_numpy(sh))
+                                   sh=to_numpy(rotate_sh(self.sh, move.sh_rotation)))
 
     def arrays(self) -> dict[str, Any]:
         """The per-Gaussian fields by name (what the add-on and the worker protocol exchange)."""
         return {name: getattr(self, name) for name in self.PER_GAUSSIAN}
+
+
+@dataclass(frozen=True)
+class GaussianTransform:
+    """A 4x4 affine matrix as it moves Gaussians, one field at a time (Blender's Apply Transform
+    moves an object's attributes group by group).
+
+    Positions move as points. For a similarity (rotation and uniform scale) rotations and
+    scales are composed exactly; any other invertible matrix (non-uniform scale, shear,
+    mirror) transforms each covariance A Sigma A^T and re-decomposes it. The SH bands of
+    degree 1 to 3 turn with ``sh_rotation``, the orthogonal part of the matrix, so the
+    view-dependent colour follows the Gaussians (``rotate_sh``, or ``sh_band_rotations`` band
+    by band).
+    """
+
+    matrix: np.ndarray  # (4, 4) float64
+    similarity: float | None  # c where the linear part is c times a rotation, else None
+
+    @classmethod
+    def of(cls, matrix) -> "GaussianTransform":
+        matrix = np.asarray(matrix, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise InputError(f"a scene transform must be a 4x4 matrix, got shape {matrix.shape}")
+        if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix[:3, :3])) < 1e-12:
+            raise InputError("the transform is not invertible (a zero scale or NaN in the matrix); fix the object's "
+                             "scale, or pass an invertible matrix")
+        return cls(matrix, similarity_factor(matrix[:3, :3]))
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.array_equal(self.matrix, np.eye(4)))
+
+    @property
+    def sh_rotation(self) -> np.ndarray:
+        linear = self.matrix[:3, :3]
+        return linear / self.similarity if self.similarity is not None else orthogonal_part(linear)
+
+    def points(self, means) -> np.ndarray:
+        """(N, 3) float64 positions moved."""
+        return as_float64(means) @ self.matrix[:3, :3].T + self.matrix[:3, 3]
+
+    def frames(self, scales, rotations) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) scales and (N, 4) wxyz rotations (float64) of the moved Gaussians."""
+        if self.similarity is None:
+            return transform_covariances(scales, rotations, self.matrix[:3, :3])
+        turn = quat_left_matrix(matrix_to_quat(self.sh_rotation))
+        return as_float64(scales) * self.similarity, as_float64(rotations) @ turn.T  # turn * q, one product
+
