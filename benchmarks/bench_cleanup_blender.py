@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -89,8 +88,7 @@ def child(count: int, out: Path) -> None:
             (bpy.data.pointclouds if style == "NATIVE" else bpy.data.meshes).remove(data)
     out.write_text(json.dumps({"blender": bpy.app.version_string, "count": count, "one_copy_mb": copy_mb,
                                "rows": rows}))
-    sys.stdout.flush()
-    os._exit(0)  # bpy 4.5 can hang in its exit handlers after scenes this large; the results are written
+    ops_cleanup.unregister()  # bpy 4.5 hangs at exit while an operator class is still registered
 
 
 def _memory_mb(field: str) -> float:

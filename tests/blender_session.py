@@ -9,8 +9,10 @@ before it is called.
 from __future__ import annotations
 
 import functools
+import time
 from importlib import import_module
 from pathlib import Path
+from types import SimpleNamespace
 
 from scenario_log import ScenarioLog
 
@@ -64,3 +66,22 @@ def run_installed(out: Path, install, scenarios: dict, shared) -> None:
     given = shared()
     for name, run in scenarios.items():
         record(name)(functools.partial(run, given))
+
+
+class ModalEvent(SimpleNamespace):
+    """What a window hands a modal handler (bpy makes no events without a window)."""
+
+    def __init__(self, type: str, value: str = "NOTHING", mouse_x: int = 0, mouse_y: int = 0):
+        super().__init__(type=type, value=value, mouse_x=mouse_x, mouse_y=mouse_y)
+
+
+def drive_modal(operator, context, timeout: float = 300.0) -> tuple[set, int]:
+    """Timer events until the handler stops running; returns its result and how many timers it took."""
+    ticks, started = 0, time.monotonic()
+    while time.monotonic() - started < timeout:
+        result = operator.modal(context, ModalEvent("TIMER"))
+        ticks += 1
+        if result != {"PASS_THROUGH"}:
+            return result, ticks
+        time.sleep(0.05)
+    raise TimeoutError("the modal handler never finished")

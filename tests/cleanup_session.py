@@ -102,7 +102,78 @@ def session(out: Path) -> None:
     for style in styles:
         for name, run in scenario.items():
             record(f"{name}_{style}")(functools.partial(run, shared, style))
+    # Last: registering the probe subclass unbinds the installed operator's Python class.
+    probe = register_probe_floaters()
+    for style in styles:
+        record(f"background_{style}")(functools.partial(background_filter, shared, style))
+    # bpy 4.5 hangs at exit while an operator class is still registered: the probe first.
+    _probes.clear()
+    bpy.utils.unregister_class(probe)
     operators.unregister()
+
+
+# ====================================================================== the floater filter, modally (bpy)
+
+_probes = []  # each probe operator that started, the newest last
+BACKGROUND_FLOATERS = {"voxel_size": 0.2, "opacity_cutoff": 0.3}  # what background_filter runs
+
+
+def register_probe_floaters():
+    """A subclass of Remove Floaters whose execute starts the modal run that invoke starts in
+    a window (bpy without one has no event loop; the test hands the handler its events)."""
+    import bpy
+
+    class YONOSPLAT_TEST_OT_probe_floaters(bpy.types.YONOSPLAT_OT_remove_floaters):
+        """Remove Floaters, driven modally by the test"""
+
+        bl_idname = "yonosplat_test.probe_floaters"
+        bl_label = "Probe Remove Floaters (test)"
+
+        def can_run_modal(self, context) -> bool:
+            return True
+
+        def execute(self, context):
+            _probes.append(self)
+            started = self.invoke(context, None)
+            self._esc_area = (100, 100, 400, 300)  # as if started from that area (window pixels)
+            return started
+
+    bpy.utils.register_class(YONOSPLAT_TEST_OT_probe_floaters)
+    return YONOSPLAT_TEST_OT_probe_floaters
+
+
+def background_filter(shared: Shared, style: str) -> dict:
+    """Remove Floaters modally (BACKGROUND_FLOATERS): to its end, Esc elsewhere and other keys
+    passing, Esc over its area, and the object changed meanwhile."""
+    import bpy
+    from blender_session import ModalEvent, drive_modal
+
+    from yonosplat_addon.splats.points import point_count
+
+    context, record = bpy.context, {}
+    options = BACKGROUND_FLOATERS
+    obj = shared.make(style)
+    record["started"] = sorted(bpy.ops.yonosplat_test.probe_floaters(**options))
+    probe = _probes[-1]
+    record["thread"] = probe._job._thread.name
+    record["esc_elsewhere"] = sorted(probe.modal(context, ModalEvent("ESC", "PRESS", 20, 20)))
+    record["key_passes"] = sorted(probe.modal(context, ModalEvent("A", "PRESS", 150, 150)))
+    result, _ = drive_modal(probe, context)
+    record["finished"], record["modal_kept"] = sorted(result), confidence(obj).astype(int).tolist()
+
+    obj = shared.make(style)
+    count = point_count(obj)
+    bpy.ops.yonosplat_test.probe_floaters(**options)
+    record["esc_here"] = sorted(_probes[-1].modal(context, ModalEvent("ESC", "PRESS", 150, 150)))
+    record["esc_here_left"] = point_count(obj) == count and confidence(obj).astype(int).tolist() == list(range(count))
+
+    obj = shared.make(style)
+    bpy.ops.yonosplat_test.probe_floaters(**options)
+    obj.location.x += 1.0  # the user moves it while the mask is computed
+    bpy.context.view_layer.update()
+    result, _ = drive_modal(_probes[-1], context)
+    record["changed"], record["changed_left"] = sorted(result), point_count(obj) == count
+    return record
 
 
 # ====================================================================== scenarios (bpy)

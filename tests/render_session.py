@@ -21,10 +21,10 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import ModuleType, SimpleNamespace
+from types import ModuleType
 
 import numpy as np
-from blender_session import addon, install_zip, run_installed, select_only, use_worker
+from blender_session import ModalEvent, addon, drive_modal, install_zip, run_installed, select_only, use_worker
 from scenario_log import Scenarios, error_message
 
 RENDER_SIZE = (64, 48)
@@ -133,25 +133,6 @@ def render_camera(scene, c2w: np.ndarray, K: np.ndarray):
     scene.render.resolution_x, scene.render.resolution_y = RENDER_SIZE
     scene.render.resolution_percentage = 100
     return obj
-
-
-class ModalEvent(SimpleNamespace):
-    """What a window hands a modal handler (bpy makes no events without a window)."""
-
-    def __init__(self, type: str, value: str = "NOTHING", mouse_x: int = 0, mouse_y: int = 0):
-        super().__init__(type=type, value=value, mouse_x=mouse_x, mouse_y=mouse_y)
-
-
-def drive_modal(operator, context, timeout: float = 300.0) -> tuple[set, int]:
-    """Timer events until the handler stops running; returns its result and how many timers it took."""
-    ticks, started = 0, time.monotonic()
-    while time.monotonic() - started < timeout:
-        result = operator.modal(context, ModalEvent("TIMER"))
-        ticks += 1
-        if result != {"PASS_THROUGH"}:
-            return result, ticks
-        time.sleep(0.05)
-    raise TimeoutError("the modal handler never finished")
 
 
 def _empty_scene_with_collection(name: str):

@@ -104,6 +104,22 @@ def test_a_removal_that_fails_half_way_puts_every_point_back(release, style):
 
 
 @pytest.mark.parametrize("style", STYLES)
+def test_remove_floaters_from_the_ui_finds_them_on_a_thread_and_esc_changes_nothing(release, style):
+    from cleanup_session import BACKGROUND_FLOATERS
+
+    from yonosplat.edit import floaters_mask
+
+    r = _scenario(release, "background", style)
+    assert r["started"] == ["RUNNING_MODAL"] and r["thread"] == "yonosplat-filter"
+    assert r["esc_elsewhere"] == r["key_passes"] == ["PASS_THROUGH"]  # Esc over another editor is not for it
+    assert r["finished"] == ["FINISHED"]
+    expected = np.flatnonzero(floaters_mask(_read(release["_out"] / "source.ply"), **BACKGROUND_FLOATERS))
+    assert r["modal_kept"] == expected.tolist() and 0 < len(expected) < 400  # what the backend's filter keeps
+    assert r["esc_here"] == ["CANCELLED"] and r["esc_here_left"]
+    assert r["changed"] == ["CANCELLED"] and r["changed_left"]  # moved meanwhile: nothing removed
+
+
+@pytest.mark.parametrize("style", STYLES)
 def test_bad_input_is_one_line_and_leaves_the_object_as_it_was(release, style):
     r = _scenario(release, "filters", style)
     assert "has zero volume" in r["zero_volume"] and repr(r["sphere_name"]) in r["zero_volume"]

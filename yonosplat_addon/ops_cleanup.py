@@ -8,16 +8,24 @@ check runs before the object is touched, so a refused filter leaves it as it was
 
 Sizes (splat sizes, voxel sizes) are in world units: the object's scale is taken out
 before the filter runs in object space.
+
+The floater and cluster filters take seconds on a million splats. Started from the UI, they
+find the splats to remove on a background thread (``jobs.JobOperator``): the viewport stays
+responsive, the status bar shows the filter, Esc over the area that started it cancels with
+nothing changed, and the splats are removed on the main thread once the mask is known, if
+the object is still as it was. Scripts and the redo panel run them to the end at once.
 """
 
 from __future__ import annotations
+
+import functools
 
 import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 from mathutils import Matrix
 
-from . import reporting
+from . import jobs, reporting
 
 
 def _object_scale(obj) -> float:
@@ -57,15 +65,22 @@ class _SplatFilter(_OnSplatObject):
         raise NotImplementedError
 
     def execute(self, context):
-        from yonosplat.edit import kept_or_fail
-
         from .splats import points
 
         obj = context.active_object
         try:
-            gaussians = points.SplatFields(obj)  # each filter reads only the fields it looks at
-            keep = self.keep_mask(context, obj, gaussians)
-            del gaussians  # the mask is all that is needed now: free what was read before editing
+            keep = self.keep_mask(context, obj, points.SplatFields(obj))  # reads only the fields it looks at
+        except Exception as exc:
+            return reporting.report_failure(self, exc, f"cannot clean up {obj.name!r}")
+        return self.apply_mask(obj, keep)
+
+    def apply_mask(self, obj, keep: np.ndarray) -> set:
+        """Remove (or, with Preview, mark) the splats ``keep`` leaves out, and report how many."""
+        from yonosplat.edit import kept_or_fail
+
+        from .splats import points
+
+        try:
             removed, total = int(len(keep) - np.count_nonzero(keep)), len(keep)
             if self.preview:
                 points.mark_points(obj, ~keep)
@@ -169,6 +184,79 @@ class YONOSPLAT_OT_remove_outside(_SplatFilter, bpy.types.Operator):
         return ~keep if self.invert else keep
 
 
+class _MaskJob(jobs.BackgroundJob):
+    """A filter's mask, computed on a background thread by ``compute_mask()`` from arrays read
+    beforehand on the main thread (the thread never touches Blender's data)."""
+
+    thread_name = "yonosplat-filter"
+
+    def __init__(self, compute_mask, stage: str):
+        super().__init__(stage)
+        self._compute_mask = compute_mask
+
+    def compute(self, progress, cancel):
+        compute_mask, self._compute_mask = self._compute_mask, None  # its arrays are freed once it is done
+        return compute_mask()
+
+
+class _VoxelFilter(jobs.JobOperator, _SplatFilter):
+    """The floater and cluster filters: ``mask_function`` (made on the main thread) maps a scene
+    to its mask; from the UI it runs on a background thread (see the module's text)."""
+
+    _target: tuple = ()  # the object's state when the filter started (_state_of)
+
+    def mask_function(self, context, obj):
+        raise NotImplementedError
+
+    def keep_mask(self, context, obj, gaussians):
+        return self.mask_function(context, obj)(gaussians)
+
+    def invoke(self, context, event):
+        from yonosplat.core import GaussianScene
+
+        from .splats import points
+
+        obj = context.active_object
+        try:
+            compute = self.mask_function(context, obj)
+            fields = points.SplatFields(obj)
+            # What the voxel filters read, as plain arrays; no SH (a zero band that takes no memory).
+            scene = GaussianScene(means=fields.means, scales=fields.scales, rotations=fields.rotations,
+                                  opacities=fields.opacities,
+                                  sh=np.broadcast_to(np.zeros((1, 1, 3), np.float32), (fields.num_gaussians, 1, 3)))
+        except Exception as exc:
+            return reporting.report_failure(self, exc, f"cannot clean up {obj.name!r}")
+        self._target = self._state_of(obj)
+        return self.run_job(context, _MaskJob(functools.partial(compute, scene), f"{self.label}: finding splats"))
+
+    def modal(self, context, event):
+        if self.escape_cancels(event):  # only a mask was being computed: drop it, and stop at once
+            self._job.cancel()
+            self._end_modal(context)
+            self.report({"INFO"}, f"YoNoSplat: the {self.label} was cancelled; nothing was changed")
+            return {"CANCELLED"}
+        return super().modal(context, event)
+
+    def job_finished(self, context, job) -> set:
+        name = self._target[0]
+        if job.error is not None:
+            return reporting.report_failure(self, job.error, f"cannot clean up {name!r}")
+        obj = bpy.data.objects.get(name)
+        if obj is None or self._state_of(obj) != self._target:
+            self.report({"WARNING"}, f"YoNoSplat: {name!r} changed while the {self.label} ran, so nothing was "
+                                     f"removed; run it again")
+            return {"CANCELLED"}
+        return self.apply_mask(obj, job.outcome)
+
+    @staticmethod
+    def _state_of(obj) -> tuple:
+        from .splats import is_splat_object, points
+
+        if not is_splat_object(obj) or obj.mode != "OBJECT":
+            return ()
+        return obj.name, obj.data.as_pointer(), points.point_count(obj), tuple(map(tuple, obj.matrix_world))
+
+
 def _voxel_size(default: float, description: str):
     return FloatProperty(name="Voxel Size", default=default, min=1e-4, subtype="DISTANCE", unit="LENGTH",
                          description=description)
@@ -191,7 +279,7 @@ class _VoxelSettings:
                 "min_contribution": self.min_contribution}
 
 
-class YONOSPLAT_OT_remove_floaters(_VoxelSettings, _SplatFilter, bpy.types.Operator):
+class YONOSPLAT_OT_remove_floaters(_VoxelSettings, _VoxelFilter, bpy.types.Operator):
     """Remove floaters: splats that add to no solid voxel of the active splat object"""
 
     bl_idname = "yonosplat.remove_floaters"
@@ -201,13 +289,13 @@ class YONOSPLAT_OT_remove_floaters(_VoxelSettings, _SplatFilter, bpy.types.Opera
     opacity_cutoff: _solid_from(0.1)
     min_contribution: _counts_from(1 / 255, "Smallest opacity a splat must add to a solid voxel to stay")
 
-    def keep_mask(self, context, obj, gaussians):
+    def mask_function(self, context, obj):
         from yonosplat.edit import floaters_mask
 
-        return floaters_mask(gaussians, **self.voxel_arguments(obj))
+        return functools.partial(floaters_mask, **self.voxel_arguments(obj))
 
 
-class YONOSPLAT_OT_keep_largest_cluster(_VoxelSettings, _SplatFilter, bpy.types.Operator):
+class YONOSPLAT_OT_keep_largest_cluster(_VoxelSettings, _VoxelFilter, bpy.types.Operator):
     """Keep only the largest connected cluster of the active splat object (or the one at the 3D cursor)"""
 
     bl_idname = "yonosplat.keep_largest_cluster"
@@ -219,13 +307,13 @@ class YONOSPLAT_OT_keep_largest_cluster(_VoxelSettings, _SplatFilter, bpy.types.
     at_cursor: BoolProperty(name="At 3D Cursor", default=False,
                             description="Keep the cluster nearest the 3D cursor instead of the largest")
 
-    def keep_mask(self, context, obj, gaussians):
+    def mask_function(self, context, obj):
         from yonosplat.edit import cluster_mask
 
         seed = None
         if self.at_cursor:
             seed = tuple(obj.matrix_world.inverted_safe() @ context.scene.cursor.location)
-        return cluster_mask(gaussians, seed=seed, **self.voxel_arguments(obj))
+        return functools.partial(cluster_mask, seed=seed, **self.voxel_arguments(obj))
 
 
 class YONOSPLAT_OT_decimate(_SplatFilter, bpy.types.Operator):
