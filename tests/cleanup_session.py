@@ -168,11 +168,22 @@ def background_filter(shared: Shared, style: str) -> dict:
     record["esc_here_left"] = point_count(obj) == count and confidence(obj).astype(int).tolist() == list(range(count))
 
     obj = shared.make(style)
+    count = point_count(obj)
     bpy.ops.yonosplat_test.probe_floaters(**options)
     obj.location.x += 1.0  # the user moves it while the mask is computed
     bpy.context.view_layer.update()
     result, _ = drive_modal(_probes[-1], context)
-    record["changed"], record["changed_left"] = sorted(result), point_count(obj) == count
+    record["moved"], record["moved_left"] = sorted(result), point_count(obj) == count
+
+    obj = shared.make(style)
+    bpy.ops.yonosplat_test.probe_floaters(**options)
+    opacity = obj.data.attributes["opacity" if style == "GEOMETRY_NODES" else "radiance:base"]
+    values = np.empty(len(opacity.data) * (1 if style == "GEOMETRY_NODES" else 4), dtype=np.float32)
+    field = "value" if style == "GEOMETRY_NODES" else "vector"
+    opacity.data.foreach_get(field, values)
+    opacity.data.foreach_set(field, values * 0.5)  # edited in place: same object, same count
+    result, _ = drive_modal(_probes[-1], context)
+    record["edited"], record["edited_left"] = sorted(result), point_count(obj) == count
     return record
 
 

@@ -188,6 +188,50 @@ def test_cluster_filter_keeps_the_largest_cluster_or_the_seeds():
     assert not seeded[in_big].any() and seeded[~in_big].mean() > 0.98
 
 
+def test_voxel_filters_on_a_grid_of_more_than_two_billion_voxels():
+    # A sheet, and the same sheet 160 further on every axis: at a voxel of 1/16 the grid has
+    # about 2600^3 cells, so its keys need int64 (numpy 1.x keeps an int32 array times an
+    # int64 scalar in int32, and the keys would wrap). Positions on a 1/1024 lattice move
+    # exactly, so the far sheet must be filtered exactly as it is alone. The sheet is faint,
+    # so that its voxels are solid only with what neighbouring splats add to them.
+    near, _ = surface_with_floaters(count=2000, floaters=60, seed=3)
+    near.means = np.round(near.means * 1024) / 1024
+    near.opacities = near.opacities * np.float32(0.1)
+    far = GaussianScene(**{**near.arrays(), "means": near.means + np.float32(160.0)})
+    both = GaussianScene(**{name: np.concatenate([getattr(near, name), getattr(far, name)])
+                            for name in GaussianScene.PER_GAUSSIAN})
+    half = near.num_gaussians
+    for mask, options in ((floaters_mask, {"voxel_size": 1 / 16}),
+                          (cluster_mask, {"voxel_size": 1 / 16, "seed": (160.0, 160.0, 160.0), "opacity_cutoff": 0.05})):
+        alone = mask(far, **options)
+        assert 0 < alone.sum() < half  # it removes some, keeps most
+        np.testing.assert_array_equal(mask(both, **options)[half:], alone, err_msg=mask.__name__)
+
+
+def test_voxel_filters_stop_when_asked_between_blocks():
+    from yonosplat.errors import Cancelled
+
+    cloud, _ = surface_with_floaters(count=3000, floaters=30, seed=5)
+    asked = []
+    for mask in (floaters_mask, cluster_mask):
+        with pytest.raises(Cancelled, match="cancelled"):
+            mask(cloud, stop=lambda: asked.append(1) or len(asked) > 1)  # the second block stops it
+        asked.clear()
+        np.testing.assert_array_equal(mask(cloud, stop=lambda: False), mask(cloud))
+
+
+def test_voxel_filters_refuse_non_finite_or_degenerate_shapes():
+    cloud, _ = surface_with_floaters(count=300, floaters=10, seed=4)
+    for field, row in (("scales", [np.inf, 0.01, 0.01]), ("rotations", [0.0, 0.0, 0.0, 0.0]),
+                       ("rotations", [np.nan, 0.0, 0.0, 1.0]), ("opacities", np.nan)):
+        values = getattr(cloud, field).copy()
+        values[5] = row
+        broken = GaussianScene(**{**cloud.arrays(), field: values})
+        for mask in (floaters_mask, cluster_mask):
+            with pytest.raises(InputError, match="run the NaN filter first"):
+                mask(broken)
+
+
 def test_steps_run_in_order_and_a_step_that_removes_everything_is_an_error():
     cloud = scene(count=500, degree=3, seed=9)
     result, done = apply_steps(cloud, [Step("value", {"name": "opacity", "comparator": "gt", "value": 0.5}),

@@ -116,7 +116,8 @@ def test_remove_floaters_from_the_ui_finds_them_on_a_thread_and_esc_changes_noth
     expected = np.flatnonzero(floaters_mask(_read(release["_out"] / "source.ply"), **BACKGROUND_FLOATERS))
     assert r["modal_kept"] == expected.tolist() and 0 < len(expected) < 400  # what the backend's filter keeps
     assert r["esc_here"] == ["CANCELLED"] and r["esc_here_left"]
-    assert r["changed"] == ["CANCELLED"] and r["changed_left"]  # moved meanwhile: nothing removed
+    # moved, or its values edited, meanwhile: nothing removed
+    assert r["moved"] == r["edited"] == ["CANCELLED"] and r["moved_left"] and r["edited_left"]
 
 
 @pytest.mark.parametrize("style", STYLES)

@@ -19,6 +19,7 @@ the object is still as it was. Scripts and the redo panel run them to the end at
 from __future__ import annotations
 
 import functools
+import zlib
 
 import bpy
 import numpy as np
@@ -196,14 +197,14 @@ class _MaskJob(jobs.BackgroundJob):
 
     def compute(self, progress, cancel):
         compute_mask, self._compute_mask = self._compute_mask, None  # its arrays are freed once it is done
-        return compute_mask()
+        return compute_mask(stop=cancel.is_set)  # Esc stops the work within a block
 
 
 class _VoxelFilter(jobs.JobOperator, _SplatFilter):
     """The floater and cluster filters: ``mask_function`` (made on the main thread) maps a scene
     to its mask; from the UI it runs on a background thread (see the module's text)."""
 
-    _target: tuple = ()  # the object's state when the filter started (_state_of)
+    _target: tuple = ()  # the object's state when the filter started (_state_of), and _checksum of its values
 
     def mask_function(self, context, obj):
         raise NotImplementedError
@@ -226,7 +227,7 @@ class _VoxelFilter(jobs.JobOperator, _SplatFilter):
                                   sh=np.broadcast_to(np.zeros((1, 1, 3), np.float32), (fields.num_gaussians, 1, 3)))
         except Exception as exc:
             return reporting.report_failure(self, exc, f"cannot clean up {obj.name!r}")
-        self._target = self._state_of(obj)
+        self._target = self._state_of(obj) + (_checksum(scene),)
         return self.run_job(context, _MaskJob(functools.partial(compute, scene), f"{self.label}: finding splats"))
 
     def modal(self, context, event):
@@ -241,8 +242,13 @@ class _VoxelFilter(jobs.JobOperator, _SplatFilter):
         name = self._target[0]
         if job.error is not None:
             return reporting.report_failure(self, job.error, f"cannot clean up {name!r}")
+        from .splats import points
+
         obj = bpy.data.objects.get(name)
-        if obj is None or self._state_of(obj) != self._target:
+        state = () if obj is None else self._state_of(obj)
+        if state and state == self._target[:-1]:  # the same object: are its values the same too?
+            state += (_checksum(points.SplatFields(obj)),)
+        if state != self._target:
             self.report({"WARNING"}, f"YoNoSplat: {name!r} changed while the {self.label} ran, so nothing was "
                                      f"removed; run it again")
             return {"CANCELLED"}
@@ -255,6 +261,14 @@ class _VoxelFilter(jobs.JobOperator, _SplatFilter):
         if not is_splat_object(obj) or obj.mode != "OBJECT":
             return ()
         return obj.name, obj.data.as_pointer(), points.point_count(obj), tuple(map(tuple, obj.matrix_world))
+
+
+def _checksum(fields) -> int:
+    """CRC-32 of the values the voxel filters read: an edit made while one runs changes it."""
+    crc = 0
+    for name in ("means", "scales", "rotations", "opacities"):
+        crc = zlib.crc32(np.ascontiguousarray(getattr(fields, name)).view(np.uint8), crc)
+    return crc
 
 
 def _voxel_size(default: float, description: str):

@@ -20,12 +20,13 @@ a fraction of the memory of the splats themselves.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from ..core import GaussianScene
 from ..core.geometry import quat_to_matrix
-from ..errors import InputError
+from ..errors import Cancelled, InputError
 from .filters import _vector
 
 SIGMAS = 3.0  # a splat's box: where its falloff is below exp(-4.5) = 1 % of its opacity
@@ -36,22 +37,24 @@ MAX_CELLS_PER_AXIS = 1 << 20  # voxel keys are int64: x + y * nx + z * nx * ny
 
 
 def floaters_mask(scene: GaussianScene, voxel_size: float = 0.05, opacity_cutoff: float = 0.1,
-                  min_contribution: float = 1 / 255) -> np.ndarray:
+                  min_contribution: float = 1 / 255, stop: Callable[[], bool] | None = None) -> np.ndarray:
     """Keep splats that belong to solid matter: their own voxel is solid, or they add at
-    least ``min_contribution`` to a solid voxel."""
+    least ``min_contribution`` to a solid voxel. ``stop``: asked between blocks of work; once
+    it returns True, `Cancelled` is raised (a background thread's cancel button)."""
     grid = _Grid.around(scene, voxel_size, "floaters", opacity_cutoff, min_contribution)
-    occupancy = grid.occupancy(scene, min_contribution)
+    occupancy = grid.occupancy(scene, min_contribution, stop)
     return occupancy.splats_touching(occupancy.opacity >= opacity_cutoff)
 
 
 def cluster_mask(scene: GaussianScene, voxel_size: float = 1.0, seed=None, opacity_cutoff: float = 0.999,
-                 min_contribution: float = 0.1) -> np.ndarray:
+                 min_contribution: float = 0.1, stop: Callable[[], bool] | None = None) -> np.ndarray:
     """Keep the splats of one connected cluster of solid voxels: the one holding ``seed``
-    (the nearest solid voxel to it), or, without a seed, the one with the most splat centres."""
+    (the nearest solid voxel to it), or, without a seed, the one with the most splat centres.
+    ``stop`` as for `floaters_mask`."""
     if seed is not None:
         seed = _vector(seed, "cluster filter's seed point")  # a NaN seed would pick a cluster at random
     grid = _Grid.around(scene, voxel_size, "cluster", opacity_cutoff, min_contribution)
-    occupancy = grid.occupancy(scene, min_contribution)
+    occupancy = grid.occupancy(scene, min_contribution, stop)
     solid = np.flatnonzero(occupancy.opacity >= opacity_cutoff)  # indices into occupancy.keys
     if solid.size == 0:
         return np.zeros(scene.num_gaussians, dtype=bool)
@@ -112,8 +115,12 @@ class _Grid:
         if not 0 <= contribution <= 1:
             raise InputError(f"{what} filter: the smallest contribution must lie in [0, 1], got {contribution:g}")
         means = np.asarray(scene.means, dtype=np.float64)
-        if not np.isfinite(means).all():
-            raise InputError(f"{what} filter: some splat positions are NaN or infinite; run the NaN filter first")
+        rotations = np.asarray(scene.rotations)
+        shapes_finite = (np.isfinite(np.asarray(scene.scales)).all() and np.isfinite(rotations).all()
+                         and np.isfinite(np.asarray(scene.opacities)).all() and (rotations != 0).any(axis=-1).all())
+        if not (np.isfinite(means).all() and shapes_finite):
+            raise InputError(f"{what} filter: some splats have NaN or infinite values or a zero rotation; run the NaN "
+                             f"filter first")
         low = means.min(axis=0) if len(means) else np.zeros(3)
         cells = np.floor((means.max(axis=0) - low) / size).astype(np.int64) + 1 if len(means) else np.ones(3, np.int64)
         if cells.max() > MAX_CELLS_PER_AXIS:
@@ -122,6 +129,7 @@ class _Grid:
         return cls(low, float(size), cells)
 
     def key(self, cells: np.ndarray) -> np.ndarray:
+        cells = np.asarray(cells, dtype=np.int64)  # numpy 1.x would keep int32 cells' products in int32
         return cells[..., 0] + self.cells[0] * (cells[..., 1] + self.cells[1] * cells[..., 2])
 
     def cell_of_key(self, keys: np.ndarray) -> np.ndarray:
@@ -132,8 +140,8 @@ class _Grid:
     def centres(self, keys: np.ndarray) -> np.ndarray:
         return self.origin + (self.cell_of_key(keys) + 0.5) * self.size
 
-    def occupancy(self, scene: GaussianScene, min_contribution: float) -> _Occupancy:
-        boxes, own_cells = _VoxelBoxes.of(scene, self, min_contribution)
+    def occupancy(self, scene: GaussianScene, min_contribution: float, stop=None) -> _Occupancy:
+        boxes, own_cells = _VoxelBoxes.of(scene, self, min_contribution, stop)
         keys, own = np.unique(self.key(own_cells), return_inverse=True)
         own = own.astype(np.int32).reshape(-1)
         del own_cells
@@ -186,9 +194,11 @@ class _VoxelBoxes:
     opacities: np.ndarray  # (N,) float32 in [0, 1]
     low: np.ndarray  # (N, 3) int32, the box's first voxel
     span: np.ndarray  # (N, 3) int8, voxels along each axis (1 to 2 REACH + 1)
+    stop: Callable[[], bool] | None = None  # asked before each block: True raises Cancelled
 
     @classmethod
-    def of(cls, scene: GaussianScene, grid: "_Grid", min_contribution: float) -> tuple["_VoxelBoxes", np.ndarray]:
+    def of(cls, scene: GaussianScene, grid: "_Grid", min_contribution: float,
+           stop: Callable[[], bool] | None = None) -> tuple["_VoxelBoxes", np.ndarray]:
         """The boxes, and (N, 3) int32 each splat's own voxel."""
         count = scene.num_gaussians
         opacities = np.clip(np.asarray(scene.opacities, dtype=np.float32).reshape(-1), 0.0, 1.0)
@@ -204,7 +214,7 @@ class _VoxelBoxes:
             box_high = np.minimum(np.floor((means + extent - grid.origin) / grid.size), own + REACH)
             box_low, box_high = np.clip(box_low, 0, grid.cells - 1), np.clip(box_high, 0, grid.cells - 1)
             own_cells[rows], low[rows], span[rows] = own, box_low, box_high - box_low + 1
-        return cls(grid, scene, float(min_contribution), opacities, low, span), own_cells
+        return cls(grid, scene, float(min_contribution), opacities, low, span, stop), own_cells
 
     def contributions(self, keys: np.ndarray, own: np.ndarray, among: np.ndarray | None = None):
         """Blocks of (splat, voxel, alpha): what each splat (of the mask ``among``, or all) puts at
@@ -226,9 +236,11 @@ class _VoxelBoxes:
                                -1).reshape(-1, 3).astype(np.int32)
             step = max(1, PAIRS_PER_BLOCK // len(offsets))
             for first in range(0, len(members), step):
+                if self.stop is not None and self.stop():
+                    raise Cancelled("the voxel filter was cancelled; nothing was changed")
                 chosen = np.sort(members[first:first + step])
                 cells = (self.low[chosen][:, None, :] + offsets[None]).reshape(-1, 3)
-                cell_keys = grid.key(cells.astype(np.int64))
+                cell_keys = grid.key(cells)
                 voxel = np.minimum(np.searchsorted(keys, cell_keys), len(keys) - 1).astype(np.int32)
                 pair = np.repeat(np.arange(len(chosen)), len(offsets))
                 stored = (keys[voxel] == cell_keys) & (voxel != own[chosen][pair])  # own voxels: counted apart
