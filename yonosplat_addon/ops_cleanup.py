@@ -239,11 +239,11 @@ class _VoxelFilter(jobs.JobOperator, _SplatFilter):
         return super().modal(context, event)
 
     def job_finished(self, context, job) -> set:
+        from .splats import points
+
         name = self._target[0]
         if job.error is not None:
             return reporting.report_failure(self, job.error, f"cannot clean up {name!r}")
-        from .splats import points
-
         obj = bpy.data.objects.get(name)
         state = () if obj is None else self._state_of(obj)
         if state and state == self._target[:-1]:  # the same object: are its values the same too?
