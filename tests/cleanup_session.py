@@ -209,6 +209,31 @@ def apply_transform(shared: Shared, style: str) -> dict:
     return {"result": result, "identity": bool(identity), **kind(obj)}
 
 
+@scenario("apply_transform_refused")
+def apply_transform_refused(shared: Shared, style: str) -> dict:
+    """Apply Transform on an object whose last SH band attribute lives on the wrong domain (a
+    mesh's edges): refused before anything moves."""
+    import bpy
+    from mathutils import Matrix
+
+    from yonosplat_addon.splats import names
+
+    if style != "GEOMETRY_NODES":
+        return {"skipped": "a point cloud has no other domain"}
+    obj = shared.make(style)
+    obj.matrix_world = Matrix.Translation((0.5, 0.0, 0.0))
+    last = names.sh_rest_name(14)
+    obj.data.attributes.remove(obj.data.attributes[last])
+    obj.data.attributes.new(last, "FLOAT_VECTOR", "EDGE")
+    positions = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.attributes["position"].data.foreach_get("vector", positions)
+    message = error_message(bpy.ops.yonosplat.apply_splat_transform)
+    after = np.empty_like(positions)
+    obj.data.attributes["position"].data.foreach_get("vector", after)
+    return {"message": message, "positions_kept": bool(np.array_equal(positions, after)),
+            "matrix_kept": bool(np.allclose(np.array(obj.matrix_world)[:3, 3], (0.5, 0.0, 0.0)))}
+
+
 @scenario("failed_removal")
 def failed_removal(shared: Shared, style: str) -> dict:
     """keep_points made to fail half-way: handed indices instead of a boolean mask, it empties the

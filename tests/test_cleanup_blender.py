@@ -92,6 +92,12 @@ def test_filters_remove_what_the_backend_filters_say_and_keep_everything_else(re
     assert final.num_gaussians == r["final_count"] and final.sh_degree == 1
 
 
+def test_apply_transform_refuses_an_attribute_on_the_wrong_domain_before_moving_anything(release):
+    r = _scenario(release, "apply_transform_refused", "GEOMETRY_NODES")
+    assert "has no 'sh_rest_14' attribute of 3 number(s) per point" in r["message"], r["message"]
+    assert len(r["message"].strip().splitlines()) == 1 and r["positions_kept"] and r["matrix_kept"]
+
+
 @pytest.mark.parametrize("style", STYLES)
 def test_a_removal_that_fails_half_way_puts_every_point_back(release, style):
     r = _scenario(release, "failed_removal", style)

@@ -41,7 +41,8 @@ def read_named(data, name: str, count: int, width: int) -> np.ndarray:
 def checked_attribute(data, name: str, width: int):
     """The point attribute ``name``, which must hold ``width`` numbers per point (else an InputError)."""
     attribute = data.attributes.get(name)
-    if attribute is None or LAYOUTS.get(attribute.data_type, (None, None, None))[2] != width:
+    if (attribute is None or attribute.domain != "POINT"
+            or LAYOUTS.get(attribute.data_type, (None, None, None))[2] != width):
         raise InputError(f"{data.name!r} has no {name!r} attribute of {width} number(s) per point; it is not a "
                          "complete Gaussian splat object (import its file again)")
     return attribute
