@@ -176,6 +176,7 @@ def background_filter(shared: Shared, style: str) -> dict:
     record["moved"], record["moved_left"] = sorted(result), point_count(obj) == count
 
     obj = shared.make(style)
+    count = point_count(obj)
     bpy.ops.yonosplat_test.probe_floaters(**options)
     opacity = obj.data.attributes["opacity" if style == "GEOMETRY_NODES" else "radiance:base"]
     values = np.empty(len(opacity.data) * (1 if style == "GEOMETRY_NODES" else 4), dtype=np.float32)
