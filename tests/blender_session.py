@@ -68,6 +68,28 @@ def run_installed(out: Path, install, scenarios: dict, shared) -> None:
         record(name)(functools.partial(run, given))
 
 
+def register_modal_probe(parent, name: str, start, started: list):
+    """Register, as ``yonosplat_test.probe_NAME``, a subclass of the registered operator class
+    ``parent`` that a test drives modally (bpy has no event loop without a window): it says it
+    can run modally, and its execute appends the operator to ``started`` and returns
+    ``start(operator, context)``, which starts the modal run. Registering it unbinds the
+    parent from its Python class ("unable to get Python class"), so run it last, and
+    unregister the probe before the session ends (bpy 4.5 hangs at exit while an operator
+    class is registered). Returns the probe class."""
+    import bpy
+
+    def execute(self, context):
+        started.append(self)
+        return start(self, context)
+
+    probe = type(f"YONOSPLAT_TEST_OT_probe_{name}", (parent,), {
+        "__doc__": f"{parent.bl_label}, driven modally by the test", "bl_idname": f"yonosplat_test.probe_{name}",
+        "bl_label": f"Probe {parent.bl_label} (test)", "can_run_modal": lambda self, context: True,
+        "execute": execute})
+    bpy.utils.register_class(probe)
+    return probe
+
+
 class ModalEvent(SimpleNamespace):
     """What a window hands a modal handler (bpy makes no events without a window)."""
 

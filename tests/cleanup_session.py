@@ -119,27 +119,17 @@ BACKGROUND_FLOATERS = {"voxel_size": 0.2, "opacity_cutoff": 0.3}  # what backgro
 
 
 def register_probe_floaters():
-    """A subclass of Remove Floaters whose execute starts the modal run that invoke starts in
-    a window (bpy without one has no event loop; the test hands the handler its events)."""
+    """The test's modal Remove Floaters (``yonosplat_test.probe_floaters``), as if started from the
+    area at window pixels (100, 100, 400, 300); returns its class."""
     import bpy
+    from blender_session import register_modal_probe
 
-    class YONOSPLAT_TEST_OT_probe_floaters(bpy.types.YONOSPLAT_OT_remove_floaters):
-        """Remove Floaters, driven modally by the test"""
+    def start(operator, context):
+        started = operator.invoke(context, None)
+        operator._esc_area = (100, 100, 400, 300)
+        return started
 
-        bl_idname = "yonosplat_test.probe_floaters"
-        bl_label = "Probe Remove Floaters (test)"
-
-        def can_run_modal(self, context) -> bool:
-            return True
-
-        def execute(self, context):
-            _probes.append(self)
-            started = self.invoke(context, None)
-            self._esc_area = (100, 100, 400, 300)  # as if started from that area (window pixels)
-            return started
-
-    bpy.utils.register_class(YONOSPLAT_TEST_OT_probe_floaters)
-    return YONOSPLAT_TEST_OT_probe_floaters
+    return register_modal_probe(bpy.types.YONOSPLAT_OT_remove_floaters, "floaters", start, _probes)
 
 
 def background_filter(shared: Shared, style: str) -> dict:

@@ -24,7 +24,8 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
-from blender_session import ModalEvent, addon, drive_modal, install_zip, run_installed, select_only, use_worker
+from blender_session import (ModalEvent, addon, drive_modal, install_zip, register_modal_probe, run_installed,
+                             select_only, use_worker)
 from scenario_log import Scenarios, error_message
 
 RENDER_SIZE = (64, 48)
@@ -519,25 +520,11 @@ _modal_operators = []  # each probe that ran execute, the newest last
 
 
 def register_probe_reconstruct() -> None:
-    """Register a subclass of the installed Reconstruct that the test drives modally (bpy has
-    no event loop without a window). Registering it unbinds Blender's own Reconstruct from
-    its Python class ("unable to get Python class"), so the modal scenario runs last."""
+    """The test's modal Reconstruct (``yonosplat_test.probe_reconstruct``); the modal scenario runs last."""
     import bpy
 
-    class YONOSPLAT_TEST_OT_probe_reconstruct(bpy.types.YONOSPLAT_OT_reconstruct):
-        """Reconstruct, driven modally by the test"""
-
-        bl_idname = "yonosplat_test.probe_reconstruct"
-        bl_label = "Probe Reconstruct (test)"
-
-        def can_run_modal(self, context) -> bool:
-            return True
-
-        def execute(self, context):
-            _modal_operators.append(self)
-            return self._run(context, wait=False)
-
-    bpy.utils.register_class(YONOSPLAT_TEST_OT_probe_reconstruct)
+    register_modal_probe(bpy.types.YONOSPLAT_OT_reconstruct, "reconstruct",
+                         lambda operator, context: operator._run(context, wait=False), _modal_operators)
 
 
 def _start_modal(shared: Shared, **options):

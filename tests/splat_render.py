@@ -1,5 +1,6 @@
 """Renders of Gaussian arrays with the backend rasterizer, for tests that compare files
-through what they show (order-independent, and in the units a user sees)."""
+through what they show (order-independent, and in the units a user sees), and the small
+inputs (photos, a splat PLY) that the Blender release sessions start from."""
 
 from __future__ import annotations
 
@@ -44,6 +45,17 @@ def render(cloud, c2w, K, size=(96, 72)) -> np.ndarray:
 
 def psnr(a, b) -> float:
     return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def write_tiny_images(folder, rng: np.random.Generator, count: int = 2) -> None:
+    """FOLDER/images/view_{i}.png: ``count`` 80x60 images of random 4-pixel blocks, drawn from
+    ``rng``: the photos the Blender release sessions reconstruct."""
+    from PIL import Image
+
+    (folder / "images").mkdir(parents=True)
+    for i in range(count):
+        tile = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
+        Image.fromarray(tile).resize((80, 60), Image.NEAREST).save(folder / "images" / f"view_{i}.png")
 
 
 def write_source_splats(path, rng: np.random.Generator, count: int = 400) -> None:

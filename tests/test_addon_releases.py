@@ -17,19 +17,14 @@ import pytest
 from addon_release_session import moved_camera, placement_matrix
 from conftest import BLENDER_VERSIONS, blender_python
 from scenario_log import release_scenario, run_session
-from splat_render import look_at_origin, psnr, render, write_source_splats
+from splat_render import look_at_origin, psnr, render, write_source_splats, write_tiny_images
 
 SESSION = Path(__file__).with_name("addon_release_session.py")
 
 
 def _write_inputs(folder: Path) -> None:
-    from PIL import Image
-
     rng = np.random.default_rng(11)
-    (folder / "images").mkdir(parents=True)
-    for i in range(2):
-        tile = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
-        Image.fromarray(tile).resize((80, 60), Image.NEAREST).save(folder / "images" / f"view_{i}.png")
+    write_tiny_images(folder, rng)
     write_source_splats(folder / "source.ply", rng)
 
 

@@ -17,7 +17,7 @@ import pytest
 from conftest import BLENDER_VERSIONS, blender_python
 from render_session import PATH_CAMERAS, PATH_FRAMES_PER_CAMERA, RENDER_SIZE
 from scenario_log import release_scenario, run_session
-from splat_render import look_at_origin, psnr, render
+from splat_render import look_at_origin, psnr, render, write_tiny_images
 
 SESSION = Path(__file__).with_name("render_session.py")
 FOCAL = 60.0
@@ -35,13 +35,7 @@ def _cloud(count: int = 300, seed: int = 5) -> dict:
 
 
 def _write_inputs(folder: Path) -> None:
-    from PIL import Image
-
-    rng = np.random.default_rng(3)
-    (folder / "images").mkdir(parents=True)
-    for i in range(2):
-        tile = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
-        Image.fromarray(tile).resize((80, 60), Image.NEAREST).save(folder / "images" / f"view_{i}.png")
+    write_tiny_images(folder, np.random.default_rng(3))
     np.savez(folder / "cloud.npz", **_cloud())
     c2w, K = look_at_origin(focal=FOCAL, size=RENDER_SIZE)
     np.savez(folder / "camera.npz", c2w=c2w, K=K)
