@@ -97,6 +97,9 @@ class WorkerServer:
             job = self._job
             if job is not None:
                 job.cancel.set()
+            # A daemon thread still writing a frame when the interpreter exits makes Python abort
+            # (SIGABRT): let the heartbeat see the stop first; a blocked write is waited for briefly.
+            heartbeat.join(self.heartbeat_interval + 1.0)
 
     def wait_until_idle(self, timeout: float) -> bool:
         """Wait for the running job (if any) to end; False if it still runs after ``timeout`` s."""
